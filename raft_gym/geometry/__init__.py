@@ -1,0 +1,1 @@
+"""Geometry kernels: signed distance to primitives, robot clearance, the anchor spline."""
