@@ -29,6 +29,7 @@ along its piecewise-linear interpolant, keeping both endpoints exactly (how trai
 from __future__ import annotations
 
 from functools import lru_cache
+from numbers import Integral
 
 import torch
 
@@ -53,9 +54,9 @@ def _check_points(x: torch.Tensor, name: str, count_name: str) -> torch.Tensor:
 
 
 def _check_count(value, name: str, minimum: int = 2) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+    if isinstance(value, bool) or not isinstance(value, Integral) or value < minimum:
         raise ValueError(f"{name} must be an int ≥ {minimum}, got {value!r}")
-    return value
+    return int(value)
 
 
 @lru_cache(maxsize=64)
@@ -103,8 +104,8 @@ def spline_weights(num_anchors: int, num_waypoints: int, dtype: torch.dtype = to
                    device: torch.device | str | None = None) -> torch.Tensor:
     """W (H, N) with ``interpolate(A, H) == W @ A``: the natural cubic spline on uniform knots, sampled at
     t_h = h / (H − 1). Rows sum to 1 (the spline reproduces constants). Returns a fresh copy."""
-    _check_count(num_anchors, "num_anchors")
-    _check_count(num_waypoints, "num_waypoints")
+    num_anchors = _check_count(num_anchors, "num_anchors")
+    num_waypoints = _check_count(num_waypoints, "num_waypoints")
     return _grid_weights(num_anchors, num_waypoints, dtype, torch.device(device or "cpu")).clone()
 
 
@@ -112,7 +113,7 @@ def interpolate(anchors: torch.Tensor, num_waypoints: int = 50) -> torch.Tensor:
     """Dense trajectory (..., H, D) of the natural cubic spline through ``anchors`` (..., N, D), N ≥ 2, at
     H = ``num_waypoints`` uniform parameters t_h = h / (H − 1) ∈ [0, 1]. Differentiable; N = 2 is the line."""
     _check_points(anchors, "anchors", "N")
-    _check_count(num_waypoints, "num_waypoints")
+    num_waypoints = _check_count(num_waypoints, "num_waypoints")
     w = _grid_weights(anchors.shape[-2], num_waypoints, anchors.dtype, anchors.device)
     return torch.matmul(w, anchors)
 
@@ -140,7 +141,7 @@ def subsample_arc_length(trajectory: torch.Tensor, num_anchors: int = 8) -> torc
     endpoints, copied exactly. A stationary trajectory (L = 0) gives N copies of its point.
     """
     _check_points(trajectory, "trajectory", "H")
-    _check_count(num_anchors, "num_anchors")
+    num_anchors = _check_count(num_anchors, "num_anchors")
     x = trajectory
     seg_len = torch.linalg.vector_norm(x[..., 1:, :] - x[..., :-1, :], dim=-1)  # (..., H−1)
     cum = torch.cat([torch.zeros_like(seg_len[..., :1]), torch.cumsum(seg_len, dim=-1)], dim=-1)  # (..., H)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import xml.etree.ElementTree as ET
 from functools import lru_cache
+from numbers import Integral
 from pathlib import Path
 
 import numpy as np
@@ -134,9 +135,9 @@ def load_surface_points(path: str | Path = DATA_PATH) -> dict[str, np.ndarray]:
 def _check_count(value, total: int, name: str) -> int | None:
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= total:
+    if isinstance(value, bool) or not isinstance(value, Integral) or not 1 <= value <= total:
         raise ValueError(f"{name} must be an int in [1, {total}] (or None for all points), got {value!r}")
-    return value
+    return int(value)
 
 
 def _check_pose(pose: torch.Tensor, name: str = "target_pose") -> torch.Tensor:
@@ -205,7 +206,7 @@ class RobotPointSampler:
         of the stored points per batch element (``num_points=None``: all of them, in stored order)."""
         check_q(q)
         self._check_device(q, "q")
-        _check_count(num_points, self.num_robot_points, "num_points")
+        num_points = _check_count(num_points, self.num_robot_points, "num_points")
         poses = link_poses(q)
         local = self.points.to(q.dtype)
         parts = []
@@ -220,7 +221,7 @@ class RobotPointSampler:
         at ``target_pose`` (..., 4, 4), a random subset per batch element (``None``: all, in stored order)."""
         _check_pose(target_pose)
         self._check_device(target_pose, "target_pose")
-        _check_count(num_points, self.num_gripper_points, "num_points")
+        num_points = _check_count(num_points, self.num_gripper_points, "num_points")
         local = self.gripper_points_rg.to(target_pose.dtype)
         cloud = torch.matmul(local, target_pose[..., :3, :3].transpose(-1, -2)) + target_pose[..., None, :3, 3]
         return self._subset(cloud, num_points, generator)
