@@ -1,26 +1,30 @@
 """Batched multi-solution inverse kinematics of the Panda's ``right_gripper`` frame.
 
-Closed form given q7 (He & Liu 2021, "Analytical Inverse Kinematics for Franka Emika Panda – a Geometrical
-Solver for 7-DOF Manipulators with Unconventional Design"), then damped Newton refinement, then a greedy
-selection of pairwise-distinct solutions. Everything is batched over targets × q7 samples × 4 branches.
+Closed form given q7 (after He & Liu 2021, "Analytical Inverse Kinematics for Franka Emika Panda – a
+Geometrical Solver for 7-DOF Manipulators with Unconventional Design"), damped Newton refinement where the
+closed form loses precision, then a greedy selection of pairwise-distinct solutions. Everything is batched
+over targets × q7 samples × 8 branches (no Python loop over targets).
 
-Geometry (modified DH of pybullet_data's panda.urdf; joint origins checked in tests against ``link_poses``)::
+Geometry (modified DH of pybullet_data's panda.urdf; checked in tests against ``link_poses``)::
 
     d1 = 0.333, d3 = 0.316, a4 = 0.0825, a5 = −0.0825, d5 = 0.384, a7 = 0.088, d_flange = 0.107
 
-p2 = (0, 0, d1) is the shoulder (origin of link1/link2), p6 the wrist (origin of link5/link6), p7 the origin of
-link7. Given the link8 pose (R8, p8) and q7:
+p2 = (0, 0, d1) is the shoulder (origin of link1/link2), p4 the elbow, p6 the wrist (origin of link5/link6).
+Given the link8 pose (R8, p8) and q7:
 
 * p7 = p8 − d_flange z8; link6's x axis is x6 = R8 (cos q7, −sin q7, 0); p6 = p7 − a7 x6.
-* q4 from the triangle (p2, p4, p6) with sides L24 = √(a4² + d3²), L46 = √(a4² + d5²), L26 = |p6 − p2|:
-  q4 = θ246 + atan(d5/a4) + atan(d3/a4) − 2π, θ246 the angle at p4 (law of cosines).
-* q6 (two roots) from the plane of that triangle seen in frame 6: the distance from the joint-5 axis line to p2
-  is fixed, which gives  sin(q6 + φ6) ∝ D26 for the direction φ6 of p2 − p6 in frame 6.
-* P, the intersection of the joint-3 and joint-5 axes, lies at p6 − L_P6 z5; z3 = (P − p2)/|P − p2| gives q1 =
-  atan2, q2 = acos (and the mirrored pair q1 ± π, −q2); q3 and q5 follow from x3 and the link-4 offset.
+* q4 from the triangle (p2, p4, p6), sides L24 = √(a4² + d3²), L46 = √(a4² + d5²), L26 = |p6 − p2|, angle θ246
+  at p4 (law of cosines): q4 = θ246 + atan(d5/a4) + atan(d3/a4) − 2π, or q4 = atan(d5/a4) + atan(d3/a4) − θ246
+  (the reflex elbow, inside the limits only for q4 > −0.467; He & Liu keep the first root only, which misses
+  ≈ 13 % of the configuration space).
+* q6 (two roots): (p2 − p6)·z5 = a4 sin q4 − d3 cos q4 − d5 and z5 = R6 (sin q6, cos q6, 0), so
+  ρ sin(q6 + φ6) = a4 sin q4 − d3 cos q4 − d5 with (ρ, φ6) the polar form of (p2 − p6) in frame 6's xy plane.
+* The joint-3 and joint-5 axes meet at P = p6 − (d5 − a4 tan(q4/2)) z5; z3 = (P − p2)/|P − p2| gives q1 = atan2,
+  q2 = acos (and the shoulder mirror q1 + π, −q2); x3 = (cos q4 z3 − z5)/sin q4 gives q3; the link-4 offset
+  direction x4 seen in frame 5 gives q5.
 
-Angles are wrapped into [lo, lo + 2π) of each joint's limits and rejected when above hi, so the 4 branches
-are the only ones for limit intervals narrower than 2π (the Panda's are).
+Angles are wrapped into [lo, lo + 2π) of each joint's limits and rejected when above hi, so these 8 branches
+are all the solutions for limit intervals narrower than 2π (the Panda's are).
 """
 from __future__ import annotations
 
@@ -40,7 +44,6 @@ _LL24, _LL46 = A4**2 + D3**2, A4**2 + D5**2
 _L24, _L46 = math.sqrt(_LL24), math.sqrt(_LL46)
 _THETA_H46 = math.atan(D5 / A4)
 _THETA_342 = math.atan(D3 / A4)
-_THETA_46H = math.atan(A4 / D5)
 POSITION_TOLERANCE = 1e-3  # m
 ORIENTATION_TOLERANCE_DEG = 1.0
 
@@ -128,7 +131,7 @@ def _sparse_analytic_ik(link8_pose: torch.Tensor, q7: torch.Tensor,
     z3 = _unit(v2p)
     x3 = (torch.cos(q4)[:, None] * z3 - z5) / torch.sin(q4)[:, None]
     c1, s1, c2, s2 = torch.cos(q1), torch.sin(q1), torch.cos(q2), torch.sin(q2)
-    # R2 = Rz(q1) · [[c2, −s2, 0], [0, 0, 1], [−s2, −c2, 0]];  R2ᵀ x3 = (c2 u − s2 w, ·, v), (u, v, w) = Rz(q1)ᵀ x3.
+    # R2 = Rz(q1) · [[c2, −s2, 0], [0, 0, 1], [−s2, −c2, 0]]; R2ᵀ x3 = (c2 u − s2 w, ·, v), (u, v, w) = Rz(q1)ᵀ x3.
     u = c1 * x3[:, 0] + s1 * x3[:, 1]
     v = -s1 * x3[:, 0] + c1 * x3[:, 1]
     q3 = torch.atan2(v, c2 * u - s2 * x3[:, 2])
@@ -189,8 +192,8 @@ def refine_ik(q: torch.Tensor, target: torch.Tensor, steps: int = 3, damping: fl
     for _ in range(steps):
         jac = jacobian(q)
         err = _twist_error(fk(q), target)
-        step = jac.transpose(-1, -2) @ torch.linalg.solve(jac @ jac.transpose(-1, -2) + damping**2 * eye, err[..., None])
-        q = q + step[..., 0]
+        jt = jac.transpose(-1, -2)
+        q = q + (jt @ torch.linalg.solve(jac @ jt + damping**2 * eye, err[..., None]))[..., 0]
     return q
 
 
@@ -210,7 +213,8 @@ def _check_target(target: torch.Tensor) -> torch.Tensor:
     rot = t[..., :3, :3]
     orth = (rot.transpose(-1, -2) @ rot - torch.eye(3, dtype=t.dtype, device=t.device)).abs().max()
     if orth > 1e-4 or (torch.linalg.det(rot) <= 0).any():
-        raise ValueError(f"target rotation is not a proper rotation (max |RᵀR − I| = {float(orth):.2g}, or det ≤ 0)")
+        raise ValueError(f"target rotation is not a proper rotation (max |RᵀR − I| = {float(orth):.2g} "
+                         "or det ≤ 0)")
     return target
 
 
@@ -228,10 +232,11 @@ def _q7_samples(batch: int, num: int, lo: float, hi: float, generator: torch.Gen
     dev = generator.device
     jitter = torch.rand(batch, num, generator=generator, dtype=torch.float64, device=dev)
     order = torch.rand(batch, num, generator=generator, dtype=torch.float64, device=dev).argsort(dim=-1)
-    return lo + (order + jitter) * ((hi - lo) / num)
+    return lo + (order + jitter) * ((hi - lo) / max(num, 1))
 
 
-def _greedy_distinct(q: torch.Tensor, ok: torch.Tensor, k: int, min_distance: float) -> tuple[torch.Tensor, torch.Tensor]:
+def _greedy_distinct(q: torch.Tensor, ok: torch.Tensor, k: int,
+                     min_distance: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Per row, walk candidates (B, N, 7) in order and keep each ok one farther than min_distance from all kept.
 
     Returns indices (B, k) into N and their validity (B, k). Vectorised over B; k iterations.
@@ -341,7 +346,10 @@ def solve_ik(target: torch.Tensor, num_solutions: int = 8, reference: torch.Tens
         if not torch.isfinite(reference).all():
             raise ValueError("reference contains NaN or inf")
         ref = reference.to(device=device, dtype=torch.float64).expand(batch, 7)
-    generator = seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(0 if seed is None else int(seed))
+    if isinstance(seed, torch.Generator):
+        generator = seed
+    else:
+        generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
 
     lo7, hi7 = float(lim[6, 0]), float(lim[6, 1])
     q7 = _q7_samples(batch, num_q7_samples - (ref is not None), lo7, hi7, generator).to(device)

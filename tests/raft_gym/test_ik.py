@@ -36,9 +36,13 @@ def test_dh_constants_match_link_poses():
     poses = robot.link_poses(q)
     p2, p4, p6 = (poses[f"panda_link{i}"][..., :3, 3] for i in (2, 4, 6))
     link6, link8 = poses["panda_link6"], poses["panda_link8"]
-    torch.testing.assert_close(p2, torch.tensor([0.0, 0.0, ik.D1], dtype=torch.float64).expand_as(p2), atol=1e-7, rtol=0)
-    torch.testing.assert_close((p4 - p2).norm(dim=-1), torch.full((50,), math.hypot(ik.A4, ik.D3), dtype=torch.float64), atol=1e-7, rtol=0)
-    torch.testing.assert_close((p6 - p4).norm(dim=-1), torch.full((50,), math.hypot(ik.A4, ik.D5), dtype=torch.float64), atol=1e-7, rtol=0)
+    def const(value):
+        return torch.full((50,), value, dtype=torch.float64)
+
+    torch.testing.assert_close(p2[:, :2], torch.zeros(50, 2, dtype=torch.float64), atol=1e-7, rtol=0)
+    torch.testing.assert_close(p2[:, 2], const(ik.D1), atol=1e-7, rtol=0)
+    torch.testing.assert_close((p4 - p2).norm(dim=-1), const(math.hypot(ik.A4, ik.D3)), atol=1e-7, rtol=0)
+    torch.testing.assert_close((p6 - p4).norm(dim=-1), const(math.hypot(ik.A4, ik.D5)), atol=1e-7, rtol=0)
     p7 = link8[..., :3, 3] - ik.D_FLANGE * link8[..., :3, 2]
     torch.testing.assert_close(p7, poses["panda_link7"][..., :3, 3], atol=1e-7, rtol=0)
     torch.testing.assert_close(p7 - p6, ik.A7 * link6[..., :3, 0], atol=1e-7, rtol=0)
