@@ -78,12 +78,16 @@ def _joint_table():
     Parsed once from the URDF by pytorch-kinematics. kind ∈ {"fixed", "revolute", "prismatic"};
     joint index is 0..6 for arm joints, -1 for fixed joints and the fingers (held at FINGER_OPENING).
     """
-    import logging
-
     import pytorch_kinematics as pk
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core as urdf_xml
 
-    logging.getLogger("pytorch_kinematics").setLevel(logging.ERROR)
-    chain = pk.build_chain_from_urdf(URDF_PATH.read_bytes())
+    # pybullet's URDF carries <material> inside <collision> and <contact> tags, which the parser
+    # reports on stderr as unknown; they carry no kinematics, so those reports are silenced.
+    report, urdf_xml.on_error = urdf_xml.on_error, lambda message: None
+    try:
+        chain = pk.build_chain_from_urdf(URDF_PATH.read_bytes())
+    finally:
+        urdf_xml.on_error = report
     rows, names = [], []
 
     def visit(frame, parent_idx):
