@@ -22,8 +22,9 @@ from raft_gym.scene.primitives import Primitives, quat_to_matrix
 
 __all__ = ["cuboid_sdf", "cylinder_sdf", "scene_sdf", "sphere_sdf", "benchmark_sdf", "DEFAULT_CHUNK_SIZE"]
 
-#: Points per tile in :func:`scene_sdf`; ~2-8k keeps the tile's temporaries in a CPU core's L2 cache.
-DEFAULT_CHUNK_SIZE = 4096
+#: Points per tile in :func:`scene_sdf` by device type: on CPU ~2-8k keeps a tile's temporaries in a core's
+#: L2 cache; on a GPU large tiles amortise the kernel launches.
+DEFAULT_CHUNK_SIZE = {"cpu": 4096, "cuda": 1 << 18}
 
 
 # ---------------------------------------------------------------------------------------------- validation
@@ -125,11 +126,12 @@ def _scene_tensors(prims: Primitives, dtype: torch.dtype, device: torch.device):
     G, C, Y = prims.batch_shape.numel(), prims.cuboid_mask.shape[-1], prims.cylinder_mask.shape[-1]
     cub_ok = (prims.cuboid_mask & (prims.cuboid_dims > 0).all(-1)).reshape(G, C)
     cyl_ok = (prims.cylinder_mask & (prims.cylinder_radii > 0) & (prims.cylinder_heights > 0)).reshape(G, Y)
-    quats = torch.cat([prims.cuboid_quats, prims.cylinder_quats], -2).reshape(G, C + Y, 4)
-    norm = torch.linalg.vector_norm(quats, dim=-1, keepdim=True)
+    qw, qx, qy, qz = torch.cat([prims.cuboid_quats, prims.cylinder_quats], -2).reshape(G, C + Y, 4) \
+        .permute(2, 0, 1).contiguous()                                              # (G, K) planes
+    norm = (qw * qw + qx * qx + qy * qy + qz * qz).sqrt_()
     if (norm < 1e-12).any():
         raise ValueError("Primitives quaternions must be non-zero")
-    qw, qx, qy, qz = (quats / norm).permute(2, 0, 1).contiguous()                  # (G, K) planes
+    qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
     cx, cy, cz = torch.cat([prims.cuboid_centers, prims.cylinder_centers], -2).reshape(G, C + Y, 3) \
         .permute(2, 0, 1).contiguous()
     rt = [[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy + qw * qz), 2 * (qx * qz - qw * qy)],   # rows of Rᵀ
@@ -175,14 +177,14 @@ def _tile_sdf(ph: torch.Tensor, w: torch.Tensor, offset: torch.Tensor, radius: t
     return inside[0].clamp_max(0) + out2[0].clamp_min(tiny).sqrt()
 
 
-def scene_sdf(points: torch.Tensor, prims: Primitives, chunk_size: int = DEFAULT_CHUNK_SIZE) -> torch.Tensor:
+def scene_sdf(points: torch.Tensor, prims: Primitives, chunk_size: int | None = None) -> torch.Tensor:
     """Signed distance (..., P) from points (..., P, 3) to the union of each scene's valid primitives.
 
     ``prims`` has batch shape () (one scene for all points) or exactly ``points.shape[:-2]`` (one scene per
     row). Primitives with mask False or zero volume are ignored; a scene without any gives +inf.
     Points are processed in tiles of at most ``chunk_size`` points (flattened over rows for one shared scene,
-    whole rows of up to ``chunk_size`` points for per-row scenes), each transformed into all K = C + Y
-    primitive frames by one matmul. Memory: a homogeneous copy of the points (4 per point) and the output,
+    whole rows of up to ``chunk_size`` points for per-row scenes; default :data:`DEFAULT_CHUNK_SIZE` of the
+    device), each transformed into all K = C + Y primitive frames by one matmul. Memory: a homogeneous copy of the points (4 per point) and the output,
     plus per tile ≈ 3·3K·chunk_size temporary elements (≈ 4.4 MB for K = 30, chunk_size = 4096, float32),
     freed before the next tile. Under autograd each tile keeps its saved intermediates for the backward
     pass, ≈ 3·3K elements per point in total.
@@ -190,6 +192,8 @@ def scene_sdf(points: torch.Tensor, prims: Primitives, chunk_size: int = DEFAULT
     points = _check("points", points, (3,))
     if not isinstance(prims, Primitives):
         raise ValueError(f"prims must be a Primitives, got {type(prims).__name__}")
+    if chunk_size is None:
+        chunk_size = DEFAULT_CHUNK_SIZE.get(points.device.type, DEFAULT_CHUNK_SIZE["cpu"])
     if not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     if points.ndim < 2:
@@ -219,7 +223,7 @@ def scene_sdf(points: torch.Tensor, prims: Primitives, chunk_size: int = DEFAULT
 
 
 def sphere_sdf(centers: torch.Tensor, radii: torch.Tensor, prims: Primitives,
-               chunk_size: int = DEFAULT_CHUNK_SIZE) -> torch.Tensor:
+               chunk_size: int | None = None) -> torch.Tensor:
     """Signed distance (..., S) of spheres to the scene: ``scene_sdf(centers) − radii``.
 
     ``centers`` (..., S, 3); ``radii`` (S,) or (..., S), >= 0. Negative = penetration depth.
@@ -240,10 +244,13 @@ def sphere_sdf(centers: torch.Tensor, radii: torch.Tensor, prims: Primitives,
 # ---------------------------------------------------------------------------------------------- benchmark
 def benchmark_sdf(num_configs: int = 4096, num_spheres: int = 60, num_cuboids: int = 25, num_cylinders: int = 5,
                   device="cpu", dtype=torch.float32, repeats: int = 5, per_row_scenes: bool = False,
-                  chunk_size: int = DEFAULT_CHUNK_SIZE, seed: int = 0) -> dict:
+                  chunk_size: int | None = None, num_threads: int | None = None, seed: int = 0) -> dict:
     """Time :func:`sphere_sdf` on random spheres vs a random scene (median of ``repeats`` after one warm-up).
 
     ``per_row_scenes``: one (identical-sized, different) scene per configuration instead of one shared scene.
+    ``num_threads``: torch intra-op threads during the timing (restored after; None = leave as is). On a CPU
+    shared with other busy processes one thread is often several times faster: OpenMP workers spin-wait for
+    a descheduled peer at every op.
     Returns {"configs_per_s", "sphere_primitive_pairs_per_s", "seconds_per_call"}.
     """
     if min(num_configs, num_spheres, repeats) < 1 or min(num_cuboids, num_cylinders) < 0:
@@ -263,15 +270,20 @@ def benchmark_sdf(num_configs: int = 4096, num_spheres: int = 60, num_cuboids: i
     centers = (u(num_configs, num_spheres, 3) * 2.0 - 1.0).to(device=device, dtype=dtype)
     radii = (u(num_spheres) * 0.07 + 0.01).to(device=device, dtype=dtype)
     sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
-    times = []
-    with torch.no_grad():
-        for i in range(repeats + 1):
-            sync()
-            t0 = time.perf_counter()
-            sphere_sdf(centers, radii, prims, chunk_size)
-            sync()
-            if i:
-                times.append(time.perf_counter() - t0)
+    times, threads = [], torch.get_num_threads()
+    try:
+        if num_threads is not None:
+            torch.set_num_threads(num_threads)
+        with torch.no_grad():
+            for i in range(repeats + 1):
+                sync()
+                t0 = time.perf_counter()
+                sphere_sdf(centers, radii, prims, chunk_size)
+                sync()
+                if i:
+                    times.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
     dt = sorted(times)[len(times) // 2]
     return {"configs_per_s": num_configs / dt,
             "sphere_primitive_pairs_per_s": num_configs * num_spheres * (C + Y) / dt,

@@ -281,6 +281,7 @@ def test_benchmark_reports_throughput():
     res = benchmark_sdf(num_configs=64, num_spheres=10, num_cuboids=3, num_cylinders=2, repeats=2)
     assert res["configs_per_s"] > 0
     assert res["sphere_primitive_pairs_per_s"] == pytest.approx(res["configs_per_s"] * 10 * 5)
+    threads = torch.get_num_threads()
     res = benchmark_sdf(num_configs=16, num_spheres=10, num_cuboids=3, num_cylinders=0, repeats=1,
-                        per_row_scenes=True, dtype=F64)
-    assert res["configs_per_s"] > 0
+                        per_row_scenes=True, dtype=F64, num_threads=1)
+    assert res["configs_per_s"] > 0 and torch.get_num_threads() == threads
