@@ -15,12 +15,14 @@ Quaternions are (w, x, y, z) and are normalised here; dtype and device follow th
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import torch
 
 from raft_gym.scene.primitives import Primitives, quat_to_matrix
 
-__all__ = ["cuboid_sdf", "cylinder_sdf", "scene_sdf", "sphere_sdf", "benchmark_sdf", "DEFAULT_CHUNK_SIZE"]
+__all__ = ["cuboid_sdf", "cylinder_sdf", "scene_sdf", "sphere_sdf", "prepare_scene", "PreparedScene",
+           "benchmark_sdf", "DEFAULT_CHUNK_SIZE"]
 
 #: Points per tile in :func:`scene_sdf` by device type: on CPU ~2-8k keeps a tile's temporaries in a core's
 #: L2 cache; on a GPU large tiles amortise the kernel launches.
@@ -112,17 +114,42 @@ def cylinder_sdf(points: torch.Tensor, centers: torch.Tensor, radii: torch.Tenso
 
 
 # ---------------------------------------------------------------------------------------------- scene
-def _scene_tensors(prims: Primitives, dtype: torch.dtype, device: torch.device):
-    """Stacked frames of all K = C + Y primitives of every scene (G = prod(batch shape), 1 for one scene).
+class PreparedScene(NamedTuple):
+    """All K = C + Y primitive frames of a Primitives batch (G = prod(batch shape), 1 for one scene), in the
+    layout of the scene kernel; build once with :func:`prepare_scene` to query the same scenes many times.
 
-    Returns ``w`` (G, 3K, 4): row ``3k + i`` = [row i of Rₖᵀ | −(Rₖᵀcₖ)ᵢ], acting on homogeneous points;
-    ``offset`` (G, 3K, 1): cuboid half sides, (0, 0, H/2) for cylinders, −big for masked cuboids;
-    ``radius`` (G, Y, 1), −big for masked cylinders; ``valid`` (G,) whether a scene has any valid primitive.
-    Rotation entries are built as contiguous (G, K) planes (strided per-quaternion ops are ~10× slower).
+    ``w`` (G, 3K, 4): row ``3k + i`` = [row i of Rₖᵀ | −(Rₖᵀcₖ)ᵢ], acting on homogeneous points;
+    ``offset`` (G, 3K, 1): cuboid half sides, (0, 0, H/2) for cylinders, −big for ignored cuboids;
+    ``radius`` (G, Y, 1), −big for ignored cylinders; ``valid`` (G,): the scene has a valid primitive.
     """
-    if prims.dtype != dtype or prims.device != device:
-        prims = prims.to(device=device, dtype=dtype)
-    big = 1e18 if dtype == torch.float32 else 1e150   # big² stays finite, so masked terms never win a min
+
+    w: torch.Tensor
+    offset: torch.Tensor
+    radius: torch.Tensor
+    valid: torch.Tensor
+    num_cuboids: int
+    num_cylinders: int
+    batch_shape: torch.Size
+
+    def to(self, device=None, dtype=None) -> "PreparedScene":
+        return self._replace(w=self.w.to(device, dtype), offset=self.offset.to(device, dtype),
+                             radius=self.radius.to(device, dtype), valid=self.valid.to(device))
+
+
+def prepare_scene(prims: Primitives, dtype: torch.dtype | None = None, device=None) -> PreparedScene:
+    """Frames of ``prims`` for :func:`scene_sdf` / :func:`sphere_sdf` (dtype, device default to the prims').
+
+    Primitives with mask False or a zero size are ignored. Rotation entries are built as contiguous (G, K)
+    planes (per-quaternion strided ops are ~10× slower for many scenes).
+    """
+    if not isinstance(prims, Primitives):
+        raise ValueError(f"prims must be a Primitives, got {type(prims).__name__}")
+    dtype = prims.dtype if dtype is None else dtype
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"dtype must be float32 or float64, got {dtype}")
+    prims = prims.to(device=device, dtype=dtype) if (dtype != prims.dtype or device is not None) else prims
+    device = prims.device
+    big = 1e18 if dtype == torch.float32 else 1e150   # big² stays finite, so ignored terms never win a min
     G, C, Y = prims.batch_shape.numel(), prims.cuboid_mask.shape[-1], prims.cylinder_mask.shape[-1]
     cub_ok = (prims.cuboid_mask & (prims.cuboid_dims > 0).all(-1)).reshape(G, C)
     cyl_ok = (prims.cylinder_mask & (prims.cylinder_radii > 0) & (prims.cylinder_heights > 0)).reshape(G, Y)
@@ -144,8 +171,7 @@ def _scene_tensors(prims: Primitives, dtype: torch.dtype, device: torch.device):
     cyl_off[..., 2] = 0.5 * prims.cylinder_heights.reshape(G, Y)
     offset = torch.cat([half, cyl_off], 1).reshape(G, 3 * (C + Y), 1)
     radius = torch.where(cyl_ok, prims.cylinder_radii.reshape(G, Y), -big).unsqueeze(-1)
-    valid = cub_ok.any(-1) | cyl_ok.any(-1)
-    return w, offset, radius, valid, C, Y
+    return PreparedScene(w, offset, radius, cub_ok.any(-1) | cyl_ok.any(-1), C, Y, prims.batch_shape)
 
 
 def _tile_sdf(ph: torch.Tensor, w: torch.Tensor, offset: torch.Tensor, radius: torch.Tensor,
@@ -162,7 +188,7 @@ def _tile_sdf(ph: torch.Tensor, w: torch.Tensor, offset: torch.Tensor, radius: t
     if C:
         qc = q[:, :C]
         r = qc.clamp_min(0)
-        o2 = r[:, :, 0].square()
+        o2 = r[:, :, 0] * r[:, :, 0]
         o2.addcmul_(r[:, :, 1], r[:, :, 1]).addcmul_(r[:, :, 2], r[:, :, 2])            # (G, C, n)
         inside.append(torch.maximum(torch.maximum(qc[:, :, 0], qc[:, :, 1]), qc[:, :, 2]).amin(1))
         out2.append(o2.amin(1))
@@ -170,28 +196,34 @@ def _tile_sdf(ph: torch.Tensor, w: torch.Tensor, offset: torch.Tensor, radius: t
         dr = torch.hypot(q[:, C:, 0], q[:, C:, 1]) - radius                             # (G, Y, n)
         dz = q[:, C:, 2]
         inside.append(torch.maximum(dr, dz).amin(1))
-        out2.append(dr.clamp_min(0).square().add_(dz.clamp_min(0).square()).amin(1))
+        er, ez = dr.clamp_min(0), dz.clamp_min(0)
+        out2.append(torch.addcmul(er * er, ez, ez).amin(1))
     if len(inside) == 2:
         inside, out2 = [torch.minimum(*inside)], [torch.minimum(*out2)]
     tiny = torch.finfo(ph.dtype).tiny   # sqrt(0) would give a NaN gradient inside a primitive
     return inside[0].clamp_max(0) + out2[0].clamp_min(tiny).sqrt()
 
 
-def scene_sdf(points: torch.Tensor, prims: Primitives, chunk_size: int | None = None) -> torch.Tensor:
+def scene_sdf(points: torch.Tensor, prims: Primitives | PreparedScene, chunk_size: int | None = None) -> torch.Tensor:
     """Signed distance (..., P) from points (..., P, 3) to the union of each scene's valid primitives.
 
-    ``prims`` has batch shape () (one scene for all points) or exactly ``points.shape[:-2]`` (one scene per
-    row). Primitives with mask False or zero volume are ignored; a scene without any gives +inf.
-    Points are processed in tiles of at most ``chunk_size`` points (flattened over rows for one shared scene,
-    whole rows of up to ``chunk_size`` points for per-row scenes; default :data:`DEFAULT_CHUNK_SIZE` of the
-    device), each transformed into all K = C + Y primitive frames by one matmul. Memory: a homogeneous copy of the points (4 per point) and the output,
-    plus per tile ≈ 3·3K·chunk_size temporary elements (≈ 4.4 MB for K = 30, chunk_size = 4096, float32),
-    freed before the next tile. Under autograd each tile keeps its saved intermediates for the backward
-    pass, ≈ 3·3K elements per point in total.
+    ``prims`` (a Primitives or its :func:`prepare_scene`) has batch shape () (one scene for all points) or
+    exactly ``points.shape[:-2]`` (one scene per row). Primitives with mask False or zero volume are ignored;
+    a scene without any gives +inf. Points are processed in tiles of at most ``chunk_size`` points (flattened
+    over rows for one shared scene, whole rows of up to ``chunk_size`` points for per-row scenes; default
+    :data:`DEFAULT_CHUNK_SIZE` of the device), each transformed into all K = C + Y primitive frames by one
+    matmul. Memory: a homogeneous copy of the points (4 per point) and the output, plus per tile
+    ≈ 3·3K·chunk_size temporary elements (≈ 4.4 MB for K = 30, chunk_size = 4096, float32), freed before the
+    next tile. Under autograd each tile keeps its saved intermediates for the backward pass, ≈ 3·3K elements
+    per point in total.
     """
     points = _check("points", points, (3,))
-    if not isinstance(prims, Primitives):
-        raise ValueError(f"prims must be a Primitives, got {type(prims).__name__}")
+    if isinstance(prims, Primitives):
+        prims = prepare_scene(prims, points.dtype, points.device)
+    elif not isinstance(prims, PreparedScene):
+        raise ValueError(f"prims must be a Primitives or PreparedScene, got {type(prims).__name__}")
+    elif prims.w.dtype != points.dtype or prims.w.device != points.device:
+        prims = prims.to(points.device, points.dtype)
     if chunk_size is None:
         chunk_size = DEFAULT_CHUNK_SIZE.get(points.device.type, DEFAULT_CHUNK_SIZE["cpu"])
     if not isinstance(chunk_size, int) or chunk_size < 1:
@@ -199,13 +231,13 @@ def scene_sdf(points: torch.Tensor, prims: Primitives, chunk_size: int | None = 
     if points.ndim < 2:
         raise ValueError(f"points must have shape (..., P, 3), got {tuple(points.shape)}")
     lead, P = points.shape[:-2], points.shape[-2]
-    shared = prims.batch_ndim == 0
-    if not shared and tuple(prims.batch_shape) != tuple(lead):
-        raise ValueError(f"prims batch shape {tuple(prims.batch_shape)} must be () or match points' leading "
+    w, offset, radius, valid, C, Y, batch_shape = prims
+    shared = len(batch_shape) == 0
+    if not shared and tuple(batch_shape) != tuple(lead):
+        raise ValueError(f"prims batch shape {tuple(batch_shape)} must be () or match points' leading "
                          f"shape {tuple(lead)}")
-    if prims.cuboid_mask.shape[-1] + prims.cylinder_mask.shape[-1] == 0 or points.numel() == 0:
+    if C + Y == 0 or points.numel() == 0:
         return points.new_full((*lead, P), float("inf"))
-    w, offset, radius, valid, C, Y = _scene_tensors(prims, points.dtype, points.device)
     ph = torch.cat([points, points.new_ones(*points.shape[:-1], 1)], -1)
     if shared:   # one scene: tile the flattened points
         ph, out = ph.reshape(1, -1, 4), points.new_empty(1, lead.numel() * P)
@@ -222,7 +254,7 @@ def scene_sdf(points: torch.Tensor, prims: Primitives, chunk_size: int | None = 
     return out.masked_fill(~valid.unsqueeze(-1), float("inf")).reshape(*lead, P)
 
 
-def sphere_sdf(centers: torch.Tensor, radii: torch.Tensor, prims: Primitives,
+def sphere_sdf(centers: torch.Tensor, radii: torch.Tensor, prims: Primitives | PreparedScene,
                chunk_size: int | None = None) -> torch.Tensor:
     """Signed distance (..., S) of spheres to the scene: ``scene_sdf(centers) − radii``.
 

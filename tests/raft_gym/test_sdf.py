@@ -8,7 +8,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from raft_gym.geometry.sdf import benchmark_sdf, cuboid_sdf, cylinder_sdf, scene_sdf, sphere_sdf
+from raft_gym.geometry.sdf import benchmark_sdf, cuboid_sdf, cylinder_sdf, prepare_scene, scene_sdf, sphere_sdf
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
 
 F64 = torch.float64
@@ -176,6 +176,10 @@ def test_scene_equals_min_of_primitive_kernels_any_chunking():
     for chunk in (1, 7, 40, 100, 10_000):   # tiles over rows and, for chunk < P, over points
         torch.testing.assert_close(scene_sdf(pts, prims, chunk_size=chunk), expect, atol=1e-12, rtol=0)
         torch.testing.assert_close(scene_sdf(pts, prims[2], chunk_size=chunk), expect_shared, atol=1e-12, rtol=0)
+    # a prepared scene gives the same values, also converted to the points' dtype
+    torch.testing.assert_close(scene_sdf(pts, prepare_scene(prims)), expect, atol=1e-12, rtol=0)
+    torch.testing.assert_close(sphere_sdf(pts.float(), torch.zeros(P), prepare_scene(prims[2])),
+                               expect_shared.float(), atol=2e-6, rtol=0)
     # extra leading dims with one shared scene
     torch.testing.assert_close(scene_sdf(pts.reshape(2, 2, P, 3), prims[0]),
                                scene_sdf(pts, prims[0]).reshape(2, 2, P))
@@ -261,6 +265,8 @@ def test_bad_input_raises_value_error():
         (lambda: scene_sdf(torch.zeros(3, 5, 3, dtype=F64), batched), "batch shape"),
         (lambda: scene_sdf(pts, "not prims"), "prims"),
         (lambda: scene_sdf(pts, prims, chunk_size=0), "chunk_size"),
+        (lambda: scene_sdf(pts, prepare_scene(batched)[:-1] + (torch.Size([3]),)), "prims"),
+        (lambda: prepare_scene(prims, dtype=torch.float16), "dtype"),
         (lambda: sphere_sdf(pts, one(4), prims), "radii"),
         (lambda: sphere_sdf(pts, -one(5), prims), "radii"),
         (lambda: sphere_sdf(pts, torch.full((5,), math.nan, dtype=F64), prims), "radii"),
