@@ -192,15 +192,15 @@ def _tile_sdf(ph: torch.Tensor, w: torch.Tensor, offset: torch.Tensor, radius: t
         o2.addcmul_(r[:, :, 1], r[:, :, 1]).addcmul_(r[:, :, 2], r[:, :, 2])            # (G, C, n)
         inside.append(torch.maximum(torch.maximum(qc[:, :, 0], qc[:, :, 1]), qc[:, :, 2]).amin(1))
         out2.append(o2.amin(1))
+    tiny = torch.finfo(ph.dtype).tiny   # sqrt(0) would give NaN gradients (on a cylinder's axis, inside)
     if Y:
-        dr = torch.hypot(q[:, C:, 0], q[:, C:, 1]) - radius                             # (G, Y, n)
-        dz = q[:, C:, 2]
+        x, y, dz = q[:, C:].unbind(2)
+        dr = torch.addcmul(x * x, y, y).clamp_min_(tiny).sqrt_() - radius                # (G, Y, n)
         inside.append(torch.maximum(dr, dz).amin(1))
         er, ez = dr.clamp_min(0), dz.clamp_min(0)
         out2.append(torch.addcmul(er * er, ez, ez).amin(1))
     if len(inside) == 2:
         inside, out2 = [torch.minimum(*inside)], [torch.minimum(*out2)]
-    tiny = torch.finfo(ph.dtype).tiny   # sqrt(0) would give a NaN gradient inside a primitive
     return inside[0].clamp_max(0) + out2[0].clamp_min(tiny).sqrt()
 
 

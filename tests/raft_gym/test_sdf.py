@@ -234,6 +234,13 @@ def test_gradient_outside_is_unit_and_matches_finite_differences():
                                                     enumerate(rows)]), (sel,), eps=1e-7, atol=1e-6)
 
 
+def test_gradient_on_cylinder_axis_and_at_box_centre_is_finite():
+    prims = Primitives.from_scene([Cylinder([0, 0, 0], 0.5, 1.0), Cuboid([2, 0, 0], [1, 1, 1])], dtype=F64)
+    pts = t64([[0.0, 0.0, 0.8], [0.0, 0.0, 0.1], [2.0, 0.0, 0.8]]).requires_grad_()
+    (grad,) = torch.autograd.grad(scene_sdf(pts, prims).sum(), pts)
+    torch.testing.assert_close(grad, t64([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]))
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA not available")
 def test_cuda_matches_cpu():
     rng = np.random.default_rng(4)
@@ -265,7 +272,8 @@ def test_bad_input_raises_value_error():
         (lambda: scene_sdf(torch.zeros(3, 5, 3, dtype=F64), batched), "batch shape"),
         (lambda: scene_sdf(pts, "not prims"), "prims"),
         (lambda: scene_sdf(pts, prims, chunk_size=0), "chunk_size"),
-        (lambda: scene_sdf(pts, prepare_scene(batched)[:-1] + (torch.Size([3]),)), "prims"),
+        (lambda: scene_sdf(pts, prepare_scene(batched)._replace(batch_shape=torch.Size([3]))), "batch shape"),
+        (lambda: scene_sdf(pts, tuple(prepare_scene(prims))), "prims"),
         (lambda: prepare_scene(prims, dtype=torch.float16), "dtype"),
         (lambda: sphere_sdf(pts, one(4), prims), "radii"),
         (lambda: sphere_sdf(pts, -one(5), prims), "radii"),
