@@ -119,8 +119,8 @@ class PreparedScene(NamedTuple):
     layout of the scene kernel; build once with :func:`prepare_scene` to query the same scenes many times.
 
     ``w`` (G, 3K, 4): row ``3k + i`` = [row i of Rₖᵀ | −(Rₖᵀcₖ)ᵢ], acting on homogeneous points;
-    ``offset`` (G, 3K, 1): cuboid half sides, (0, 0, H/2) for cylinders, −big for ignored cuboids;
-    ``radius`` (G, Y, 1), −big for ignored cylinders; ``valid`` (G,): the scene has a valid primitive.
+    ``offset`` (3K, G, 1): cuboid half sides, (0, 0, H/2) for cylinders, −big for ignored cuboids;
+    ``radius`` (Y, G, 1), −big for ignored cylinders; ``valid`` (G,): the scene has a valid primitive.
     """
 
     w: torch.Tensor
@@ -169,36 +169,34 @@ def prepare_scene(prims: Primitives, dtype: torch.dtype | None = None, device=No
     half = torch.where(cub_ok.unsqueeze(-1), 0.5 * prims.cuboid_dims.reshape(G, C, 3), -big)
     cyl_off = torch.zeros(G, Y, 3, dtype=dtype, device=device)
     cyl_off[..., 2] = 0.5 * prims.cylinder_heights.reshape(G, Y)
-    offset = torch.cat([half, cyl_off], 1).reshape(G, 3 * (C + Y), 1)
-    radius = torch.where(cyl_ok, prims.cylinder_radii.reshape(G, Y), -big).unsqueeze(-1)
+    offset = torch.cat([half, cyl_off], 1).reshape(G, 3 * (C + Y)).T.unsqueeze(-1).contiguous()
+    radius = torch.where(cyl_ok, prims.cylinder_radii.reshape(G, Y), -big).T.unsqueeze(-1).contiguous()
     return PreparedScene(w, offset, radius, cub_ok.any(-1) | cyl_ok.any(-1), C, Y, prims.batch_shape)
 
 
-def _tile_sdf(ph: torch.Tensor, w: torch.Tensor, offset: torch.Tensor, radius: torch.Tensor,
-              C: int, Y: int) -> torch.Tensor:
-    """Scene SDF (G, n) of homogeneous points ``ph`` (G, n, 4); all frames in one (G, 3K, n) matmul.
+def _tile_sdf(local: torch.Tensor, offset: torch.Tensor, radius: torch.Tensor, C: int, Y: int) -> torch.Tensor:
+    """Scene SDF (G, n) from the local coordinates ``local`` (3K, G, n) of G scenes' n points each.
 
-    Points run along the last, contiguous axis, so every reduction (over xyz, over primitives) is a
-    vectorised element-wise pass over n.
+    Primitives lead and points run along the contiguous last axes, so every reduction (over xyz, over
+    primitives) is a vectorised element-wise pass over G·n values.
     """
-    local = torch.matmul(w, ph.transpose(-1, -2))                                      # (G, 3K, n)
-    taped = torch.is_grad_enabled() and (ph.requires_grad or w.requires_grad or offset.requires_grad)
-    q = (local.abs() if taped else local.abs_()).sub_(offset).unflatten(1, (C + Y, 3))  # (G, K, 3, n)
+    taped = torch.is_grad_enabled() and (local.requires_grad or offset.requires_grad)
+    q = (local.abs() if taped else local.abs_()).sub_(offset).unflatten(0, (C + Y, 3))  # (K, 3, G, n)
     inside, out2 = [], []
     if C:
-        qc = q[:, :C]
+        qc = q[:C]
         r = qc.clamp_min(0)
-        o2 = r[:, :, 0] * r[:, :, 0]
-        o2.addcmul_(r[:, :, 1], r[:, :, 1]).addcmul_(r[:, :, 2], r[:, :, 2])            # (G, C, n)
-        inside.append(torch.maximum(torch.maximum(qc[:, :, 0], qc[:, :, 1]), qc[:, :, 2]).amin(1))
-        out2.append(o2.amin(1))
-    tiny = torch.finfo(ph.dtype).tiny   # sqrt(0) would give NaN gradients (on a cylinder's axis, inside)
+        o2 = r[:, 0] * r[:, 0]
+        o2.addcmul_(r[:, 1], r[:, 1]).addcmul_(r[:, 2], r[:, 2])                         # (C, G, n)
+        inside.append(torch.maximum(torch.maximum(qc[:, 0], qc[:, 1]), qc[:, 2]).amin(0))
+        out2.append(o2.amin(0))
+    tiny = torch.finfo(local.dtype).tiny   # sqrt(0) would give NaN gradients (on a cylinder's axis, inside)
     if Y:
-        x, y, dz = q[:, C:].unbind(2)
-        dr = torch.addcmul(x * x, y, y).clamp_min_(tiny).sqrt_() - radius                # (G, Y, n)
-        inside.append(torch.maximum(dr, dz).amin(1))
+        x, y, dz = q[C:].unbind(1)
+        dr = torch.addcmul(x * x, y, y).clamp_min_(tiny).sqrt_() - radius                # (Y, G, n)
+        inside.append(torch.maximum(dr, dz).amin(0))
         er, ez = dr.clamp_min(0), dz.clamp_min(0)
-        out2.append(torch.addcmul(er * er, ez, ez).amin(1))
+        out2.append(torch.addcmul(er * er, ez, ez).amin(0))
     if len(inside) == 2:
         inside, out2 = [torch.minimum(*inside)], [torch.minimum(*out2)]
     return inside[0].clamp_max(0) + out2[0].clamp_min(tiny).sqrt()
@@ -239,18 +237,20 @@ def scene_sdf(points: torch.Tensor, prims: Primitives | PreparedScene, chunk_siz
     if C + Y == 0 or points.numel() == 0:
         return points.new_full((*lead, P), float("inf"))
     ph = torch.cat([points, points.new_ones(*points.shape[:-1], 1)], -1)
-    if shared:   # one scene: tile the flattened points
-        ph, out = ph.reshape(1, -1, 4), points.new_empty(1, lead.numel() * P)
-        for s in range(0, ph.shape[1], chunk_size):
-            out[:, s:s + chunk_size] = _tile_sdf(ph[:, s:s + chunk_size], w, offset, radius, C, Y)
-    else:        # a scene per row: tiles of whole rows (or of chunk_size points of one row)
+    if shared:   # one scene: tile the flattened points; local coordinates (3K, 1, n) by one matmul
+        ph, out = ph.reshape(-1, 4), points.new_empty(1, lead.numel() * P)
+        for s in range(0, ph.shape[0], chunk_size):
+            local = torch.mm(w[0], ph[s:s + chunk_size].T).unsqueeze(1)
+            out[:, s:s + chunk_size] = _tile_sdf(local, offset, radius, C, Y)
+    else:        # a scene per row: tiles of whole rows (or of chunk_size points of one row), one bmm each
         ph, out = ph.reshape(-1, P, 4), points.new_empty(lead.numel(), P)
         p_step = min(P, chunk_size)
         r_step = max(1, chunk_size // p_step)
         for r0 in range(0, ph.shape[0], r_step):
             rs = slice(r0, r0 + r_step)
             for p0 in range(0, P, p_step):
-                out[rs, p0:p0 + p_step] = _tile_sdf(ph[rs, p0:p0 + p_step], w[rs], offset[rs], radius[rs], C, Y)
+                local = torch.bmm(w[rs], ph[rs, p0:p0 + p_step].transpose(1, 2)).transpose(0, 1).contiguous()
+                out[rs, p0:p0 + p_step] = _tile_sdf(local, offset[:, rs], radius[:, rs], C, Y)
     return out.masked_fill(~valid.unsqueeze(-1), float("inf")).reshape(*lead, P)
 
 
