@@ -11,6 +11,10 @@ Each primitive's value is ``o + i`` with an outside part ``o ≥ 0`` and an insi
 one is non-zero, so the minimum over a scene is ``min(minₚ mₚ, 0) + sqrt(minₚ oₚ²)`` (``mₚ`` the max above):
 the scene kernel reduces squared outside distances and takes one square root per point.
 Quaternions are (w, x, y, z) and are normalised here; dtype and device follow the points.
+
+Speed (see :func:`benchmark_sdf`): on a CPU shared with other busy processes, torch's default OpenMP workers
+spin-wait for a descheduled peer at every op and two threads ran ~50× slower than one here; run such jobs with
+``OMP_WAIT_POLICY=PASSIVE`` or ``torch.set_num_threads(1)``.
 """
 from __future__ import annotations
 
@@ -280,9 +284,8 @@ def benchmark_sdf(num_configs: int = 4096, num_spheres: int = 60, num_cuboids: i
     """Time :func:`sphere_sdf` on random spheres vs a random scene (median of ``repeats`` after one warm-up).
 
     ``per_row_scenes``: one (identical-sized, different) scene per configuration instead of one shared scene.
-    ``num_threads``: torch intra-op threads during the timing (restored after; None = leave as is). On a CPU
-    shared with other busy processes one thread is often several times faster: OpenMP workers spin-wait for
-    a descheduled peer at every op.
+    ``num_threads``: torch intra-op threads during the timing (restored after; None = leave as is); see the
+    module notes on shared CPUs.
     Returns {"configs_per_s", "sphere_primitive_pairs_per_s", "seconds_per_call"}.
     """
     if min(num_configs, num_spheres, repeats) < 1 or min(num_cuboids, num_cylinders) < 0:
