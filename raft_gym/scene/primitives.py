@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-__all__ = ["Cuboid", "Cylinder", "Primitives", "quat_to_matrix"]
+__all__ = ["Cuboid", "Cylinder", "Primitives", "quat_to_matrix", "quat_to_rotation"]
 
 
 def _unit_quat(q) -> np.ndarray:
@@ -21,6 +21,19 @@ def _unit_quat(q) -> np.ndarray:
     if not np.isfinite(q).all() or n < 1e-12:
         raise ValueError(f"quaternion must be finite and non-zero, got {q.tolist()}")
     return q / n
+
+
+def quat_to_rotation(quat) -> np.ndarray:
+    """(4,) quaternion (w, x, y, z), normalised here, → (3, 3) rotation matrix (numpy float64)."""
+    w, x, y, z = _unit_quat(quat)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _box_sdf(q: np.ndarray) -> float:
+    """sdf = ‖max(q, 0)‖ + min(max_i q_i, 0), with q = |p_local| − half extents."""
+    return float(np.linalg.norm(np.maximum(q, 0.0)) + min(q.max(), 0.0))
 
 
 @dataclass(frozen=True)
@@ -41,6 +54,15 @@ class Cuboid:
     @property
     def is_zero_volume(self) -> bool:
         return bool(np.prod(self.dims) <= 0.0)
+
+    def local(self, point) -> np.ndarray:
+        """A world point (3,) in this primitive's frame."""
+        return quat_to_rotation(self.quat).T @ (np.asarray(point, dtype=np.float64).reshape(3) - self.center)
+
+    def sdf(self, point) -> float:
+        """Exact signed distance (m, negative inside) from a world point (3,); the batched kernel is
+        ``raft_gym.geometry.sdf``."""
+        return _box_sdf(np.abs(self.local(point)) - self.dims / 2)
 
 
 @dataclass(frozen=True)
@@ -63,6 +85,13 @@ class Cylinder:
     @property
     def is_zero_volume(self) -> bool:
         return self.radius <= 0.0 or self.height <= 0.0
+
+    local = Cuboid.local
+
+    def sdf(self, point) -> float:
+        """Exact signed distance (m, negative inside) from a world point (3,): q = (‖p_xy‖ − r, |p_z| − h/2)."""
+        p = self.local(point)
+        return _box_sdf(np.array([np.hypot(p[0], p[1]) - self.radius, abs(p[2]) - self.height / 2]))
 
 
 def quat_to_matrix(quat: torch.Tensor) -> torch.Tensor:

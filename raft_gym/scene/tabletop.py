@@ -43,27 +43,6 @@ def _box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float) -> Cu
     return Cuboid([(x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2], [x1 - x0, y1 - y0, z1 - z0])
 
 
-def _rotation(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-def primitive_sdf(o: Cuboid | Cylinder, p: np.ndarray) -> float:
-    """Exact signed distance from point p (3,) to a cuboid or cylinder (negative inside).
-
-    With q = |p_local| − half-extents (cylinder: (‖p_xy‖ − r, |p_z| − h/2)):
-    sdf = ‖max(q, 0)‖ + min(max_i q_i, 0).
-    """
-    local = _rotation(o.quat).T @ (np.asarray(p, dtype=np.float64) - o.center)
-    if isinstance(o, Cuboid):
-        q = np.abs(local) - o.dims / 2
-    else:
-        q = np.array([np.hypot(local[0], local[1]) - o.radius, abs(local[2]) - o.height / 2])
-    return float(np.linalg.norm(np.maximum(q, 0.0)) + min(q.max(), 0.0))
-
-
 def _tables(rng: np.random.Generator):
     """(task tables, free tables incl. mount, table height, has side table)."""
     u = rng.uniform(0.0, 0.4)
@@ -111,7 +90,7 @@ def _place_objects(rng: np.random.Generator, tables: list[Cuboid], n: int) -> li
     for p in _points_on_tables(rng, tables, 10 * n):
         if len(objects) >= n:
             break
-        gap = min((primitive_sdf(o, p) for o in objects), default=np.inf)
+        gap = min((o.sdf(p) for o in objects), default=np.inf)
         if gap > OBJECT_SPACING:
             objects.append(_random_object(rng, p, min(gap, MAX_FOOTPRINT)))
     return objects

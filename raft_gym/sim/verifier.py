@@ -33,7 +33,6 @@ same either way).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -43,6 +42,7 @@ import torch
 from raft_gym.metrics import sparc
 from raft_gym.robot import FINGER_OPENING, URDF_PATH, fk, within_limits
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
+from raft_gym.scene.primitives import quat_to_rotation as quat_wxyz_to_matrix
 
 __all__ = ["BulletVerifier", "TrajectoryCheck", "primitive_sdf", "orientation_error_deg", "quat_wxyz_to_matrix"]
 
@@ -117,24 +117,9 @@ def _as_configs(q, name: str = "q") -> np.ndarray:
 
 def primitive_sdf(primitive: Cuboid | Cylinder, point) -> float:
     """Signed distance (m, negative inside) from a 3-D point to a cuboid or a cylinder."""
-    p = np.asarray(point, dtype=np.float64).reshape(3)
-    rot = quat_wxyz_to_matrix(primitive.quat)
-    local = rot.T @ (p - primitive.center)
-    if isinstance(primitive, Cuboid):
-        d = np.abs(local) - primitive.dims / 2
-    elif isinstance(primitive, Cylinder):
-        d = np.array([math.hypot(local[0], local[1]) - primitive.radius, abs(local[2]) - primitive.height / 2])
-    else:
+    if not isinstance(primitive, (Cuboid, Cylinder)):
         raise ValueError(f"volumes must be Cuboid or Cylinder, got {type(primitive).__name__}")
-    return float(np.linalg.norm(np.maximum(d, 0.0)) + min(d.max(), 0.0))
-
-
-def quat_wxyz_to_matrix(quat) -> np.ndarray:
-    """(4,) unit quaternion (w, x, y, z) → (3, 3) rotation matrix."""
-    w, x, y, z = np.asarray(quat, dtype=np.float64) / np.linalg.norm(quat)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return primitive.sdf(point)
 
 
 def orientation_error_deg(rot_a: np.ndarray, rot_b: np.ndarray) -> np.ndarray:

@@ -10,7 +10,6 @@ import torch
 from raft_gym.scene import Cuboid, Cylinder, quat_to_matrix
 from raft_gym.scene.dresser import split_front
 from raft_gym.scene.scenes import SCENE_TYPES, Scene, generate_scene
-from raft_gym.scene.tabletop import primitive_sdf
 
 SEEDS = range(50)
 
@@ -168,18 +167,19 @@ def test_merged_cubby_boards_match_pocket_pair(scenes):
 
 # ---------------------------------------------------------------- tabletop
 def test_primitive_sdf_hand_worked():
+    """Cuboid.sdf / Cylinder.sdf (used for the clutter spacing) against hand-worked values and FCL."""
     box = Cuboid([1.0, 0.0, 0.0], [2.0, 1.0, 0.5], [np.cos(np.pi / 8), 0, 0, np.sin(np.pi / 8)])
     offset = np.array([1.0 + 0.3, 0.5 + 0.4, 0.0])  # from the centre: 0.3 beyond +x face, 0.4 beyond +y face
     world = box.center + rot(box.quat) @ offset
-    assert np.isclose(primitive_sdf(box, world), 0.5)
-    assert np.isclose(primitive_sdf(box, box.center), -0.25)
+    assert np.isclose(box.sdf(world), 0.5)
+    assert np.isclose(box.sdf(box.center), -0.25)
     cyl = Cylinder([0.0, 0.0, 1.0], 0.2, 0.4)
-    assert np.isclose(primitive_sdf(cyl, [0.5, 0.0, 1.0]), 0.3)
-    assert np.isclose(primitive_sdf(cyl, [0.6, 0.0, 1.5]), np.hypot(0.4, 0.3))
-    assert np.isclose(primitive_sdf(cyl, [0.0, 0.05, 1.0]), -0.15)
+    assert np.isclose(cyl.sdf([0.5, 0.0, 1.0]), 0.3)
+    assert np.isclose(cyl.sdf([0.6, 0.0, 1.5]), np.hypot(0.4, 0.3))
+    assert np.isclose(cyl.sdf([0.0, 0.05, 1.0]), -0.15)
     for p in np.random.default_rng(0).uniform(-2, 2, (20, 3)):
         for o in (box, cyl):
-            d = primitive_sdf(o, p)
+            d = o.sdf(p)
             if d > 1e-6:
                 assert np.isclose(d, fcl_point_distance(o, p), atol=1e-6)
 
