@@ -5,8 +5,9 @@ configuration ``q_start`` and a goal pose ``goal_pose`` of ``right_gripper`` (be
 region rule of the evaluator: ``target_volume`` and ``negative_volumes`` (spec §4.2, §6.3).
 
 Sampling (spec §2.2–§2.4), deterministic in the seed. ``sample_problem(scene_type, problem_type, seed)``
-draws the scene ``generate_scene(scene_type, seed)`` and, from ``default_rng([scene_seed, family])``, the
-scene's "demo" pair of task-oriented candidates (pose + collision-free IK):
+draws the scene ``generate_scene(scene_type, seed)`` and, from ``default_rng([scene_seed, family, 1])``
+(family = index in SCENE_TYPES), the scene's "demo" pair of task-oriented candidates (pose +
+collision-free IK):
 
 * tabletop: two candidates on the task tables — 100 points uniform on the task-table tops (table ∝ area);
   over an object (SDF ≤ 0.01) the point moves to the object's top; z += 0.01 + 0.11·(1 − √U);
@@ -20,19 +21,22 @@ scene's "demo" pair of task-oriented candidates (pose + collision-free IK):
   x = (cos θ, sin θ, 0), θ U[−π/4, π/4].
 
 A pose is accepted with the first collision-free IK solution (:func:`raft_gym.robot.solve_ik`, real joint
-limits; 4 q7 samples per pose, 128 more for a pose still unsolved) whose arm is free of scene contact and of filtered self contact in
-pybullet (:class:`raft_gym.sim.BulletVerifier`, pybullet_data's meshes) — so nothing stored collides by
-pybullet. The floating-gripper test of the spec is exact with respect to that check: the arm's hand and
-fingers at an IK solution are the gripper at the pose, so a pose whose gripper touches an obstacle has no
-accepted solution. Poses are first screened by the 275 hand + finger surface points of
-:class:`raft_gym.robot.RobotPointSampler` (every one lies inside pybullet's hand / finger hulls): a pose
-with a point inside an obstacle is dropped before IK, which only saves time.
+limits; 4 q7 samples per pose, 32 more for a pose still unsolved: on 420 screened cubby, dresser and
+tabletop poses these 36 samples solved 137 of the 140 poses that 512 samples solve). Collision-free means no
+scene contact and no filtered self contact in pybullet (:class:`raft_gym.sim.BulletVerifier`,
+pybullet_data's meshes), so nothing stored collides by pybullet. The floating-gripper test of the spec is
+exact with respect to that check: the arm's hand and fingers at an IK solution are the gripper at the pose,
+so a pose whose gripper touches an obstacle has no accepted solution. Poses are first screened by the 275
+hand + finger surface points of :class:`raft_gym.robot.RobotPointSampler` (every one lies inside pybullet's
+hand / finger hulls): a pose with a point inside an obstacle is dropped before IK, which only saves time.
 
-Neutral configurations (spec §2.3): NEUTRAL + U[0, 0.25]^7 (one-sided), the first of 50 draws that is
-collision-free by the same pybullet check (in the final scene). ``neutral_start`` goes from it to a task
-candidate, ``neutral_goal`` from a task candidate to its FK pose; the task candidate is the demo start or
-target with probability 1/2 each (the upstream training mix; its test sets use the start one).
-The three problem types of one (scene type, seed) share the scene, the demo pair and the neutral draw.
+Neutral configurations (spec §2.3): NEUTRAL + U[0, 0.25]^7 (one-sided), the first of 50 draws (from
+``default_rng([scene_seed, family, 2])``) that is collision-free by the same pybullet check in the final
+scene; no free draw rejects the scene (tested before the demo pair: it is cheap). ``neutral_start`` goes
+from it to a task candidate, ``neutral_goal`` from a task candidate to its FK pose; the task candidate is
+the demo start or target with probability 1/2 each (the upstream training mix; its test sets use the start
+one). The three problem types of one (scene type, seed) share the scene, the demo pair and the neutral draw
+whenever they accept the same scene.
 
 Region rule (spec §4.2): cubby / dresser task targets get their pocket / drawer volume (merged cubby: the
 merged volume) and the other pockets (the 3 unmerged ones) / the other chosen drawer as negatives; tabletop
@@ -72,7 +76,7 @@ FORMAT_NAME = "raft_gym.problems"
 FORMAT_VERSION = 1
 POSES_PER_CANDIDATE = 100  # spec §2.2
 IK_CHUNK = 8  # poses per batched IK call (the first pose in order with a solution wins)
-IK_Q7_SAMPLES, IK_RETRY_Q7_SAMPLES = 4, 128  # q7 draws per pose: first pass, then for poses still unsolved
+IK_Q7_SAMPLES, IK_RETRY_Q7_SAMPLES = 4, 32  # q7 draws per pose: first pass, then for poses still unsolved
 NEUTRAL_TRIES = 50  # spec §2.3: 50·n draws for n = 1
 NEUTRAL_RANGE = 0.25
 TARGET_CUBE = 0.05
@@ -473,7 +477,8 @@ def _neutral_negatives(scene: Scene) -> list:
         return list(scene.support_volumes)
     if scene.scene_type == "dresser":
         meta = scene.metadata
-        return [scene.support_volumes[meta["drawers"][meta[k]]["volume_index"]] for k in ("start_drawer", "target_drawer")]
+        return [scene.support_volumes[meta["drawers"][meta[k]]["volume_index"]]
+                for k in ("start_drawer", "target_drawer")]
     return []
 
 
@@ -545,7 +550,8 @@ def sample_problems(n: int, scene_type: str = "mixed", problem_type: str = "mixe
     gets a derived seed, all from ``default_rng(seed)``."""
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"n must be a non-negative int, got {n!r}")
-    for name, value, allowed in (("scene_type", scene_type, SCENE_TYPES), ("problem_type", problem_type, PROBLEM_TYPES)):
+    for name, value, allowed in (("scene_type", scene_type, SCENE_TYPES),
+                                 ("problem_type", problem_type, PROBLEM_TYPES)):
         if value != "mixed" and value not in allowed:
             raise ValueError(f"{name} must be 'mixed' or one of {allowed}, got {value!r}")
     if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
