@@ -26,9 +26,12 @@ tabletop poses these 36 samples solved 137 of the 140 poses that 512 samples sol
 scene contact and no filtered self contact in pybullet (:class:`raft_gym.sim.BulletVerifier`,
 pybullet_data's meshes), so nothing stored collides by pybullet. The floating-gripper test of the spec is
 exact with respect to that check: the arm's hand and fingers at an IK solution are the gripper at the pose,
-so a pose whose gripper touches an obstacle has no accepted solution. Poses are first screened by the 275
-hand + finger surface points of :class:`raft_gym.robot.RobotPointSampler` (every one lies inside pybullet's
-hand / finger hulls): a pose with a point inside an obstacle is dropped before IK, which only saves time.
+so a pose whose gripper touches an obstacle has no accepted solution. pybullet is IK's ``collision_fn``
+itself: on IK candidates it measured ≈ 100 µs per configuration, no slower than a sphere-model check at
+these batch sizes, and exact. (The spec's extra sphere self-collision test, §7.2, is not applied.) Poses
+are first screened by the 275 hand + finger surface points of :class:`raft_gym.robot.RobotPointSampler`
+(every one lies inside pybullet's hand / finger hulls): a pose with a point inside an obstacle is dropped
+before IK, which only saves time.
 
 Neutral configurations (spec §2.3): NEUTRAL + U[0, 0.25]^7 (one-sided), the first of 50 draws (from
 ``default_rng([scene_seed, family, 2])``) that is collision-free by the same pybullet check in the final
