@@ -1,0 +1,147 @@
+"""Collision spheres of the Panda: scene clearance geometry and the sphere self-collision checker.
+
+Both sphere sets are our own fits (``scripts/fit_collision_spheres.py``, link name → [[x, y, z, r], ...] in
+the link frame) to pybullet's collision shape of ``panda.urdf``: one convex hull per link plus bullet's
+1 mm margin, fingers at FINGER_OPENING.
+
+* ``data/collision_spheres.json`` (scene set, :func:`load_collision_spheres`) is conservative: every
+  point of that shape lies inside a sphere of its link, so spheres free ⇒ pybullet free.
+* ``data/self_collision_spheres.json`` (self set, :func:`load_self_collision_spheres`) approximates the
+  shape from both sides (least symmetric-difference volume). The conservative set cannot serve here:
+  it over-covers by up to ~3 cm and link6–hand are only 2.8 cm apart in every configuration.
+
+Self collision (benchmark spec §7.2): links are ordered link0..link7, hand (the fingers belong with the
+hand; link8 has no geometry, so link7–hand count as adjacent); pairs of spheres on the same or adjacent
+links are skipped, and a configuration self-collides iff some other pair has ‖c_i − c_j‖ < r_i + r_j.
+"""
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import torch
+
+from raft_gym.robot.franka import LINK_NAMES, link_poses
+
+__all__ = ["SphereModel", "load_collision_spheres", "load_self_collision_spheres", "self_collision",
+           "SPHERES_PATH", "SELF_SPHERES_PATH", "SELF_COLLISION_ORDER"]
+
+SPHERES_PATH = Path(__file__).with_name("data") / "collision_spheres.json"
+SELF_SPHERES_PATH = Path(__file__).with_name("data") / "self_collision_spheres.json"
+BASE_LINK = "panda_link0"
+#: Self-collision order of the links; a link absent here (fingers) takes the index of the hand.
+SELF_COLLISION_ORDER = ("panda_link0", "panda_link1", "panda_link2", "panda_link3", "panda_link4",
+                        "panda_link5", "panda_link6", "panda_link7", "panda_hand")
+_SELF_GROUP = {**{n: i for i, n in enumerate(SELF_COLLISION_ORDER)},
+               "panda_leftfinger": 8, "panda_rightfinger": 8}
+
+
+class SphereModel:
+    """Spheres of the robot, S in all, ordered by link (LINK_NAMES order).
+
+    Attributes (float64 / long, CPU; per-device copies are cached on use):
+    ``link_names`` (L,) links owning spheres; ``local_centers`` (S, 3) in the link frames; ``radii`` (S,);
+    ``link_index`` (S,) into ``link_names``; ``is_base`` (S,) bool; ``self_pairs`` (Q, 2) sphere index pairs
+    that the self-collision check tests (precomputed once).
+    """
+
+    def __init__(self, spheres: dict[str, list[list[float]]]):
+        unknown = set(spheres) - set(LINK_NAMES)
+        if unknown:
+            raise ValueError(f"unknown link names in sphere data: {sorted(unknown)}")
+        self.link_names = tuple(n for n in LINK_NAMES if spheres.get(n))
+        if not self.link_names:
+            raise ValueError("sphere data holds no spheres")
+        rows, owner = [], []
+        for li, name in enumerate(self.link_names):
+            data = torch.as_tensor(spheres[name], dtype=torch.float64)
+            if data.ndim != 2 or data.shape[1] != 4 or not torch.isfinite(data).all() or (data[:, 3] <= 0).any():
+                raise ValueError(f"spheres of {name} must be rows [x, y, z, r > 0], got shape {tuple(data.shape)}")
+            rows.append(data)
+            owner += [li] * len(data)
+        data = torch.cat(rows)
+        self.local_centers, self.radii = data[:, :3].contiguous(), data[:, 3].contiguous()
+        self.link_index = torch.tensor(owner, dtype=torch.long)
+        self.is_base = torch.tensor([self.link_names[i] == BASE_LINK for i in owner])
+        group = torch.tensor([_SELF_GROUP[self.link_names[i]] for i in owner])
+        i, j = torch.triu_indices(len(owner), len(owner), offset=1)
+        far = (group[i] - group[j]).abs() > 1
+        self.self_pairs = torch.stack([i[far], j[far]], 1)
+        self._cache: dict = {}
+
+    @property
+    def num_spheres(self) -> int:
+        return len(self.radii)
+
+    def _tensors(self, dtype: torch.dtype, device: torch.device) -> dict:
+        key = (dtype, device)
+        if key not in self._cache:
+            self._cache[key] = _device_constants(self, dtype, device)
+        return self._cache[key]
+
+    def radii_like(self, ref: torch.Tensor, include_base: bool = True) -> torch.Tensor:
+        """Radii (S,) (or without the base spheres) in ``ref``'s dtype and device."""
+        t = self._tensors(ref.dtype, ref.device)
+        return t["radii"] if include_base else t["radii"][t["non_base"]]
+
+    def centers(self, q: torch.Tensor, include_base: bool = True) -> torch.Tensor:
+        """Sphere centres (..., S, 3) in the base frame at joint configurations q (..., 7).
+
+        Per link, ``c = R c_local + t`` with (R, t) from :func:`raft_gym.robot.link_poses`, as one
+        (n_link, 3) × (..., 3, 3) product per link. ``include_base=False`` drops the base (link0) spheres:
+        the base is fixed and never collides with static primitives in bullet.
+        """
+        poses = link_poses(q)
+        local = self._tensors(q.dtype, q.device)["local_by_link"]
+        parts = [local[li] @ poses[name][..., :3, :3].transpose(-1, -2) + poses[name][..., None, :3, 3]
+                 for li, name in enumerate(self.link_names) if include_base or name != BASE_LINK]
+        return torch.cat(parts, -2)
+
+    def self_distance(self, q: torch.Tensor, chunk_size: int = 2048) -> torch.Tensor:
+        """(...,) min over non-adjacent sphere pairs of ‖c_i − c_j‖ − r_i − r_j (< 0 ⇔ self collision).
+
+        Tiled over ``chunk_size`` configurations (a tile holds chunk_size · Q · 3 differences).
+        """
+        t = self._tensors(q.dtype, q.device)
+        i, j = t["pairs"].unbind(1)
+        flat = q.reshape(-1, 7)
+        if len(i) == 0:
+            return q.new_full(q.shape[:-1], float("inf"))
+        out = q.new_empty(flat.shape[0])
+        for s in range(0, flat.shape[0], chunk_size):
+            c = self.centers(flat[s:s + chunk_size])
+            gap = torch.linalg.vector_norm(c[:, i] - c[:, j], dim=-1) - t["pair_radius"]
+            out[s:s + chunk_size] = gap.amin(-1)
+        return out.reshape(q.shape[:-1])
+
+    def self_collision(self, q: torch.Tensor) -> torch.Tensor:
+        """(...,) bool: some sphere pair on non-adjacent links overlaps (‖c_i − c_j‖ < r_i + r_j)."""
+        return self.self_distance(q) < 0
+
+
+def _device_constants(model: SphereModel, dtype: torch.dtype, device: torch.device) -> dict:
+    as_t = lambda a: a.to(dtype=dtype, device=device)  # noqa: E731
+    radii, pairs = as_t(model.radii), model.self_pairs.to(device)
+    local = [as_t(model.local_centers[model.link_index == li]) for li in range(len(model.link_names))]
+    return dict(local_by_link=local, radii=radii, non_base=(~model.is_base).nonzero().flatten().to(device), pairs=pairs,
+                pair_radius=radii[pairs[:, 0]] + radii[pairs[:, 1]])
+
+
+@lru_cache(maxsize=4)
+def load_collision_spheres(path: str | Path = SPHERES_PATH) -> SphereModel:
+    """The SphereModel of ``path`` (default: the bundled fit), parsed once and cached."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"collision sphere file not found: {path}")
+    return SphereModel(json.loads(path.read_text()))
+
+
+def load_self_collision_spheres() -> SphereModel:
+    """The bundled self-collision SphereModel (two-sided fit), parsed once and cached."""
+    return load_collision_spheres(SELF_SPHERES_PATH)
+
+
+def self_collision(q: torch.Tensor, spheres: SphereModel | None = None) -> torch.Tensor:
+    """(...,) bool: the self-collision spheres (default set) overlap on non-adjacent links at q (..., 7)."""
+    return (load_self_collision_spheres() if spheres is None else spheres).self_collision(q)
