@@ -25,18 +25,20 @@ def random_configs(n: int, seed: int, dtype=torch.float32, device="cpu") -> torc
 
 
 def random_workspace_scene(num_cuboids: int = 25, num_cylinders: int = 5, seed: int = 0) -> list[Cuboid | Cylinder]:
-    """Boxes and cylinders of 5–30 cm at random poses in a 1.6 × 1.6 × 1.2 m box around the robot."""
+    """Boxes (5–20 cm sides) and cylinders at random orientations, centred 0.35–0.9 m from the base axis
+    at heights 0–1 m: about a third of random configurations collide with it."""
     rng = np.random.default_rng(seed)
 
     def centre():
-        return rng.uniform([-0.8, -0.8, 0.0], [0.8, 0.8, 1.2])
+        r, a = rng.uniform(0.35, 0.9), rng.uniform(-np.pi, np.pi)
+        return [r * np.cos(a), r * np.sin(a), rng.uniform(0.0, 1.0)]
 
     def quat():
         q = rng.normal(size=4)
         return q / np.linalg.norm(q)
 
-    obstacles: list[Cuboid | Cylinder] = [Cuboid(centre(), rng.uniform(0.05, 0.3, 3), quat()) for _ in range(num_cuboids)]
-    obstacles += [Cylinder(centre(), rng.uniform(0.03, 0.15), rng.uniform(0.05, 0.3), quat()) for _ in range(num_cylinders)]
+    obstacles: list[Cuboid | Cylinder] = [Cuboid(centre(), rng.uniform(0.05, 0.2, 3), quat()) for _ in range(num_cuboids)]
+    obstacles += [Cylinder(centre(), rng.uniform(0.03, 0.1), rng.uniform(0.05, 0.2), quat()) for _ in range(num_cylinders)]
     return obstacles
 
 
@@ -64,8 +66,18 @@ def _bullet_configs_per_s(obstacles, q: torch.Tensor) -> tuple[float, float]:
     return len(qs) / elapsed, hits / len(qs)
 
 
-def run_benchmarks(device: str = "cpu", quick: bool = False, seed: int = 0) -> dict:
-    """Measure every kernel; returns a JSON-safe dict."""
+def run_benchmarks(device: str = "cpu", quick: bool = False, seed: int = 0, threads: int | None = None) -> dict:
+    """Measure every kernel with ``threads`` torch threads (default: torch's own); returns a JSON-safe dict."""
+    previous = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        return _run(device, quick, seed)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _run(device: str, quick: bool, seed: int) -> dict:
     from raft_gym.geometry.clearance import config_clearance
     from raft_gym.robot.ik import benchmark_ik
 
