@@ -20,9 +20,10 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from raft_gym.robot.franka import LINK_NAMES, link_poses
+from raft_gym.robot.franka import FINGER_OPENING, LINK_NAMES, _joint_table, check_q
 
 __all__ = ["SphereModel", "load_collision_spheres", "load_self_collision_spheres", "self_collision",
            "SPHERES_PATH", "SELF_SPHERES_PATH", "SELF_COLLISION_ORDER"]
@@ -88,15 +89,33 @@ class SphereModel:
     def centers(self, q: torch.Tensor, include_base: bool = True) -> torch.Tensor:
         """Sphere centres (..., S, 3) in the base frame at joint configurations q (..., 7).
 
-        Per link, ``c = R c_local + t`` with (R, t) from :func:`raft_gym.robot.link_poses`, as one
-        (n_link, 3) × (..., 3, 3) product per link. ``include_base=False`` drops the base (link0) spheres:
-        the base is fixed and never collides with static primitives in bullet.
+        Same values as ``link_poses(q)[link] · local centre`` (tested), by a fused chain with few, batched
+        ops (link_poses costs ~0.7 ms for one configuration, this ~0.1 ms): every sphere is re-expressed
+        once in the frame of the last revolute joint before it (hand and finger spheres in link7's frame),
+        the seven joint rotations are built at once by Rodrigues, ``Aᵢ Rot(qᵢ) = A₀ᵢ + sin qᵢ A₁ᵢ +
+        (1 − cos qᵢ) A₂ᵢ``, chained by 7 products, and applied to all spheres at once.
+        ``include_base=False`` drops the base (link0) spheres: the base is fixed and never collides with
+        static primitives in bullet. Results do not depend on how a batch is tiled.
         """
-        poses = link_poses(q)
-        local = self._tensors(q.dtype, q.device)["local_by_link"]
-        parts = [local[li] @ poses[name][..., :3, :3].transpose(-1, -2) + poses[name][..., None, :3, 3]
-                 for li, name in enumerate(self.link_names) if include_base or name != BASE_LINK]
-        return torch.cat(parts, -2)
+        check_q(q)
+        t = self._tensors(q.dtype, q.device)
+        lead, qf = q.shape[:-1], q.reshape(-1, 7)
+        s, c = torch.sin(qf)[..., None, None], (1 - torch.cos(qf))[..., None, None]
+        local = t["a0"] + s * t["a1"] + c * t["a2"]  # (n, 7, 3, 3): joint origin rotation · Rot(q_i)
+        rots, trans, parts = [], [], []
+        for i, parent in enumerate(t["parents"]):
+            if parent < 0:
+                rots.append(local[:, i])
+                trans.append(t["at"][i].expand(qf.shape[0], 3))
+            else:
+                rots.append(rots[parent] @ local[:, i])
+                trans.append(trans[parent] + rots[parent] @ t["at"][i])
+            if t["frame_local"][i].shape[0]:
+                parts.append(t["frame_local"][i] @ rots[i].transpose(-1, -2) + trans[i][:, None])
+        out = torch.cat(parts, 1)
+        if include_base:
+            out = torch.cat([t["base_centers"].expand(qf.shape[0], -1, 3), out], 1)
+        return out.reshape(*lead, out.shape[-2], 3)
 
     def self_distance(self, q: torch.Tensor, chunk_size: int = 2048) -> torch.Tensor:
         """(...,) min over non-adjacent sphere pairs of ‖c_i − c_j‖ − r_i − r_j (< 0 ⇔ self collision).
@@ -121,10 +140,44 @@ class SphereModel:
 
 
 def _device_constants(model: SphereModel, dtype: torch.dtype, device: torch.device) -> dict:
-    as_t = lambda a: a.to(dtype=dtype, device=device)  # noqa: E731
+    """Per (dtype, device): radii, self pairs and the fused-chain constants of :meth:`SphereModel.centers`."""
+    table = _joint_table()
+    names = [row[1] for row in table]
+    frame_of, offset = {}, {}  # link → (revolute frame index or -1 for the base, 4×4 frame→link transform)
+    joints = []  # per revolute joint: (parent frame, A = parent offset · origin, axis)
+    for parent, name, origin, kind, axis, jidx in table:
+        if parent < 0:
+            frame_of[name], offset[name] = -1, origin
+            continue
+        pname = names[parent]
+        a = offset[pname] @ origin
+        if kind == "revolute":
+            if jidx != len(joints):
+                raise ValueError(f"joint of {name} is not the next arm joint")
+            joints.append((frame_of[pname], a, np.asarray(axis, dtype=np.float64)))
+            frame_of[name], offset[name] = len(joints) - 1, np.eye(4)
+        else:  # fixed, or a finger at its fixed opening
+            slide = np.eye(4)
+            if kind == "prismatic":
+                slide[:3, 3] = np.asarray(axis) * FINGER_OPENING
+            frame_of[name], offset[name] = frame_of[pname], a @ slide
+    a0, a1, a2 = [], [], []
+    for _, a, axis in joints:
+        k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+        a0.append(a[:3, :3]), a1.append(a[:3, :3] @ k), a2.append(a[:3, :3] @ k @ k)
+    local = model.local_centers.numpy()
+    owner = [model.link_names[i] for i in model.link_index.tolist()]
+    expressed = np.stack([offset[n][:3, :3] @ c + offset[n][:3, 3] for n, c in zip(owner, local)])
+    frames = np.array([frame_of[n] for n in owner])
+    if (np.diff(frames) < 0).any():
+        raise ValueError("spheres must be ordered by their joint frame (base first)")
+    frame_local = [expressed[frames == f] for f in range(len(joints))]
+    as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64).to(dtype=dtype, device=device)  # noqa: E731
     radii, pairs = as_t(model.radii), model.self_pairs.to(device)
-    local = [as_t(model.local_centers[model.link_index == li]) for li in range(len(model.link_names))]
-    return dict(local_by_link=local, radii=radii, non_base=(~model.is_base).nonzero().flatten().to(device), pairs=pairs,
+    return dict(a0=as_t(a0), a1=as_t(a1), a2=as_t(a2), at=as_t([a[:3, 3] for _, a, _ in joints]),
+                parents=[p for p, _, _ in joints], frame_local=[as_t(x).reshape(-1, 3) for x in frame_local],
+                base_centers=as_t(expressed[frames < 0]).reshape(-1, 3),
+                radii=radii, non_base=(~model.is_base).nonzero().flatten().to(device), pairs=pairs,
                 pair_radius=radii[pairs[:, 0]] + radii[pairs[:, 1]])
 
 

@@ -164,14 +164,22 @@ def test_bad_input_raises():
 
 
 def test_throughput_report():
-    """Indicative configs/s vs 30 primitives (printed; the machine is shared, so only a loose floor)."""
+    """Indicative configs/s vs 30 primitives, one thread (printed; the CPU is shared, so only a loose floor).
+
+    One thread: on a shared CPU torch's OpenMP workers spin-wait for descheduled peers (see geometry.sdf).
+    """
     rng = np.random.default_rng(5)
     scene = prepare_scene(Primitives.from_scene(random_scene(rng, 25, 5), dtype=torch.float32))
     q = random_configs((8192,), seed=5).float()
-    config_clearance(q[:64], scene)
-    t0 = time.perf_counter()
-    config_clearance(q, scene)
-    rate = len(q) / (time.perf_counter() - t0)
-    print(f"\nconfig_clearance: {rate:,.0f} configs/s vs 30 primitives, float32, "
-          f"{torch.get_num_threads()} threads, {load_collision_spheres().num_spheres} spheres")
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        config_clearance(q[:64], scene)
+        t0 = time.perf_counter()
+        config_clearance(q, scene)
+        rate = len(q) / (time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    print(f"\nconfig_clearance: {rate:,.0f} configs/s vs 30 primitives, float32, 1 thread, "
+          f"{int((~load_collision_spheres().is_base).sum())} non-base spheres")
     assert rate > 2000

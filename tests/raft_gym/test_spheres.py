@@ -166,8 +166,11 @@ def test_centers_follow_link_poses():
     on_axis = (model.local_centers[:, :2].norm(dim=-1) < 1e-9) & link7
     assert not moved[~after].any()
     assert moved[after & ~on_axis].all()
-    assert model.centers(q, include_base=False).shape == (32, int((~model.is_base).sum()), 3)
-    assert model.centers(q[0].float()).dtype == torch.float32
+    assert torch.equal(model.centers(q, include_base=False), c[:, ~model.is_base])
+    single = model.centers(q[0].float())
+    assert single.dtype == torch.float32 and single.shape == (model.num_spheres, 3)
+    torch.testing.assert_close(single.double(), c[0], rtol=0, atol=1e-5)
+    assert torch.equal(model.centers(q.reshape(4, 8, 7)), c.reshape(4, 8, -1, 3))
 
 
 def test_sphere_data_shape_and_counts():
