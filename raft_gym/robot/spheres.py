@@ -90,7 +90,7 @@ class SphereModel:
         """Sphere centres (..., S, 3) in the base frame at joint configurations q (..., 7).
 
         Same values as ``link_poses(q)[link] · local centre`` (tested), by a fused chain with few, batched
-        ops (link_poses costs ~0.7 ms for one configuration, this ~0.1 ms): every sphere is re-expressed
+        ops (for one configuration link_poses costs ~0.7 ms, this ~0.2 ms; 2× faster in batches): every sphere is re-expressed
         once in the frame of the last revolute joint before it (hand and finger spheres in link7's frame),
         the seven joint rotations are built at once by Rodrigues, ``Aᵢ Rot(qᵢ) = A₀ᵢ + sin qᵢ A₁ᵢ +
         (1 − cos qᵢ) A₂ᵢ``, chained by 7 products, and applied to all spheres at once.
