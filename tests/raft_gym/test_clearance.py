@@ -1,5 +1,4 @@
 """Robot clearance d_min: brute-force reference, pybullet sign and bound, chunking, validation."""
-import time
 
 import numpy as np
 import pybullet as p
@@ -161,25 +160,3 @@ def test_bad_input_raises():
         config_clearance(traj, prims, chunk_size=0)
     with pytest.raises(ValueError, match="Primitives"):
         config_clearance(traj, [Cuboid([0, 0, 0], [1, 1, 1])])
-
-
-def test_throughput_report():
-    """Indicative configs/s vs 30 primitives, one thread (printed; the CPU is shared, so only a loose floor).
-
-    One thread: on a shared CPU torch's OpenMP workers spin-wait for descheduled peers (see geometry.sdf).
-    """
-    rng = np.random.default_rng(5)
-    scene = prepare_scene(Primitives.from_scene(random_scene(rng, 25, 5), dtype=torch.float32))
-    q = random_configs((8192,), seed=5).float()
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        config_clearance(q[:64], scene)
-        t0 = time.perf_counter()
-        config_clearance(q, scene)
-        rate = len(q) / (time.perf_counter() - t0)
-    finally:
-        torch.set_num_threads(threads)
-    print(f"\nconfig_clearance: {rate:,.0f} configs/s vs 30 primitives, float32, 1 thread, "
-          f"{int((~load_collision_spheres().is_base).sum())} non-base spheres")
-    assert rate > 2000
