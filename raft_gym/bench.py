@@ -66,18 +66,21 @@ def _bullet_configs_per_s(obstacles, q: torch.Tensor) -> tuple[float, float]:
     return len(qs) / elapsed, hits / len(qs)
 
 
-def run_benchmarks(device: str = "cpu", quick: bool = False, seed: int = 0, threads: int | None = None) -> dict:
-    """Measure every kernel with ``threads`` torch threads (default: torch's own); returns a JSON-safe dict."""
+def run_benchmarks(device: str = "cpu", quick: bool = False, seed: int = 0, threads: int | None = None,
+                   compare_ik: bool = False) -> dict:
+    """Measure every kernel with ``threads`` torch threads (default: torch's own); returns a JSON-safe dict.
+
+    ``compare_ik`` also times pytorch-kinematics' PseudoInverseIK on the same IK targets (tens of seconds)."""
     previous = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
     try:
-        return _run(device, quick, seed)
+        return _run(device, quick, seed, compare_ik)
     finally:
         torch.set_num_threads(previous)
 
 
-def _run(device: str, quick: bool, seed: int) -> dict:
+def _run(device: str, quick: bool, seed: int, compare_ik: bool) -> dict:
     from raft_gym.geometry.clearance import config_clearance
     from raft_gym.robot.ik import benchmark_ik
 
@@ -110,7 +113,7 @@ def _run(device: str, quick: bool, seed: int) -> dict:
         "bullet_collision_fraction": bullet_hits,
         "spheres_collision_fraction": spheres_hit,
     })
-    ik = benchmark_ik(num_targets=32 if quick else 256, seed=seed)
+    ik = benchmark_ik(num_targets=32 if quick else 256, seed=seed, compare_pytorch_kinematics=compare_ik)
     results.update({f"ik_{k}": v for k, v in ik.items()})
     return results
 

@@ -22,7 +22,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from raft_gym.bench import format_results, run_benchmarks
 
-    results = run_benchmarks(device=args.device, quick=args.quick, seed=args.seed, threads=args.threads)
+    results = run_benchmarks(device=args.device, quick=args.quick, seed=args.seed, threads=args.threads,
+                             compare_ik=args.compare_ik)
     print(format_results(results))
     if args.json:
         with open(args.json, "w") as fh:
@@ -45,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seed", type=int, default=0)
     bench.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
     bench.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    bench.add_argument("--compare-ik", action="store_true",
+                       help="also time pytorch-kinematics' PseudoInverseIK on the same targets (slow)")
     bench.add_argument("--json", default=None, help="also write the results to this JSON file")
     bench.set_defaults(func=_cmd_bench)
     return parser
