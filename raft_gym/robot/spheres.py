@@ -120,18 +120,19 @@ class SphereModel:
     def self_distance(self, q: torch.Tensor, chunk_size: int = 2048) -> torch.Tensor:
         """(...,) min over non-adjacent sphere pairs of ‖c_i − c_j‖ − r_i − r_j (< 0 ⇔ self collision).
 
-        Tiled over ``chunk_size`` configurations (a tile holds chunk_size · Q · 3 differences).
+        Tiled over ``chunk_size`` configurations (a tile holds chunk_size · S² distances).
         """
         t = self._tensors(q.dtype, q.device)
-        i, j = t["pairs"].unbind(1)
         flat = q.reshape(-1, 7)
-        if len(i) == 0:
+        if len(t["pairs"]) == 0:
             return q.new_full(q.shape[:-1], float("inf"))
         out = q.new_empty(flat.shape[0])
         for s in range(0, flat.shape[0], chunk_size):
             c = self.centers(flat[s:s + chunk_size])
-            gap = torch.linalg.vector_norm(c[:, i] - c[:, j], dim=-1) - t["pair_radius"]
-            out[s:s + chunk_size] = gap.amin(-1)
+            # All S×S centre distances at once (exact, no matmul trick), unchecked pairs pushed to +inf:
+            # 2× faster than gathering the checked pairs.
+            dist = torch.cdist(c, c, compute_mode="donot_use_mm_for_euclid_dist")
+            out[s:s + chunk_size] = (dist - t["pair_offset"]).flatten(1).amin(-1)
         return out.reshape(q.shape[:-1])
 
     def self_collision(self, q: torch.Tensor) -> torch.Tensor:
@@ -178,7 +179,14 @@ def _device_constants(model: SphereModel, dtype: torch.dtype, device: torch.devi
                 parents=[p for p, _, _ in joints], frame_local=[as_t(x).reshape(-1, 3) for x in frame_local],
                 base_centers=as_t(expressed[frames < 0]).reshape(-1, 3),
                 radii=radii, non_base=(~model.is_base).nonzero().flatten().to(device), pairs=pairs,
-                pair_radius=radii[pairs[:, 0]] + radii[pairs[:, 1]])
+                pair_offset=_pair_offset(radii, pairs))
+
+
+def _pair_offset(radii: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+    """(S, S): r_i + r_j for a checked pair (i, j), −inf elsewhere, so ‖c_i − c_j‖ − offset is +inf there."""
+    offset = torch.full((len(radii), len(radii)), -torch.inf, dtype=radii.dtype, device=radii.device)
+    offset[pairs[:, 0], pairs[:, 1]] = radii[pairs[:, 0]] + radii[pairs[:, 1]]
+    return offset
 
 
 @lru_cache(maxsize=4)
