@@ -194,7 +194,7 @@ def test_exact_target_succeeds_with_all_info_keys(verifier, free_traj):
     assert info["min_clearance"] == 1.0  # empty scene: the cap
 
 
-@pytest.mark.parametrize("miss, ok", [(0.008, True), (0.012, False)])
+@pytest.mark.parametrize("miss, ok", [(0.008, True), (0.011, False), (0.012, False)])
 def test_position_threshold(verifier, free_traj, miss, ok):
     traj, target = free_traj
     target = target.copy()
