@@ -10,7 +10,7 @@ from raft_gym.envs import ENV_ID, PlanningEnv
 from raft_gym.envs.common import INFO_DTYPES, resolve_split
 from raft_gym.geometry.clearance import min_clearance
 from raft_gym.geometry.spline import interpolate
-from raft_gym.problems import PlanningProblem, matrix_to_quat, sample_problem, save_problems
+from raft_gym.problems import PlanningProblem, matrix_to_quat, sample_problem
 from raft_gym.robot import JOINT_LIMITS, NEUTRAL, RobotPointSampler, fk
 from raft_gym.scene.primitives import Cuboid
 from raft_gym.sim import BulletVerifier
@@ -21,27 +21,6 @@ from raft_gym.sim.render import default_camera, render_rgb, render_trajectory
 PROBLEM_SEEDS = [("tabletop", "neutral_goal", 0), ("tabletop", "neutral_start", 3), ("cubby", "task_oriented", 0),
                  ("cubby", "neutral_start", 1), ("merged_cubby", "neutral_goal", 2), ("tabletop", "task_oriented", 1),
                  ("dresser", "neutral_start", 1), ("cubby", "neutral_goal", 4)]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """torch's OpenMP workers spin-wait on a shared 2-core CPU (raft_gym.geometry.sdf notes): ~5× slower here."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def problems():
-    return [sample_problem(*args) for args in PROBLEM_SEEDS]
-
-
-@pytest.fixture(scope="module")
-def problems_file(problems, tmp_path_factory):
-    path = tmp_path_factory.mktemp("split") / "problems.json"
-    save_problems(path, problems)
-    return path
 
 
 def make(problems_file, **kw):

@@ -11,32 +11,10 @@ from gymnasium.vector import AutoresetMode
 import raft_gym  # noqa: F401
 from raft_gym.envs import ENV_ID, PlanningEnv, PlanningVectorEnv
 from raft_gym.envs.common import INFO_DTYPES
-from raft_gym.problems import sample_problem, save_problems
 
 PROBLEM_SEEDS = [("cubby", "task_oriented", 0), ("tabletop", "neutral_start", 3), ("merged_cubby", "neutral_goal", 2),
                  ("cubby", "neutral_start", 1), ("tabletop", "task_oriented", 1), ("dresser", "neutral_start", 1),
                  ("cubby", "neutral_goal", 4), ("tabletop", "neutral_goal", 0)]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """torch's OpenMP workers spin-wait on a shared 2-core CPU (raft_gym.geometry.sdf notes): ~5× slower here."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def problems():
-    return [sample_problem(*args) for args in PROBLEM_SEEDS]
-
-
-@pytest.fixture(scope="module")
-def problems_file(problems, tmp_path_factory):
-    path = tmp_path_factory.mktemp("split") / "problems.json"
-    save_problems(path, problems)
-    return path
 
 
 def straight(problems, n=8):

@@ -24,15 +24,6 @@ SEEDS = (0, 1)
 LIM = JOINT_LIMITS.numpy()
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """The sampler's tensors are small; on a shared CPU OpenMP spin-waiting makes 2 threads ~7x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def problems():
     return {(st, pt, s): sample_problem(st, pt, s) for st in SCENE_TYPES for pt in PROBLEM_TYPES for s in SEEDS}
