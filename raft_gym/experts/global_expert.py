@@ -1,0 +1,470 @@
+"""The global expert (benchmark spec §3.1): an OMPL plan in joint space, smoothed, timed and re-verified.
+
+Pipeline of :meth:`GlobalExpert.solve`:
+
+1. Goal configuration: ``problem.q_goal`` when present, else the collision-free IK solution nearest to
+   q_start (:func:`raft_gym.robot.solve_ik`, validity by :class:`ConfigChecker`).
+2. OMPL ``RealVectorStateSpace(7)``, bounds = the real joint limits shrunk by 1e−3 (widened to contain
+   q_start / q_goal when those lie in the shrunk margin), planner RRTConnect, BIT* or AORRTC, stopped at
+   the first exact solution or at ``time_limit``.
+3. Validity = :class:`ConfigChecker` (our sphere model, pybullet only where the spheres are unsure); a motion
+   is checked by :class:`BatchedMotionValidator` in *one* batched call over all its interpolated
+   configurations (max joint step ≤ ``validity_resolution`` rad), instead of one Python callback per state.
+4. OMPL simplification (``reduceVertices``, ``partialShortcutPath``, ``smoothBSpline``, all through the
+   same batched validator), then :func:`raft_gym.experts.timing.time_parametrize` (corner blends of
+   ``max_deviation`` rad) resampled to ``num_waypoints`` configurations equally spaced in time.
+5. Every output is verified by :class:`raft_gym.sim.BulletVerifier` (robot meshes, scene + self collision,
+   limits) at ``verify_resolution`` (finer than the planner's resolutions). A failure retries the time
+   parametrisation with the blend deviation quartered, then with sharp corners (stops aligned to samples:
+   the 50 waypoints' polyline is then the simplified path itself); if that fails too the query is dropped,
+   with the reason in :attr:`ExpertResult.reason`, never returned as a success.
+
+Determinism: ``ompl.util.RNG.setSeed`` is called before any OMPL object of a query is created, so the
+planner's and simplifier's generators (created per query) replay exactly for a given seed. Caveats: OMPL
+logs an error when the seed is changed after its first use (silenced here; it only concerns generators
+created earlier, and none are reused); a query that hits ``time_limit`` depends on the machine's speed.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from raft_gym.experts.timing import time_parametrize
+from raft_gym.problems import PlanningProblem
+from raft_gym.geometry.clearance import config_clearance
+from raft_gym.geometry.sdf import prepare_scene
+from raft_gym.robot import JOINT_LIMITS, solve_ik
+from raft_gym.robot.spheres import load_collision_spheres, load_self_collision_spheres
+from raft_gym.scene.primitives import Primitives
+from raft_gym.sim.verifier import BulletVerifier
+
+__all__ = ["ExpertResult", "GlobalExpert", "ConfigChecker", "BatchedMotionValidator", "PLANNERS", "BOUNDS_MARGIN"]
+
+PLANNERS = ("rrtconnect", "bitstar", "aorrtc")
+BOUNDS_MARGIN = 1e-3  # rad, spec §3.1
+
+
+def _interpolate(a: np.ndarray, b: np.ndarray, resolution: float, include_start: bool = False) -> np.ndarray:
+    """Configurations along a → b with max joint step ≤ resolution (b included; a only if asked)."""
+    n = max(1, math.ceil(float(np.abs(b - a).max()) / resolution))
+    t = np.arange(0 if include_start else 1, n + 1)[:, None] / n
+    return a + t * (b - a)
+
+
+def _densify(path: np.ndarray, resolution: float) -> np.ndarray:
+    """path (K, 7) with every segment interpolated at ``resolution`` (all K points kept)."""
+    return np.concatenate([path[:1]] + [_interpolate(a, b, resolution) for a, b in zip(path[:-1], path[1:])])
+
+
+class ConfigChecker:
+    """Collision validity of Panda configurations and straight joint-space motions in one scene.
+
+    The sphere models decide where they are sure and pybullet (robot meshes, ``verifier``) decides the rest:
+
+    * scene: the conservative sphere set (clearance ≥ 0 ⇒ pybullet free) — clearance ≥ 0 is free,
+      clearance < −``scene_band`` a collision, in between pybullet decides (the spheres over-cover the meshes
+      by up to ~3 cm, and the problems' pybullet-free start / goal configurations often sit there);
+    * self: the two-sided self set — distance ≥ ``self_margin`` is free, < −``self_band`` a collision, in
+      between pybullet decides (on 4000 uniform configurations pybullet reported self contact for 74 % with
+      sphere distance in [0, 5 mm), 5 % in [1, 2 cm), 0.1 % above 2 cm and 96–100 % below 0).
+
+    Without a ``verifier`` the pybullet band counts as collision. A motion (:meth:`path_valid`) is sampled at
+    ``resolution`` (max joint step, rad) and checked in one batched sphere pass. Between two samples the
+    clearance can dip (measured on random 0.05 rad steps near obstacles: ≤ 4 mm for 99.9 %, 7 mm seen; 0.02
+    rad steps: ≤ 0.6 mm), and pybullet decides a sample with no margin at all, so around every sample with
+    scene clearance below ``margin`` (m), self distance below ``self_margin`` or in a pybullet band, the motion
+    is re-sampled at ``band_resolution`` and those samples are decided as single configurations (pybullet in
+    chunks of 16 with an early exit). ``stats()`` counts calls, configurations and time per part.
+    """
+
+    def __init__(self, obstacles, verifier: BulletVerifier | None = None, device: str | torch.device = "cpu",
+                 dtype: torch.dtype = torch.float32, resolution: float = 0.05, band_resolution: float = 0.02,
+                 margin: float = 0.01, scene_band: float = 0.03, self_margin: float = 0.02, self_band: float = 0.01):
+        for name, value in (("resolution", resolution), ("band_resolution", band_resolution)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number of radians, got {value!r}")
+        for name, value in (("margin", margin), ("scene_band", scene_band), ("self_margin", self_margin),
+                            ("self_band", self_band)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
+        self.device, self.dtype = torch.device(device), dtype
+        prims = obstacles if isinstance(obstacles, Primitives) else Primitives.from_scene(list(obstacles))
+        self.scene = prepare_scene(prims.to(self.device, dtype), dtype, self.device)
+        self.spheres, self.self_spheres = load_collision_spheres(), load_self_collision_spheres()
+        self.verifier = verifier
+        self.resolution, self.band_resolution = float(resolution), float(band_resolution)
+        self.margin, self.scene_band, self.self_margin, self.self_band = margin, scene_band, self_margin, self_band
+        self._counts = dict(calls=0, configs=0, bullet_configs=0)
+        self._times = dict(spheres=0.0, bullet=0.0)
+
+    @staticmethod
+    def _configs(q) -> np.ndarray:
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        if q.ndim != 2 or q.shape[0] < 1 or q.shape[1] != 7 or not np.isfinite(q).all():
+            raise ValueError(f"configurations must be a finite (N ≥ 1, 7) array, got shape {q.shape}")
+        return q
+
+    def _spheres(self, q: np.ndarray, margin: float, early_exit: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(collision (N,), unsure (N,)) by the spheres; unsure = scene clearance < ``margin`` or self distance
+        < self_margin, not a collision (scene first; self only when the scene leaves something to decide)."""
+        t = time.perf_counter()
+        self._counts["configs"] += len(q)
+        qt = torch.from_numpy(q).to(self.device, self.dtype)
+        clear = config_clearance(qt, self.scene, self.spheres)
+        hit = clear < -self.scene_band
+        if early_exit and bool(hit.any()):
+            out = np.ones(len(q), bool), np.zeros(len(q), bool)
+        else:
+            gap = self.self_spheres.self_distance(qt)
+            hit = hit | (gap < -self.self_band)
+            out = hit.cpu().numpy(), (~hit & ((clear < margin) | (gap < self.self_margin))).cpu().numpy()
+        self._times["spheres"] += time.perf_counter() - t
+        return out
+
+    def _bullet(self, q: np.ndarray, early_exit: bool) -> np.ndarray:
+        """(N,) bool pybullet collision (scene or filtered self contact) of configurations q (N, 7)."""
+        out = np.ones(len(q), bool)
+        if self.verifier is None:
+            return out
+        t = time.perf_counter()
+        for s in range(0, len(q), 16):
+            check = self.verifier.check_trajectory(q[s:s + 16])
+            out[s:s + 16] = check.scene_collision | check.self_collision
+            self._counts["bullet_configs"] += len(q[s:s + 16])
+            if early_exit and out[s:s + 16].any():
+                break
+        self._times["bullet"] += time.perf_counter() - t
+        return out
+
+    def _decide(self, q: np.ndarray, early_exit: bool) -> np.ndarray:
+        """(N,) bool validity of single configurations: spheres, then pybullet for the bands."""
+        hit, unsure = self._spheres(q, 0.0, early_exit)
+        if unsure.any() and not (early_exit and hit.any()):
+            hit[unsure] = self._bullet(q[unsure], early_exit)
+        return ~hit
+
+    def valid(self, q) -> np.ndarray:
+        """(N,) bool: configuration q[n] of q (N, 7) is collision-free (scene and self)."""
+        self._counts["calls"] += 1
+        return self._decide(self._configs(q), early_exit=False)
+
+    def all_valid(self, q) -> bool:
+        """Every configuration of q (N, 7) is collision-free (stops at the first collision found)."""
+        self._counts["calls"] += 1
+        return bool(self._decide(self._configs(q), early_exit=True).all())
+
+    def path_valid(self, path, include_start: bool = False) -> bool:
+        """The piecewise-linear joint path (K, 7) is collision-free (see the class docstring). The first
+        waypoint is checked only if ``include_start`` (OMPL's convention: a motion's start is valid)."""
+        self._counts["calls"] += 1
+        full = _densify(self._configs(path), self.resolution)
+        first = 0 if include_start else 1
+        if len(full) <= 1:
+            return len(full) == first or bool(self._decide(full, early_exit=True).all())
+        hit, unsure = self._spheres(full[first:], self.margin, early_exit=True)
+        if hit.any():
+            return False
+        if not unsure.any():
+            return True
+        around = np.flatnonzero(unsure) + first
+        ends = np.unique(np.concatenate([around, around + 1]))
+        ends = ends[(ends >= 1) & (ends < len(full))]
+        fine = np.concatenate([_interpolate(full[k - 1], full[k], self.band_resolution,
+                                            include_start=k - 1 >= first) for k in ends])
+        return bool(self._decide(fine, early_exit=True).all())
+
+    def stats(self) -> dict:
+        return {**self._counts, **{f"{k}_time": v for k, v in self._times.items()}}
+
+
+def _ompl():
+    from ompl import base as ob, geometric as og, util as ou  # noqa: PLC0415  (heavy; only when planning)
+
+    return ob, og, ou
+
+
+@dataclass
+class ExpertResult:
+    """Outcome of one query. On success ``trajectory`` (H, 7) float64 equally spaced in ``times`` (H,) over
+    ``duration`` s, starting exactly at q_start and ending exactly at ``q_goal``; ``raw_path`` (the planner's
+    states) and ``path`` (after simplification) are (M, 7). On failure ``reason`` says which step failed and
+    the fields of the steps not reached are None. ``planning_time`` is the OMPL solve time (s);
+    ``timings`` the wall time (s) of every step; ``stats`` the validity / motion call counts."""
+
+    success: bool
+    planner: str
+    reason: str | None = None
+    trajectory: np.ndarray | None = None
+    times: np.ndarray | None = None
+    duration: float | None = None
+    planning_time: float | None = None
+    raw_path: np.ndarray | None = None
+    path: np.ndarray | None = None
+    q_goal: np.ndarray | None = None
+    seed: int | None = None
+    timings: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+
+
+def _state_to_numpy(state) -> np.ndarray:
+    return np.array([state[i] for i in range(7)])
+
+
+def _motion_validator_class():
+    ob = _ompl()[0]
+
+    class _Validator(ob.MotionValidator):
+        def __init__(self, si, checker: ConfigChecker):
+            super().__init__(si)
+            self.checker = checker
+            self.valid_count = self.invalid_count = 0
+
+        def checkMotion(self, s1, s2) -> bool:  # noqa: N802  (OMPL's name)
+            ok = self.checker.path_valid(np.stack([_state_to_numpy(s1), _state_to_numpy(s2)]))
+            if ok:
+                self.valid_count += 1
+            else:
+                self.invalid_count += 1
+            return ok
+
+    return _Validator
+
+
+def BatchedMotionValidator(si, checker: ConfigChecker):  # noqa: N802  (a class factory)
+    """An ``ompl.base.MotionValidator`` that checks the segment s1 → s2 (s1 assumed valid, as OMPL's
+    discrete validator does) by one :meth:`ConfigChecker.path_valid` call (one batched sphere pass).
+    It counts ``valid_count`` / ``invalid_count``; keep a Python reference while OMPL uses it."""
+    return _motion_validator_class()(si, checker)
+
+
+class GlobalExpert:
+    """OMPL joint-space expert: our sphere checker, simplification, time parametrisation, pybullet verification.
+
+    ``planner`` in PLANNERS; ``time_limit`` s of OMPL solve per query; ``validity_resolution`` (rad, max joint
+    step) of motion checks, ``band_resolution`` where pybullet decides (see :class:`ConfigChecker`),
+    ``verify_resolution`` of the final pybullet check (finer than ``validity_resolution``);
+    ``shortcut_steps`` of OMPL's ``partialShortcutPath`` after ``reduceVertices`` (0: no simplification),
+    ``smooth_bspline`` adds OMPL's ``smoothBSpline`` (smoother, ~5× the simplification cost: one validator
+    call per new state); ``max_deviation`` the corner blends of the time parametrisation; ``num_waypoints``
+    of the output; ``seed`` the default query seed; ``device`` of the sphere checks; ``planner_range``
+    the RRTConnect / AORRTC extension length (rad, L2; None: OMPL's 0.2 × the space's extent);
+    ``checker_kwargs`` go to :class:`ConfigChecker` (bands and margins).
+    """
+
+    def __init__(self, planner: str = "rrtconnect", time_limit: float = 5.0, validity_resolution: float = 0.05,
+                 band_resolution: float = 0.02, verify_resolution: float = 0.01, shortcut_steps: int = 50,
+                 smooth_bspline: bool = False, max_deviation: float = 0.1, num_waypoints: int = 50, seed: int = 0,
+                 device: str | torch.device = "cpu", planner_range: float | None = None,
+                 checker_kwargs: dict | None = None):
+        if planner not in PLANNERS:
+            raise ValueError(f"planner must be one of {PLANNERS}, got {planner!r}")
+        for name, value in (("time_limit", time_limit), ("validity_resolution", validity_resolution),
+                            ("planner_range", 1.0 if planner_range is None else planner_range)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        for name, value in (("band_resolution", band_resolution), ("verify_resolution", verify_resolution)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= validity_resolution:
+                raise ValueError(f"{name} must be in (0, validity_resolution = {validity_resolution}], got {value!r}")
+        if verify_resolution >= validity_resolution:
+            raise ValueError(f"verify_resolution must be finer than validity_resolution = {validity_resolution}, "
+                             f"got {verify_resolution!r}")
+        if not (isinstance(max_deviation, (int, float)) and math.isfinite(max_deviation) and max_deviation >= 0):
+            raise ValueError(f"max_deviation must be a finite number ≥ 0, got {max_deviation!r}")
+        for name, value, low in (("num_waypoints", num_waypoints, 2), ("shortcut_steps", shortcut_steps, 0)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an int ≥ {low}, got {value!r}")
+        self.planner, self.time_limit = planner, float(time_limit)
+        self.validity_resolution, self.band_resolution = float(validity_resolution), float(band_resolution)
+        self.verify_resolution = float(verify_resolution)
+        self.shortcut_steps, self.smooth_bspline = shortcut_steps, bool(smooth_bspline)
+        self.max_deviation, self.num_waypoints = float(max_deviation), num_waypoints
+        self.seed, self.device = self._check_seed(seed), torch.device(device)
+        self.planner_range = None if planner_range is None else float(planner_range)
+        self.checker_kwargs = dict(checker_kwargs or {})
+        self.last_result: ExpertResult | None = None
+        self._verifier: BulletVerifier | None = None
+
+    @staticmethod
+    def _check_seed(seed) -> int:
+        if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        return int(seed)
+
+    @property
+    def verifier(self) -> BulletVerifier:
+        """The pybullet verifier shared by the checker's fallback and the final verification."""
+        if self._verifier is None:
+            self._verifier = BulletVerifier()
+        return self._verifier
+
+    def close(self) -> None:
+        """Release the pybullet client (a later query opens a new one)."""
+        if self._verifier is not None:
+            self._verifier.close()
+            self._verifier = None
+
+    def __enter__(self) -> "GlobalExpert":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ queries
+    def plan(self, query, seed: int | None = None) -> ExpertResult | None:
+        """The verified result of :meth:`solve`, or None on failure (see :attr:`last_result` for the reason)."""
+        result = self.solve(query, seed)
+        return result if result.success else None
+
+    def solve(self, query, seed: int | None = None) -> ExpertResult:
+        """Plan ``query``: a :class:`PlanningProblem` or a tuple (obstacles, q_start, q_goal). An unsolvable
+        query gives ``success`` False with a ``reason``; bad input raises ValueError."""
+        obstacles, q_start, q_goal, goal_pose = self._unpack(query)
+        seed = self.seed if seed is None else self._check_seed(seed)
+        t_total = time.perf_counter()
+        result = ExpertResult(success=False, planner=self.planner, seed=seed)
+        self.verifier.set_scene(obstacles)
+        checker = ConfigChecker(obstacles, verifier=self.verifier, device=self.device,
+                                resolution=self.validity_resolution, band_resolution=self.band_resolution,
+                                **self.checker_kwargs)
+        try:
+            self._run(result, checker, q_start, q_goal, goal_pose, seed)
+        finally:
+            result.timings["total"] = time.perf_counter() - t_total
+            result.stats.update(checker.stats())
+            self.last_result = result
+        return result
+
+    def _unpack(self, query):
+        if isinstance(query, PlanningProblem):
+            return query.obstacles, query.q_start, query.q_goal, query.goal_pose
+        if isinstance(query, (tuple, list)) and len(query) == 3:
+            obstacles, q_start, q_goal = query
+            q_start, q_goal = (np.asarray(torch.as_tensor(q).detach().cpu(), dtype=np.float64)
+                               for q in (q_start, q_goal))
+            for name, q in (("q_start", q_start), ("q_goal", q_goal)):
+                if q.shape != (7,) or not np.isfinite(q).all():
+                    raise ValueError(f"{name} must be a finite (7,) configuration, got shape {q.shape}")
+            return list(obstacles), q_start, q_goal, None
+        raise ValueError("query must be a PlanningProblem or a tuple (obstacles, q_start, q_goal)")
+
+    def _run(self, result: ExpertResult, checker: ConfigChecker, q_start, q_goal, goal_pose, seed: int) -> None:
+        if q_goal is None:
+            t = time.perf_counter()
+            q_goal = self._goal_from_ik(checker, q_start, goal_pose, seed)
+            result.timings["ik"] = time.perf_counter() - t
+            if q_goal is None:
+                result.reason = "no collision-free IK solution for the goal pose"
+                return
+        result.q_goal = q_goal
+        limits = JOINT_LIMITS.numpy()
+        for name, q in (("q_start", q_start), ("q_goal", q_goal)):
+            if ((q < limits[:, 0]) | (q > limits[:, 1])).any():
+                result.reason = f"{name} is outside the joint limits"
+                return
+            if not checker.all_valid(q[None]):
+                result.reason = f"{name} is in collision"
+                return
+        status = self._ompl_plan(result, checker, q_start, q_goal, seed)
+        if result.path is None:
+            result.reason = f"no exact solution within {self.time_limit:g} s ({status})"
+            return
+        self._time_and_verify(result, result.path)
+
+    def _goal_from_ik(self, checker: ConfigChecker, q_start, goal_pose, seed: int):
+        target = torch.as_tensor(goal_pose, dtype=torch.float64)
+        ik = solve_ik(target, num_solutions=1, reference=torch.as_tensor(q_start),
+                      collision_fn=lambda q: torch.from_numpy(~checker.valid(q.double().cpu().numpy())),
+                      seed=seed)
+        if not bool(ik.valid[0, 0]):
+            return None
+        return ik.q[0, 0].double().numpy().copy()
+
+    def _ompl_plan(self, result: ExpertResult, checker: ConfigChecker, q_start, q_goal, seed: int) -> str:
+        """OMPL set-up, solve and simplification; fills raw_path / path on success, returns the status."""
+        ob, og, ou = _ompl()
+        timings, stats = result.timings, result.stats
+        level = ou.getLogLevel()
+        ou.setLogLevel(ou.LOG_NONE)  # silences "Random number generation already started" (see module doc)
+        try:
+            t = time.perf_counter()
+            ou.RNG.setSeed(seed % (2**31 - 2) + 1)  # OMPL ignores seed 0
+            space = ob.RealVectorStateSpace(7)
+            bounds = ob.RealVectorBounds(7)
+            lo = np.minimum(JOINT_LIMITS[:, 0].numpy() + BOUNDS_MARGIN, np.minimum(q_start, q_goal))
+            hi = np.maximum(JOINT_LIMITS[:, 1].numpy() - BOUNDS_MARGIN, np.maximum(q_start, q_goal))
+            for i in range(7):
+                bounds.setLow(i, float(lo[i]))
+                bounds.setHigh(i, float(hi[i]))
+            space.setBounds(bounds)
+            ss = og.SimpleSetup(space)
+            si = ss.getSpaceInformation()
+            ss.setStateValidityChecker(lambda state: checker.all_valid(_state_to_numpy(state)[None]))
+            validator = BatchedMotionValidator(si, checker)
+            si.setMotionValidator(validator)
+            start, goal = si.allocState(), si.allocState()
+            for i in range(7):
+                start[i], goal[i] = float(q_start[i]), float(q_goal[i])
+            ss.setStartAndGoalStates(start, goal)
+            planner = {"rrtconnect": og.RRTConnect, "bitstar": og.BITstar, "aorrtc": og.AORRTC}[self.planner](si)
+            if self.planner == "bitstar":
+                planner.setStopOnSolnImprovement(True)  # else BIT* keeps improving until the time limit
+            elif self.planner_range is not None:
+                planner.setRange(self.planner_range)
+            ss.setPlanner(planner)  # before setup(): the other order segfaults in these bindings
+            ss.setup()
+            ptc = ob.plannerOrTerminationCondition(ob.timedPlannerTerminationCondition(self.time_limit),
+                                                   ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
+            timings["setup"] = time.perf_counter() - t
+            t = time.perf_counter()
+            status = ss.solve(ptc).asString()
+            result.planning_time = timings["plan"] = time.perf_counter() - t
+            stats.update(plan_motions=validator.valid_count + validator.invalid_count,
+                         plan_invalid_motions=validator.invalid_count, plan_checker_calls=checker.stats()["calls"])
+            if not ss.haveExactSolutionPath():
+                return status
+            path = ss.getSolutionPath()
+            raw = np.stack([_state_to_numpy(s) for s in path.getStates()])
+            t = time.perf_counter()
+            if self.shortcut_steps:
+                simplifier = og.PathSimplifier(si)
+                simplifier.reduceVertices(path)
+                simplifier.partialShortcutPath(path, self.shortcut_steps, max(1, self.shortcut_steps // 4))
+                if self.smooth_bspline:
+                    simplifier.smoothBSpline(path)
+            timings["simplify"] = time.perf_counter() - t
+            stats["simplify_motions"] = validator.valid_count + validator.invalid_count - stats["plan_motions"]
+            simplified = np.stack([_state_to_numpy(s) for s in path.getStates()])
+            ss.clear()
+        finally:
+            ou.setLogLevel(level)
+        raw[0], raw[-1], simplified[0], simplified[-1] = q_start, q_goal, q_start, q_goal
+        result.raw_path, result.path = raw, simplified
+        return status
+
+    def _time_and_verify(self, result: ExpertResult, path: np.ndarray) -> None:
+        """Time ``path``, resample it and verify it with pybullet: blends of max_deviation, then a quarter of
+        it, then sharp corners (the samples' polyline is then the path itself); the first that passes wins."""
+        timings = result.timings
+        deviations = [self.max_deviation, self.max_deviation / 4, 0.0] if self.max_deviation > 0 else [0.0]
+        timings["retime"] = timings["verify"] = 0.0
+        for attempt, deviation in enumerate(deviations):
+            t = time.perf_counter()
+            timed = time_parametrize(path, max_deviation=deviation).aligned(self.num_waypoints - 1)
+            traj, times = timed.resample(self.num_waypoints)
+            timings["retime"] += time.perf_counter() - t
+            t = time.perf_counter()
+            check = self.verifier.check_trajectory(traj, resolution=self.verify_resolution)
+            timings["verify"] += time.perf_counter() - t
+            result.stats["retime_attempts"] = attempt + 1
+            if not check.physical_violation:
+                result.trajectory, result.times, result.duration = traj, times, float(times[-1])
+                result.success = True
+                return
+        what = [name for name, bad in (("scene collision", check.in_collision),
+                                       ("self collision", check.in_self_collision),
+                                       ("joint limit violation", check.violates_joint_limits)) if bad]
+        result.reason = f"pybullet verification failed: {', '.join(what)}"

@@ -1,0 +1,191 @@
+"""The global expert: verified, limit-respecting 50-step trajectories on sampled problems of every family,
+failures reported (never returned as successes), determinism, every planner, and the batched checker."""
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from raft_gym.experts import ConfigChecker, GlobalExpert
+from raft_gym.experts.global_expert import BatchedMotionValidator, _ompl
+from raft_gym.problems import sample_problem
+from raft_gym.robot import ACCELERATION_LIMITS, JOINT_LIMITS, VELOCITY_LIMITS, fk
+from raft_gym.scene.primitives import Cuboid
+from raft_gym.sim.verifier import BulletVerifier
+
+# (scene type, problem type, seed): problems that the default expert solves in well under a second
+FAMILY_PROBLEMS = [("tabletop", "task_oriented", 1), ("cubby", "neutral_goal", 0),
+                   ("merged_cubby", "task_oriented", 3), ("dresser", "neutral_start", 1)]
+VERIFY_RESOLUTION = 0.005  # finer than the expert's 0.05 (coarse) / 0.02 (band) / 0.01 (its own verification)
+
+
+@pytest.fixture(scope="module")
+def expert():
+    ex = GlobalExpert("rrtconnect", time_limit=5.0)
+    yield ex
+    ex.close()
+
+
+@pytest.fixture(scope="module")
+def problems():
+    return {key: sample_problem(*key) for key in FAMILY_PROBLEMS + [("cubby", "task_oriented", 0)]}
+
+
+def assert_valid_demo(result, problem, q_goal=None):
+    q_goal = problem.q_goal if q_goal is None else q_goal
+    traj, times = result.trajectory, result.times
+    assert result.success and result.reason is None
+    assert traj.shape == (50, 7) and traj.dtype == np.float64 and times.shape == (50,)
+    np.testing.assert_array_equal(traj[0], problem.q_start)
+    np.testing.assert_array_equal(traj[-1], q_goal)
+    assert times[0] == 0 and result.duration == times[-1] > 0
+    np.testing.assert_allclose(np.diff(times), times[-1] / 49, rtol=1e-9)
+    lim = JOINT_LIMITS.numpy()
+    assert ((traj >= lim[:, 0]) & (traj <= lim[:, 1])).all()
+    dt = times[1]
+    # finite differences of samples of q(t) are bounded by max |q̇|, max |q̈| (mean value theorem)
+    assert (np.abs(np.diff(traj, axis=0)) / dt <= VELOCITY_LIMITS.numpy() * (1 + 1e-9)).all()
+    assert (np.abs(np.diff(traj, 2, axis=0)) / dt**2 <= ACCELERATION_LIMITS.numpy() * (1 + 1e-9)).all()
+    with BulletVerifier(problem.obstacles) as verifier:
+        check = verifier.check_trajectory(traj, resolution=VERIFY_RESOLUTION)
+    assert not check.physical_violation, (check.in_collision, check.in_self_collision, check.max_collision_depth)
+
+
+@pytest.mark.parametrize("key", FAMILY_PROBLEMS, ids=lambda k: f"{k[0]}-{k[1]}-{k[2]}")
+def test_expert_demo_per_family(expert, problems, key):
+    problem = problems[key]
+    result = expert.plan(problem)
+    assert result is not None, expert.last_result.reason
+    assert_valid_demo(result, problem)
+    assert result.planner == "rrtconnect" and result.planning_time > 0
+    np.testing.assert_array_equal(result.raw_path[[0, -1]], [problem.q_start, problem.q_goal])
+    np.testing.assert_array_equal(result.path[[0, -1]], [problem.q_start, problem.q_goal])
+    assert result.stats["plan_motions"] >= 1 and result.timings["total"] >= result.planning_time
+
+
+def test_goal_inside_obstacle_is_reported(expert, problems):
+    problem = problems[("cubby", "neutral_goal", 0)]
+    hand = fk(torch.as_tensor(problem.q_goal), frame="panda_hand")[:3, 3].numpy()
+    blocked = dataclasses.replace(problem, obstacles=problem.obstacles + [Cuboid(hand, [0.05, 0.05, 0.05])])
+    assert ConfigChecker(blocked.obstacles).valid(problem.q_start[None])[0]
+    assert expert.plan(blocked) is None
+    assert expert.last_result.success is False and expert.last_result.reason == "q_goal is in collision"
+    assert expert.last_result.trajectory is None
+
+
+def test_impossible_time_limit_is_reported(problems):
+    with GlobalExpert(time_limit=1e-6) as ex:
+        assert ex.plan(problems[("cubby", "task_oriented", 0)]) is None
+        assert ex.last_result.reason.startswith("no exact solution within 1e-06 s")
+        assert ex.last_result.raw_path is None and ex.last_result.trajectory is None
+
+
+def test_same_seed_same_trajectory(expert, problems):
+    problem = problems[("cubby", "task_oriented", 0)]
+    a, b = expert.solve(problem, seed=3), expert.solve(problem, seed=3)
+    assert a.success and b.success
+    np.testing.assert_array_equal(a.raw_path, b.raw_path)
+    np.testing.assert_array_equal(a.trajectory, b.trajectory)
+    with GlobalExpert(time_limit=5.0, seed=3) as other:
+        c = other.solve(problem)
+    np.testing.assert_array_equal(a.trajectory, c.trajectory)
+    d = expert.solve(problem, seed=4)
+    assert d.raw_path.shape != a.raw_path.shape or not np.array_equal(d.raw_path, a.raw_path)
+
+
+@pytest.mark.parametrize("planner", ["bitstar", "aorrtc"])
+def test_every_planner(problems, planner):
+    problem = problems[("tabletop", "task_oriented", 1)]
+    with GlobalExpert(planner, time_limit=5.0) as ex:
+        result = ex.plan(problem)
+        assert result is not None, ex.last_result.reason
+    assert result.planner == planner
+    assert_valid_demo(result, problem)
+
+
+def test_goal_from_ik_and_tuple_query(expert, problems):
+    problem = problems[("merged_cubby", "task_oriented", 3)]
+    result = expert.plan(dataclasses.replace(problem, q_goal=None))
+    assert result is not None, expert.last_result.reason
+    pose = fk(torch.as_tensor(result.q_goal)).numpy()
+    assert np.linalg.norm(pose[:3, 3] - problem.goal_pose[:3, 3]) < 1e-3
+    assert_valid_demo(result, problem, q_goal=result.q_goal)
+    # IK picks the collision-free solution nearest q_start: no farther than the sampler's own goal
+    assert np.linalg.norm(result.q_goal - problem.q_start) <= np.linalg.norm(problem.q_goal - problem.q_start) + 1e-9
+    tup = expert.plan((problem.obstacles, torch.as_tensor(problem.q_start), problem.q_goal))
+    assert tup is not None
+    assert_valid_demo(tup, problem)
+
+
+def test_checker_against_pybullet(problems):
+    problem = problems[("cubby", "task_oriented", 0)]
+    rng = np.random.default_rng(0)
+    lim = JOINT_LIMITS.numpy()
+    q = np.concatenate([lim[:, 0] + (lim[:, 1] - lim[:, 0]) * rng.random((200, 7)),
+                        problem.q_start + rng.normal(scale=0.05, size=(200, 7))])
+    q = np.clip(q, lim[:, 0], lim[:, 1])
+    with BulletVerifier(problem.obstacles) as verifier:
+        check = verifier.check_trajectory(q)
+        truth = ~(check.scene_collision | check.self_collision)
+        checker = ConfigChecker(problem.obstacles, verifier=verifier)
+        valid = checker.valid(q)
+        assert checker.all_valid(q[valid]) and not checker.all_valid(q)
+    # the scene spheres are conservative: free by the checker ⇒ no pybullet scene contact
+    assert not (valid & check.scene_collision).any()
+    assert (valid == truth).mean() >= 0.98
+    strict = ConfigChecker(problem.obstacles).valid(q)  # no pybullet: unsure counts as collision
+    assert not (strict & ~valid).any()
+    assert ConfigChecker(problem.obstacles, dtype=torch.float64, verifier=None).valid(q).tolist() == strict.tolist()
+
+
+def test_path_valid_and_batched_motion_validator(problems):
+    problem = problems[("cubby", "task_oriented", 0)]
+    with BulletVerifier(problem.obstacles) as verifier:
+        checker = ConfigChecker(problem.obstacles, verifier=verifier, resolution=0.05)
+        rng = np.random.default_rng(1)
+        lim = JOINT_LIMITS.numpy()
+        q = lim[:, 0] + (lim[:, 1] - lim[:, 0]) * rng.random((100, 7))
+        ok = checker.valid(q)
+        free, hit = q[ok][0], q[~ok][0]
+        assert not checker.path_valid(np.stack([free, hit]))
+        assert checker.path_valid(np.stack([hit, hit]), include_start=False) is False  # the end is checked
+        assert not checker.path_valid(np.stack([hit, problem.q_start]), include_start=True)
+        # the motion validator checks a whole segment in one batched call
+        ob, og, _ = _ompl()
+        space = ob.RealVectorStateSpace(7)
+        bounds = ob.RealVectorBounds(7)
+        bounds.setLow(-4.0)
+        bounds.setHigh(4.0)
+        space.setBounds(bounds)
+        si = ob.SpaceInformation(space)
+        validator = BatchedMotionValidator(si, checker)
+        a, b = si.allocState(), si.allocState()
+        goal = problem.q_start + np.array([0.3, -0.2, 0.1, 0.0, 0.2, 0.1, -0.4])
+        for i in range(7):
+            a[i], b[i] = float(problem.q_start[i]), float(goal[i])
+        before = checker.stats()
+        result = validator.checkMotion(a, b)
+        after = checker.stats()
+        assert after["calls"] - before["calls"] == 1
+        n = math.ceil(0.4 / 0.05)
+        assert after["configs"] - before["configs"] >= n  # n coarse samples (+ band re-samples)
+        assert result == checker.path_valid(np.stack([problem.q_start, goal]))
+        assert validator.valid_count + validator.invalid_count == 1
+
+
+def test_bad_input_raises(expert):
+    with pytest.raises(ValueError, match="planner"):
+        GlobalExpert("aitstar")
+    with pytest.raises(ValueError, match="verify_resolution"):
+        GlobalExpert(validity_resolution=0.05, verify_resolution=0.05)
+    with pytest.raises(ValueError, match="time_limit"):
+        GlobalExpert(time_limit=0)
+    with pytest.raises(ValueError, match="seed"):
+        GlobalExpert(seed=-1)
+    with pytest.raises(ValueError, match="query"):
+        expert.plan("tabletop")
+    with pytest.raises(ValueError, match="q_start"):
+        expert.plan(([], np.zeros(6), np.zeros(7)))
+    with pytest.raises(ValueError, match="configurations"):
+        ConfigChecker([]).valid(np.zeros((3, 6)))
