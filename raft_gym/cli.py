@@ -2,6 +2,9 @@
 
     raft-gym demo     FK, multi-solution IK, spline and clearance of a sample problem, as a table
     raft-gym bench    speed of the geometry kernels (FK, Jacobian, signed distance, pybullet, IK)
+    raft-gym generate global-expert demonstrations in resumable HDF5 shards (multi-process)
+    raft-gym merge    concatenate the shards of a generate run into one HDF5 file
+    raft-gym make-split  build, checksum and register a frozen benchmark split
 
 Later subcommands (generate, pretrain, finetune, evaluate) are added by the modules that implement them.
 """
@@ -32,6 +35,61 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from raft_gym.data.generate import GenerateConfig, generate
+
+    cfg = GenerateConfig(out=args.out, num_demos=args.num_demos, scene=args.scene, problem_type=args.problem_type,
+                         workers=args.workers, shard_size=args.shard_size, planner=args.planner,
+                         time_limit=args.time_limit, seed=args.seed, backend=args.backend,
+                         max_attempts=args.max_attempts, progress=not args.no_progress)
+    try:
+        manifest = generate(cfg)
+    except ImportError as e:  # the ray backend without the ray extra
+        print(f"raft-gym generate: {e}", file=sys.stderr)
+        return 2
+    counts = manifest["counts"]
+    solved = counts["solved_fraction"]
+    print(f"{counts['demos']} demos in {len(manifest['shards'])} shards under {args.out} "
+          f"(solved {'-' if solved is None else f'{100 * solved:.0f}%'} of {counts['attempts']} sampled problems, "
+          f"{counts['empty_slots']} empty slots)")
+    for scene, rate in counts["demos_per_s_per_core"].items():
+        print(f"  {scene:13s} {rate:.3f} demos/s per core" if rate else f"  {scene:13s} -")
+    return 0
+
+
+def _cmd_merge(args: argparse.Namespace) -> int:
+    from raft_gym.data.generate import merge_run
+
+    print(f"wrote {merge_run(args.dir, args.out)}")
+    return 0
+
+
+def _parse_counts(text: str) -> dict[str, int]:
+    counts = {}
+    for part in text.split(","):
+        scene, sep, n = part.partition("=")
+        if not sep or not n.strip().isdigit():
+            raise argparse.ArgumentTypeError(f"counts must look like tabletop=600,cubby=300, got {text!r}")
+        counts[scene.strip()] = int(n)
+    return counts
+
+
+def _cmd_make_split(args: argparse.Namespace) -> int:
+    from raft_gym.data.splits import DEFAULT_EXPERT, make_split, split_info
+
+    expert = {**DEFAULT_EXPERT, **({"planner": args.planner} if args.planner else {}),
+              **({"time_limit": args.time_limit} if args.time_limit else {})}
+    path = make_split(args.name, args.counts, args.seed, expert, version=args.version, root=args.root,
+                      workers=args.workers, max_attempts=args.max_attempts, work_dir=args.work_dir,
+                      progress=not args.no_progress)
+    info = split_info(args.name, args.root)
+    build = info["build"]
+    print(f"wrote {path} ({info['num_problems']} problems, version {info['version']}, sha256 {info['sha256'][:16]}…, "
+          f"{path.stat().st_size / 1e6:.2f} MB); build {build['wall_s']:.0f} s wall on {build['workers']} worker(s), "
+          f"solved {100 * build['solved_fraction']:.0f}% of {build['attempts']} sampled problems")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="raft-gym", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -50,6 +108,48 @@ def build_parser() -> argparse.ArgumentParser:
                        help="also time pytorch-kinematics' PseudoInverseIK on the same targets (slow)")
     bench.add_argument("--json", default=None, help="also write the results to this JSON file")
     bench.set_defaults(func=_cmd_bench)
+
+    from raft_gym.data.generate import BACKENDS, PROBLEM_TYPES, SCENE_TYPES
+    from raft_gym.experts.global_expert import PLANNERS
+
+    gen = sub.add_parser("generate", help="global-expert demos in resumable HDF5 shards (rerun to resume)",
+                         description="Sample problems, solve them with the global expert and write verified demos "
+                                     "as shard_KKKKK.h5 files plus manifest.json under --out. Killed and run again "
+                                     "with the same arguments, it redoes only the unfinished shards.")
+    gen.add_argument("--out", required=True, help="output directory (shards + manifest.json)")
+    gen.add_argument("--num-demos", type=int, required=True)
+    gen.add_argument("--scene", default="mixed", choices=(*SCENE_TYPES, "mixed"))
+    gen.add_argument("--problem-type", default="mixed", choices=(*PROBLEM_TYPES, "mixed"))
+    gen.add_argument("--workers", type=int, default=1, help="worker processes (one torch thread each)")
+    gen.add_argument("--shard-size", type=int, default=100, help="demos per shard")
+    gen.add_argument("--planner", default="rrtconnect", choices=PLANNERS)
+    gen.add_argument("--time-limit", type=float, default=5.0, help="OMPL seconds per problem")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--backend", default="mp", choices=BACKENDS, help="multiprocessing or ray (the ray extra)")
+    gen.add_argument("--max-attempts", type=int, default=10, help="problems tried per demo slot")
+    gen.add_argument("--no-progress", action="store_true", help="no progress bar")
+    gen.set_defaults(func=_cmd_generate)
+
+    merge = sub.add_parser("merge", help="concatenate the shards of a generate run into one HDF5 file")
+    merge.add_argument("dir", help="a raft-gym generate --out directory")
+    merge.add_argument("--out", required=True, help="merged .h5 file")
+    merge.set_defaults(func=_cmd_merge)
+
+    split = sub.add_parser("make-split", help="build, checksum and register a frozen benchmark split",
+                           description="Problems whose start and goal the global expert joins, stored as gzip JSON "
+                                       "and registered (version, sha256) in the splits index.")
+    split.add_argument("name", help="split name (global_solvable and mini have default counts)")
+    split.add_argument("--counts", type=_parse_counts, default=None, help="e.g. tabletop=600,cubby=300,...")
+    split.add_argument("--seed", type=int, default=0)
+    split.add_argument("--version", type=int, default=1)
+    split.add_argument("--workers", type=int, default=1)
+    split.add_argument("--planner", default=None, choices=PLANNERS, help="default: rrtconnect")
+    split.add_argument("--time-limit", type=float, default=None, help="OMPL seconds per problem (default 10)")
+    split.add_argument("--max-attempts", type=int, default=20, help="problems tried per slot")
+    split.add_argument("--work-dir", default=None, help="log finished slots here so a killed build resumes")
+    split.add_argument("--root", default=None, help="splits directory (default: the bundled raft_gym/data/splits)")
+    split.add_argument("--no-progress", action="store_true")
+    split.set_defaults(func=_cmd_make_split)
     return parser
 
 

@@ -1,0 +1,473 @@
+"""Sharded, multi-process, resumable demonstration generation (``raft-gym generate``).
+
+Work plan. ``num_demos`` demos are cut into ``ceil(num_demos / shard_size)`` shards of ``shard_size`` slots (the
+last one smaller). Slot j of shard k draws everything from ``numpy.random.default_rng([seed, k, j])``: its
+(scene type, problem type) from the mix, then up to ``max_attempts`` problem seeds (``integers(2**62)``). An
+attempt samples ``sample_problem(scene type, problem type, problem seed)`` and asks the global expert
+(``GlobalExpert.plan(problem, seed=problem seed)``, which returns only pybullet-verified trajectories); the
+first verified plan fills the slot, a slot whose attempts all fail stays empty (counted in the stats). Shard k's
+rows are therefore a function of (seed, k, the settings) alone — except that a plan which runs into
+``time_limit`` depends on the machine's speed.
+
+Mix ("mixed", the final set of upstream, benchmark spec §3.3): scene types tabletop 1/3, cubby 1/6, merged
+cubby 1/6, dresser 1/3; problem types task-oriented 1/2, neutral start 1/4, neutral goal 1/4 (neutral pairs are
+planned both ways upstream, so start / goal are equally frequent).
+
+Files in ``out``. Shard k is written once its slots are done, as ``shard_{k:05d}.h5``
+(:func:`raft_gym.data.hdf5.write_shard`: ``.tmp`` then rename, so a killed worker leaves no partial file), with
+its settings and per-family attempt statistics as the JSON file attribute ``raft_gym_shard``. Run again with
+the same settings (``workers`` / ``backend`` may differ), a run skips every shard file that opens and carries
+the same settings and redoes the others: no corrupt, duplicated or missing rows after any number of kills.
+``manifest.json`` (written atomically after every shard) holds the settings, the seed derivation, the shard
+list, the counts and the timings; ``demos_per_s_per_core`` per family is demos / (sampling + planning seconds)
+of that family, each worker running on one core (one torch thread).
+
+Workers: ``backend="mp"`` a spawn-context ``multiprocessing.Pool`` (``workers`` = 1 runs in this process)
+whose initialiser sets one torch thread; ``backend="ray"`` the same shard function as a ray task
+(``num_cpus=1``; ``ray.init(num_cpus=workers)`` unless ray is already initialised), needing the ``ray`` extra.
+"""
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import multiprocessing as mp
+import os
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from raft_gym import __version__
+from raft_gym.problems import PROBLEM_TYPES
+from raft_gym.scene.scenes import SCENE_TYPES
+
+__all__ = ["SCENE_MIX", "PROBLEM_MIX", "BACKENDS", "MANIFEST_NAME", "GenerateConfig", "ShardTask", "shard_tasks",
+           "shard_path", "run_shard", "read_shard_summary", "generate", "merge_run", "worker_pool", "write_json_atomic"]
+
+SCENE_MIX = {"tabletop": 1 / 3, "cubby": 1 / 6, "merged_cubby": 1 / 6, "dresser": 1 / 3}
+PROBLEM_MIX = {"task_oriented": 1 / 2, "neutral_start": 1 / 4, "neutral_goal": 1 / 4}
+BACKENDS = ("mp", "ray")
+MANIFEST_NAME = "manifest.json"
+SHARD_ATTR = "raft_gym_shard"
+RAY_MISSING = "backend 'ray' needs the optional ray extra, which is not installed: pip install 'raft-gym[ray]'"
+SHORT = {"tabletop": "tab", "cubby": "cub", "merged_cubby": "mcub", "dresser": "dre"}
+
+
+def _int(name: str, value, minimum: int) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """Settings of a generation run (validated; ValueError naming the bad one). ``scene`` / ``problem_type``:
+    a type or "mixed"; ``planner`` / ``time_limit`` (s) go to the GlobalExpert."""
+
+    out: str
+    num_demos: int
+    scene: str = "mixed"
+    problem_type: str = "mixed"
+    workers: int = 1
+    shard_size: int = 100
+    planner: str = "rrtconnect"
+    time_limit: float = 5.0
+    seed: int = 0
+    backend: str = "mp"
+    max_attempts: int = 10
+    progress: bool = True
+
+    def __post_init__(self):
+        object.__setattr__(self, "out", os.fspath(self.out))
+        for name, lo in (("num_demos", 1), ("workers", 1), ("shard_size", 1), ("seed", 0), ("max_attempts", 1)):
+            object.__setattr__(self, name, _int(name, getattr(self, name), lo))
+        from raft_gym.experts.global_expert import PLANNERS
+
+        for name, value, allowed in (("scene", self.scene, (*SCENE_TYPES, "mixed")),
+                                     ("problem_type", self.problem_type, (*PROBLEM_TYPES, "mixed")),
+                                     ("planner", self.planner, PLANNERS), ("backend", self.backend, BACKENDS)):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+        t = self.time_limit
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and t > 0):
+            raise ValueError(f"time_limit must be a positive number of seconds, got {t!r}")
+        object.__setattr__(self, "time_limit", float(t))
+
+    def fingerprint(self) -> dict:
+        """The settings that decide the rows (everything but ``out``, ``workers``, ``backend``, ``progress``)."""
+        skip = {"out", "workers", "backend", "progress"}
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """One shard's work: slots ``[0, num_slots)`` of shard ``index`` (picklable; sent to workers)."""
+
+    index: int
+    num_slots: int
+    path: str
+    settings: dict  # GenerateConfig.fingerprint()
+
+
+def shard_path(out: str | os.PathLike, index: int) -> str:
+    return os.path.join(os.fspath(out), f"shard_{index:05d}.h5")
+
+
+def shard_tasks(cfg: GenerateConfig) -> list[ShardTask]:
+    n = math.ceil(cfg.num_demos / cfg.shard_size)
+    return [ShardTask(k, min(cfg.shard_size, cfg.num_demos - k * cfg.shard_size), shard_path(cfg.out, k),
+                      cfg.fingerprint()) for k in range(n)]
+
+
+def _draw(rng: np.random.Generator, choice: str, mix: dict) -> str:
+    names = list(mix)
+    return names[int(rng.choice(len(names), p=list(mix.values())))] if choice == "mixed" else choice
+
+
+# ---------------------------------------------------------------------------------------------- workers
+_WORKER: dict = {"events": None, "experts": {}}
+
+
+def _init_worker(events=None) -> None:
+    """Worker initialiser: one torch thread, the optional progress queue."""
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER["events"] = events
+
+
+def _expert(planner: str, time_limit: float):
+    """This process's GlobalExpert for (planner, time_limit), created on first use."""
+    key = (os.getpid(), planner, time_limit)
+    if key not in _WORKER["experts"]:
+        from raft_gym.experts.global_expert import GlobalExpert
+
+        _WORKER["experts"] = {k: v for k, v in _WORKER["experts"].items() if k[0] == os.getpid()}
+        _WORKER["experts"][key] = GlobalExpert(planner=planner, time_limit=time_limit)
+    return _WORKER["experts"][key]
+
+
+def _empty_stats() -> dict:
+    return {"attempts": 0, "demos": 0, "sample_s": 0.0, "plan_s": 0.0, "failures": {}}
+
+
+def run_shard(task: ShardTask) -> dict:
+    """Fill the slots of ``task`` (module docstring), write the shard atomically and return its summary
+    (the ``raft_gym_shard`` attribute: index, settings, slots, demos, empty slots, per-family stats, wall_s)."""
+    from raft_gym.data.hdf5 import DemoRecord, write_shard
+    from raft_gym.problems import sample_problem
+
+    s = task.settings
+    expert = _expert(s["planner"], s["time_limit"])
+    t0 = time.perf_counter()
+    stats: dict = {}
+    records, empty = [], []
+    for j in range(task.num_slots):
+        rng = np.random.default_rng([s["seed"], task.index, j])
+        scene, kind = _draw(rng, s["scene"], SCENE_MIX), _draw(rng, s["problem_type"], PROBLEM_MIX)
+        st = stats.setdefault(scene, {}).setdefault(kind, _empty_stats())
+        for _ in range(s["max_attempts"]):
+            seed = int(rng.integers(2**62))
+            st["attempts"] += 1
+            t = time.perf_counter()
+            try:
+                problem = sample_problem(scene, kind, seed)
+            except RuntimeError:
+                problem, reason = None, "sampling: no valid problem in the scenes tried"
+            st["sample_s"] += time.perf_counter() - t
+            result = None
+            if problem is not None:
+                t = time.perf_counter()
+                result = expert.plan(problem, seed=seed)
+                st["plan_s"] += time.perf_counter() - t
+                reason = None if result is not None else (expert.last_result.reason or "expert failed")
+            if _WORKER["events"] is not None:
+                _WORKER["events"].put((scene, kind, result is not None))
+            if result is not None:
+                st["demos"] += 1
+                records.append(DemoRecord.from_problem(problem, result.trajectory, expert="global",
+                                                       planning_time=float(result.planning_time)))
+                break
+            st["failures"][reason] = st["failures"].get(reason, 0) + 1
+        else:
+            empty.append(j)
+    summary = {"index": task.index, "settings": s, "slots": task.num_slots, "demos": len(records),
+               "empty_slots": empty, "stats": stats, "wall_s": time.perf_counter() - t0}
+    write_shard(task.path, records, attrs={SHARD_ATTR: json.dumps(summary)})
+    return summary
+
+
+def _ray_shard(task: ShardTask) -> dict:
+    _init_worker(None)
+    return run_shard(task)
+
+
+def read_shard_summary(path: str, settings: dict) -> dict | None:
+    """The summary of the finished shard at ``path``, None if there is none yet; ValueError if the file is not
+    a shard of a run with these settings (shards are renamed into place complete, so a killed run leaves none
+    half written)."""
+    from raft_gym.data.hdf5 import DatasetReader
+
+    if not os.path.exists(path):
+        return None
+    try:
+        reader = DatasetReader(path)
+        summary = json.loads(reader.attrs[SHARD_ATTR])
+    except (ValueError, KeyError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path} is not a finished raft-gym generate shard ({type(e).__name__}: {e}); remove it "
+                         f"or use another --out directory") from None
+    if summary.get("settings") != settings:
+        raise ValueError(f"{path} was written with settings {summary.get('settings')}, this run has {settings}; "
+                         f"use another --out directory")
+    if len(reader) != summary["demos"]:
+        raise ValueError(f"{path} holds {len(reader)} demos, its summary says {summary['demos']}")
+    return summary
+
+
+@contextmanager
+def worker_pool(workers: int, initializer, initargs=()):
+    """A spawn-context Pool of ``workers`` processes started with OMP_NUM_THREADS=1 and passive OpenMP
+    waiting (torch in a child reads them at import; spinning OpenMP threads slow shared cores down)."""
+    saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
+    os.environ.update(OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
+    try:
+        pool = mp.get_context("spawn").Pool(workers, initializer=initializer, initargs=initargs)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    with pool:
+        yield pool
+
+
+def write_json_atomic(path: str | os.PathLike, data) -> None:
+    """Write ``data`` as indented JSON to ``path`` via ``<path>.tmp`` + fsync + rename."""
+    path = os.fspath(path)
+    with open(path + ".tmp", "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=1, allow_nan=False)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(path + ".tmp", path)
+
+
+# ---------------------------------------------------------------------------------------------- the run
+class _Progress:
+    """tqdm bar over demos with per-family counts and the success rate of attempts."""
+
+    def __init__(self, cfg: GenerateConfig, done: list[dict]):
+        from tqdm import tqdm
+
+        self.demos = {f: 0 for f in SCENE_TYPES}
+        self.attempts = self.ok = 0
+        for summary in done:
+            for scene, kinds in summary["stats"].items():
+                self.demos[scene] += sum(v["demos"] for v in kinds.values())
+        self.bar = tqdm(total=cfg.num_demos, initial=sum(self.demos.values()), unit="demo", dynamic_ncols=True,
+                        disable=not cfg.progress, desc="generate", smoothing=0.05)
+        self._postfix()
+
+    def _postfix(self) -> None:
+        rate = f"{100 * self.ok / self.attempts:.0f}%" if self.attempts else "-"
+        self.bar.set_postfix_str(" ".join(f"{SHORT[f]}={n}" for f, n in self.demos.items()) + f" solved={rate}",
+                                 refresh=False)
+
+    def event(self, scene: str, ok: bool) -> None:
+        self.attempts += 1
+        self.ok += ok
+        self.demos[scene] += ok
+        self._postfix()
+        self.bar.update(int(ok))
+
+    def shard(self, summary: dict, live: bool) -> None:
+        """A finished shard; without live events (ray) its counts arrive here at once."""
+        if not live:
+            for scene, kinds in summary["stats"].items():
+                for v in kinds.values():
+                    self.attempts += v["attempts"]
+                    self.ok += v["demos"]
+                    self.demos[scene] += v["demos"]
+                    self.bar.update(v["demos"])
+        self._postfix()
+        self.bar.refresh()
+
+    def finish(self, summaries: list[dict]) -> None:
+        """Final counts from the shard summaries (live events may still be in flight), then close."""
+        self.demos = {f: 0 for f in SCENE_TYPES}
+        for summary in summaries:
+            for scene, kinds in summary["stats"].items():
+                self.demos[scene] += sum(v["demos"] for v in kinds.values())
+        self.bar.n = sum(self.demos.values())
+        self._postfix()
+        self.bar.refresh()
+        self.bar.close()
+
+
+def _totals(summaries: list[dict]) -> dict:
+    by_family: dict = {}
+    for summary in summaries:
+        for scene, kinds in summary["stats"].items():
+            for kind, v in kinds.items():
+                acc = by_family.setdefault(scene, {}).setdefault(kind, _empty_stats())
+                for key in ("attempts", "demos", "sample_s", "plan_s"):
+                    acc[key] += v[key]
+                for reason, n in v["failures"].items():
+                    acc["failures"][reason] = acc["failures"].get(reason, 0) + n
+    per_core, solved = {}, {}
+    for scene, kinds in by_family.items():
+        demos = sum(v["demos"] for v in kinds.values())
+        busy = sum(v["sample_s"] + v["plan_s"] for v in kinds.values())
+        attempts = sum(v["attempts"] for v in kinds.values())
+        per_core[scene] = demos / busy if busy > 0 else None
+        solved[scene] = demos / attempts if attempts else None
+    attempts = sum(v["attempts"] for k in by_family.values() for v in k.values())
+    demos = sum(s["demos"] for s in summaries)
+    return {"demos": demos, "attempts": attempts, "solved_fraction": demos / attempts if attempts else None,
+            "empty_slots": sum(len(s["empty_slots"]) for s in summaries), "solved_fraction_by_family": solved,
+            "demos_per_s_per_core": per_core, "by_family": by_family}
+
+
+def _manifest(cfg, tasks, summaries: dict, runs: list, status: str) -> dict:
+    shards = [{"index": t.index, "file": os.path.basename(t.path), "slots": t.num_slots,
+               "status": "done" if t.index in summaries else "pending",
+               **({"demos": summaries[t.index]["demos"], "wall_s": summaries[t.index]["wall_s"]}
+                  if t.index in summaries else {})} for t in tasks]
+    return {"format": "raft_gym.generate_manifest", "version": 1, "creator": f"raft_gym {__version__}",
+            "status": status, "args": asdict(cfg), "settings": cfg.fingerprint(),
+            "seeds": {"seed": cfg.seed, "derivation": "slot j of shard k draws from numpy default_rng([seed, k, j]): "
+                      "scene type, problem type, then one integers(2**62) problem seed per attempt"},
+            "shards": shards, "counts": _totals([summaries[k] for k in sorted(summaries)]), "runs": runs}
+
+
+def _load_runs(path: str, settings: dict) -> list:
+    if not os.path.exists(path):
+        return []
+    try:
+        with open(path, encoding="utf-8") as f:
+            old = json.load(f)
+    except (OSError, json.JSONDecodeError):
+        return []
+    if old.get("settings") != settings:
+        raise ValueError(f"{path} belongs to a run with settings {old.get('settings')}, this run has {settings}; "
+                         f"use another --out directory")
+    return list(old.get("runs", []))
+
+
+def _run_tasks(cfg: GenerateConfig, todo: list[ShardTask], progress: _Progress, on_done) -> None:
+    """Run ``todo`` on the configured backend, calling ``on_done(summary)`` as shards finish."""
+    if cfg.backend == "ray":
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(num_cpus=cfg.workers, include_dashboard=False)
+        remote = ray.remote(num_cpus=1)(_ray_shard)
+        pending = [remote.remote(t) for t in todo]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            summary = ray.get(ready[0])
+            progress.shard(summary, live=False)
+            on_done(summary)
+        return
+    if cfg.workers == 1:
+        import queue
+
+        import torch
+
+        events, threads = queue.SimpleQueue(), torch.get_num_threads()
+        _init_worker(events)
+        try:
+            for task in todo:
+                summary = run_shard(task)
+                while not events.empty():
+                    scene, _, ok = events.get()
+                    progress.event(scene, ok)
+                progress.shard(summary, live=True)
+                on_done(summary)
+        finally:
+            _WORKER["events"] = None
+            torch.set_num_threads(threads)
+        return
+    import queue
+
+    events = mp.get_context("spawn").Queue()
+    with worker_pool(cfg.workers, _init_worker, (events,)) as pool:
+        pending = [pool.apply_async(run_shard, (t,)) for t in todo]
+        while pending:
+            try:
+                scene, _, ok = events.get(timeout=0.2)
+                progress.event(scene, ok)
+            except queue.Empty:
+                pass
+            for r in [r for r in pending if r.ready()]:
+                pending.remove(r)
+                summary = r.get()  # re-raises a worker's exception
+                progress.shard(summary, live=True)
+                on_done(summary)
+
+
+def generate(cfg: GenerateConfig) -> dict:
+    """Run (or resume) the generation job of ``cfg``; returns the final manifest (also in ``out``)."""
+    if not isinstance(cfg, GenerateConfig):
+        raise ValueError(f"generate needs a GenerateConfig, got {type(cfg).__name__}")
+    if cfg.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ImportError(RAY_MISSING) from None
+    os.makedirs(cfg.out, exist_ok=True)
+    manifest_path = os.path.join(cfg.out, MANIFEST_NAME)
+    runs = _load_runs(manifest_path, cfg.fingerprint())
+    tasks = shard_tasks(cfg)
+    summaries = {}
+    for t in tasks:
+        found = read_shard_summary(t.path, t.settings)
+        if found is not None:
+            summaries[t.index] = found
+    todo = [t for t in tasks if t.index not in summaries]
+    run = {"started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+           "workers": cfg.workers, "backend": cfg.backend, "shards_skipped": len(summaries), "shards_done": 0,
+           "demos": 0, "wall_s": 0.0}
+    runs.append(run)
+    t0 = time.perf_counter()
+
+    def on_done(summary: dict) -> None:
+        summaries[summary["index"]] = summary
+        run["shards_done"] += 1
+        run["demos"] += summary["demos"]
+        run["wall_s"] = time.perf_counter() - t0
+        run["demos_per_s"] = run["demos"] / run["wall_s"] if run["wall_s"] > 0 else None
+        write_json_atomic(manifest_path, _manifest(cfg, tasks, summaries, runs, "running"))
+
+    write_json_atomic(manifest_path, _manifest(cfg, tasks, summaries, runs, "running"))
+    progress = _Progress(cfg, list(summaries.values()))
+    try:
+        _run_tasks(cfg, todo, progress, on_done)
+    finally:
+        progress.finish(list(summaries.values()))
+    run["wall_s"] = time.perf_counter() - t0
+    manifest = _manifest(cfg, tasks, summaries, runs, "complete")
+    write_json_atomic(manifest_path, manifest)
+    return manifest
+
+
+def merge_run(run_dir: str | os.PathLike, out_path: str | os.PathLike) -> str:
+    """Concatenate the shards of a finished run (in shard order) into ``out_path`` (atomic); ValueError if the
+    directory has no manifest or shards are missing."""
+    from raft_gym.data.hdf5 import merge
+
+    manifest_path = Path(run_dir) / MANIFEST_NAME
+    try:
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{run_dir}: no readable {MANIFEST_NAME} ({e}); is it a raft-gym generate directory?"
+                         ) from None
+    paths = [Path(run_dir) / s["file"] for s in manifest["shards"]]
+    missing = [p.name for p in paths if not p.exists()]
+    if missing:
+        raise ValueError(f"{run_dir}: {len(missing)} shard(s) not finished ({', '.join(missing[:5])}"
+                         f"{', …' if len(missing) > 5 else ''}); run the same raft-gym generate command again first")
+    return merge(paths, out_path, attrs={"generate_settings": json.dumps(manifest["settings"])})
