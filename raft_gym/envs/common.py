@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from raft_gym.data.splits import BundledSplits
 from raft_gym.geometry.spline import interpolate
 from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, load_problems, sample_problem
 from raft_gym.robot import JOINT_LIMITS, RobotPointSampler, fk, within_limits
@@ -66,16 +67,17 @@ INFO_DTYPES = {
     "ee_path_length": np.float32, "start_pin_error": np.float32,
 }
 
-#: bundled split name → problems file; filled when the benchmark splits are bundled (a later issue)
-BUNDLED_SPLITS: dict[str, Path] = {}
+#: bundled split name → problems file (a live view of the registry ``raft_gym/data/splits/index.json``)
+BUNDLED_SPLITS = BundledSplits()
 
 
 def resolve_split(name_or_path: str | os.PathLike) -> Path:
-    """A bundled split name or a path to a problems file (:func:`raft_gym.problems.save_problems`) → its path."""
+    """A bundled split name (:func:`raft_gym.data.splits.available_splits`; its checksum is verified) or a path
+    to a problems file (:func:`raft_gym.problems.save_problems`) → its path."""
     if not isinstance(name_or_path, (str, os.PathLike)):
         raise ValueError(f"split must be a split name or a path, got {type(name_or_path).__name__}")
     if isinstance(name_or_path, str) and name_or_path in BUNDLED_SPLITS:
-        return Path(BUNDLED_SPLITS[name_or_path])
+        return BUNDLED_SPLITS[name_or_path]
     path = Path(name_or_path)
     if path.is_file():
         return path
