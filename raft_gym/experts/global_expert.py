@@ -35,10 +35,9 @@ import torch
 
 from raft_gym.experts.timing import time_parametrize
 from raft_gym.problems import PlanningProblem
-from raft_gym.geometry.clearance import config_clearance
-from raft_gym.geometry.sdf import prepare_scene
-from raft_gym.robot import JOINT_LIMITS, solve_ik
-from raft_gym.robot.spheres import load_collision_spheres, load_self_collision_spheres
+from raft_gym.geometry.sdf import PreparedScene, prepare_scene, scene_sdf
+from raft_gym.robot import JOINT_LIMITS, LINK_NAMES, solve_ik
+from raft_gym.robot.spheres import SphereModel, load_collision_spheres, load_self_collision_spheres
 from raft_gym.scene.primitives import Primitives
 from raft_gym.sim.verifier import BulletVerifier
 
@@ -58,6 +57,44 @@ def _interpolate(a: np.ndarray, b: np.ndarray, resolution: float, include_start:
 def _densify(path: np.ndarray, resolution: float) -> np.ndarray:
     """path (K, 7) with every segment interpolated at ``resolution`` (all K points kept)."""
     return np.concatenate([path[:1]] + [_interpolate(a, b, resolution) for a, b in zip(path[:-1], path[1:])])
+
+
+class _SphereSets:
+    """The scene set (base spheres dropped) and the self set of spheres as one :class:`SphereModel`, so that
+    one pass of its fused joint chain — the main per-call cost at planner batch sizes — serves both checks.
+    ``clearance_and_self(q)`` gives the same values as ``config_clearance`` and ``self_distance``."""
+
+    def __init__(self, scene: PreparedScene, dtype: torch.dtype, device: torch.device):
+        scene_model, self_model = load_collision_spheres(), load_self_collision_spheres()
+        rows, scene_idx, self_idx = {}, [], []
+        for name in LINK_NAMES:  # SphereModel keeps the link order and the order within a link
+            for model, sink in ((scene_model, scene_idx), (self_model, self_idx)):
+                if name not in model.link_names:
+                    continue
+                mask = model.link_index == model.link_names.index(name)
+                if model is scene_model:
+                    mask &= ~model.is_base  # bullet never reports the fixed base against the scene
+                start = sum(len(r) for r in rows.values())
+                rows.setdefault(name, []).extend(
+                    torch.cat([model.local_centers[mask], model.radii[mask, None]], 1).tolist())
+                sink.extend(range(start, start + int(mask.sum())))
+        self.model, self.scene = SphereModel(rows), scene
+        as_t = lambda x: x.to(device=device, dtype=dtype)  # noqa: E731
+        self.scene_idx, self.self_idx = torch.tensor(scene_idx, device=device), torch.tensor(self_idx, device=device)
+        self.scene_radii = as_t(scene_model.radii[~scene_model.is_base])
+        i, j = self_model.self_pairs.unbind(1)
+        offset = torch.full((self_model.num_spheres,) * 2, -torch.inf, dtype=torch.float64)
+        offset[i, j] = self_model.radii[i] + self_model.radii[j]
+        self.pair_offset = as_t(offset)  # ‖c_i − c_j‖ − offset: the pair's gap, +inf for unchecked pairs
+
+    def clearance_and_self(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(scene clearance (N,), self distance (N,)) at configurations q (N, 7)."""
+        c = self.model.centers(q)
+        sc = c[:, self.scene_idx]
+        clear = (scene_sdf(sc.reshape(1, -1, 3), self.scene).reshape(sc.shape[:2]) - self.scene_radii).amin(1)
+        own = c[:, self.self_idx]
+        dist = torch.cdist(own, own, compute_mode="donot_use_mm_for_euclid_dist")
+        return clear, (dist - self.pair_offset).flatten(1).amin(1)
 
 
 class ConfigChecker:
@@ -82,7 +119,7 @@ class ConfigChecker:
     """
 
     def __init__(self, obstacles, verifier: BulletVerifier | None = None, device: str | torch.device = "cpu",
-                 dtype: torch.dtype = torch.float32, resolution: float = 0.05, band_resolution: float = 0.02,
+                 dtype: torch.dtype = torch.float32, resolution: float = 0.05, band_resolution: float = 0.01,
                  margin: float = 0.01, scene_band: float = 0.03, self_margin: float = 0.02, self_band: float = 0.01):
         for name, value in (("resolution", resolution), ("band_resolution", band_resolution)):
             if not (math.isfinite(value) and value > 0):
@@ -93,8 +130,8 @@ class ConfigChecker:
                 raise ValueError(f"{name} must be a finite number ≥ 0, got {value!r}")
         self.device, self.dtype = torch.device(device), dtype
         prims = obstacles if isinstance(obstacles, Primitives) else Primitives.from_scene(list(obstacles))
-        self.scene = prepare_scene(prims.to(self.device, dtype), dtype, self.device)
-        self.spheres, self.self_spheres = load_collision_spheres(), load_self_collision_spheres()
+        self.spheres = _SphereSets(prepare_scene(prims.to(self.device, dtype), dtype, self.device), dtype,
+                                   self.device)
         self.verifier = verifier
         self.resolution, self.band_resolution = float(resolution), float(band_resolution)
         self.margin, self.scene_band, self.self_margin, self.self_band = margin, scene_band, self_margin, self_band
@@ -110,17 +147,15 @@ class ConfigChecker:
 
     def _spheres(self, q: np.ndarray, margin: float, early_exit: bool) -> tuple[np.ndarray, np.ndarray]:
         """(collision (N,), unsure (N,)) by the spheres; unsure = scene clearance < ``margin`` or self distance
-        < self_margin, not a collision (scene first; self only when the scene leaves something to decide)."""
+        < self_margin, and not a collision."""
         t = time.perf_counter()
         self._counts["configs"] += len(q)
         qt = torch.from_numpy(q).to(self.device, self.dtype)
-        clear = config_clearance(qt, self.scene, self.spheres)
-        hit = clear < -self.scene_band
+        clear, gap = self.spheres.clearance_and_self(qt)
+        hit = (clear < -self.scene_band) | (gap < -self.self_band)
         if early_exit and bool(hit.any()):
             out = np.ones(len(q), bool), np.zeros(len(q), bool)
         else:
-            gap = self.self_spheres.self_distance(qt)
-            hit = hit | (gap < -self.self_band)
             out = hit.cpu().numpy(), (~hit & ((clear < margin) | (gap < self.self_margin))).cpu().numpy()
         self._times["spheres"] += time.perf_counter() - t
         return out
@@ -256,7 +291,7 @@ class GlobalExpert:
     """
 
     def __init__(self, planner: str = "rrtconnect", time_limit: float = 5.0, validity_resolution: float = 0.05,
-                 band_resolution: float = 0.02, verify_resolution: float = 0.01, shortcut_steps: int = 50,
+                 band_resolution: float = 0.01, verify_resolution: float = 0.005, shortcut_steps: int = 50,
                  smooth_bspline: bool = False, max_deviation: float = 0.1, num_waypoints: int = 50, seed: int = 0,
                  device: str | torch.device = "cpu", planner_range: float | None = None,
                  checker_kwargs: dict | None = None):

@@ -8,16 +8,23 @@ import pytest
 import torch
 
 from raft_gym.experts import ConfigChecker, GlobalExpert
-from raft_gym.experts.global_expert import BatchedMotionValidator, _ompl
+from raft_gym.experts.global_expert import BatchedMotionValidator, _ompl, _SphereSets
+from raft_gym.geometry.clearance import config_clearance
+from raft_gym.geometry.sdf import prepare_scene
 from raft_gym.problems import sample_problem
 from raft_gym.robot import ACCELERATION_LIMITS, JOINT_LIMITS, VELOCITY_LIMITS, fk
+from raft_gym.robot.spheres import load_self_collision_spheres
 from raft_gym.scene.primitives import Cuboid
 from raft_gym.sim.verifier import BulletVerifier
+
+def self_collision_distance(q):
+    return load_self_collision_spheres().self_distance(q)
+
 
 # (scene type, problem type, seed): problems that the default expert solves in well under a second
 FAMILY_PROBLEMS = [("tabletop", "task_oriented", 1), ("cubby", "neutral_goal", 0),
                    ("merged_cubby", "task_oriented", 3), ("dresser", "neutral_start", 1)]
-VERIFY_RESOLUTION = 0.005  # finer than the expert's 0.05 (coarse) / 0.02 (band) / 0.01 (its own verification)
+VERIFY_RESOLUTION = 0.0025  # finer than the expert's 0.05 (coarse) / 0.01 (band) / 0.005 (its own verification)
 
 
 @pytest.fixture(scope="module")
@@ -137,6 +144,20 @@ def test_checker_against_pybullet(problems):
     strict = ConfigChecker(problem.obstacles).valid(q)  # no pybullet: unsure counts as collision
     assert not (strict & ~valid).any()
     assert ConfigChecker(problem.obstacles, dtype=torch.float64, verifier=None).valid(q).tolist() == strict.tolist()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_joint_sphere_pass_matches_clearance_and_self_distance(problems, dtype):
+    problem = problems[("dresser", "neutral_start", 1)]
+    prims = problem.primitives(dtype)
+    sets = _SphereSets(prepare_scene(prims, dtype), dtype, torch.device("cpu"))
+    lim = JOINT_LIMITS
+    q = (lim[:, 0] + (lim[:, 1] - lim[:, 0]) * torch.rand(200, 7, generator=torch.Generator().manual_seed(0),
+                                                          dtype=torch.float64)).to(dtype)
+    clear, gap = sets.clearance_and_self(q)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(clear, config_clearance(q, prims), atol=tol, rtol=0)
+    torch.testing.assert_close(gap, self_collision_distance(q), atol=tol, rtol=0)
 
 
 def test_path_valid_and_batched_motion_validator(problems):
