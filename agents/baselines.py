@@ -22,6 +22,10 @@ What each agent sees:
   (vias: the neutral configuration and Gaussian perturbations of the segment's midpoint) by the true sphere-model
   d_min of their spline, and returns the best one free of self collision and joint-limit violation. An upper
   reference for what the anchor representation allows, not a planner an agent could deploy.
+* :class:`ExpertAgent` — PRIVILEGED: the OMPL global expert (:class:`raft_gym.experts.GlobalExpert`) plans on the
+  TRUE scene; its verified 50-waypoint trajectory is subsampled to ``num_anchors`` anchors at uniform arc length
+  (the same operator that makes training data), so the env scores the expert *as an anchor sequence*. Where the
+  expert fails, it falls back to the straight segment to the problem's ``q_goal``.
 """
 from __future__ import annotations
 
@@ -30,7 +34,7 @@ import torch
 
 from raft_gym.geometry.clearance import config_clearance
 from raft_gym.geometry.sdf import prepare_scene
-from raft_gym.geometry.spline import interpolate
+from raft_gym.geometry.spline import interpolate, subsample_arc_length
 from raft_gym.problems import PlanningProblem
 from raft_gym.robot import JOINT_LIMITS, NEUTRAL, within_limits
 from raft_gym.robot.ik import solve_ik
@@ -164,7 +168,36 @@ class StraightLineIKAgent(BaselineAgent):
         return np.clip(anchors, _LO, _HI).astype(np.float32)
 
 
-class PrivilegedIKAgent(BaselineAgent):
+class PrivilegedAgent(BaselineAgent):
+    """Base of the agents that read the true problems (``predict_action(obs, problems=…)`` or ``env``)."""
+
+    def __init__(self, num_anchors: int = 8, seed: int = 0, env=None):
+        super().__init__(num_anchors, seed)
+        self.env = env
+        config = getattr(getattr(env, "unwrapped", None), "config", None)
+        if config is not None and config.num_anchors != self.num_anchors:
+            raise ValueError(f"num_anchors {self.num_anchors} differs from the env's {config.num_anchors}")
+        self.env_config = config
+
+    def _problems(self, problems, q_start: np.ndarray) -> list[PlanningProblem]:
+        if problems is None:
+            if self.env is None:
+                raise ValueError(f"{type(self).__name__} needs the true problems: pass problems=… or construct it "
+                                 "with env=…")
+            env = self.env.unwrapped
+            problems = env.problems if hasattr(env, "problems") else [env.problem]
+        problems = list(problems)
+        if len(problems) != len(q_start) or not all(isinstance(p, PlanningProblem) for p in problems):
+            raise ValueError(f"need one PlanningProblem per observation row ({len(q_start)}), got "
+                             f"{len(problems)} items")
+        true_start = np.stack([p.q_start for p in problems])
+        if not np.allclose(true_start, q_start, atol=1e-5):
+            raise ValueError("the privileged problems do not match the observation (q_start differs): reset the "
+                             "env or pass the problems of this observation")
+        return problems
+
+
+class PrivilegedIKAgent(PrivilegedAgent):
     """PRIVILEGED reference: reads the true scenes. Per problem:
 
     1. goals = IK solutions of the goal pose (``num_ik_solutions``, reference q_start) that are free of scene
@@ -187,13 +220,9 @@ class PrivilegedIKAgent(BaselineAgent):
     def __init__(self, num_anchors: int = 8, seed: int = 0, env=None, num_waypoints: int | None = None,
                  num_ik_solutions: int = 8, num_vias: int = 12, via_scales: tuple[float, ...] = (0.25, 0.5, 1.0),
                  num_checked: int = 8):
-        super().__init__(num_anchors, seed)
-        self.env = env
-        config = getattr(getattr(env, "unwrapped", None), "config", None)
-        if config is not None and config.num_anchors != self.num_anchors:
-            raise ValueError(f"num_anchors {self.num_anchors} differs from the env's {config.num_anchors}")
+        super().__init__(num_anchors, seed, env)
         if num_waypoints is None:
-            num_waypoints = config.num_waypoints if config is not None else 50
+            num_waypoints = self.env_config.num_waypoints if self.env_config is not None else 50
         self.num_waypoints = _count("num_waypoints", num_waypoints, 2)
         self.num_ik_solutions = _count("num_ik_solutions", num_ik_solutions, 1)
         self.num_vias = _count("num_vias", num_vias, 0) if self.num_anchors >= 3 else 0
@@ -201,23 +230,6 @@ class PrivilegedIKAgent(BaselineAgent):
             raise ValueError(f"via_scales must be positive finite radii (rad), got {via_scales!r}")
         self.via_scales = tuple(float(s) for s in via_scales)
         self.num_checked = _count("num_checked", num_checked, 1)
-
-    def _problems(self, problems, q_start: np.ndarray) -> list[PlanningProblem]:
-        if problems is None:
-            if self.env is None:
-                raise ValueError("PrivilegedIKAgent needs the true problems: pass problems=… or construct it "
-                                 "with env=…")
-            env = self.env.unwrapped
-            problems = env.problems if hasattr(env, "problems") else [env.problem]
-        problems = list(problems)
-        if len(problems) != len(q_start) or not all(isinstance(p, PlanningProblem) for p in problems):
-            raise ValueError(f"need one PlanningProblem per observation row ({len(q_start)}), got "
-                             f"{len(problems)} items")
-        true_start = np.stack([p.q_start for p in problems])
-        if not np.allclose(true_start, q_start, atol=1e-5):
-            raise ValueError("the privileged problems do not match the observation (q_start differs): reset the "
-                             "env or pass the problems of this observation")
-        return problems
 
     def _goals(self, problem: PlanningProblem, seed: int) -> np.ndarray:
         """(G, 7) goal configurations of one problem (step 1), G ≥ 1 (q_start if nothing reaches the pose)."""
@@ -267,5 +279,42 @@ class PrivilegedIKAgent(BaselineAgent):
         return np.clip(choice, _LO, _HI).astype(np.float32)
 
 
+class ExpertAgent(PrivilegedAgent):
+    """PRIVILEGED: the OMPL global expert on the true scene, as ``num_anchors`` arc-length anchors (see module doc).
+
+    ``planner`` / ``time_limit`` go to :class:`raft_gym.experts.GlobalExpert`; ``failures`` counts the problems
+    where the expert found no verified plan since the last :meth:`reset` (those get the straight segment).
+    """
+
+    name = "expert"
+
+    def __init__(self, num_anchors: int = 8, seed: int = 0, env=None, planner: str = "rrtconnect",
+                 time_limit: float = 5.0):
+        super().__init__(num_anchors, seed, env)
+        from raft_gym.experts import GlobalExpert
+
+        self.expert = GlobalExpert(planner=planner, time_limit=time_limit, seed=seed)
+        self.failures = 0
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self.failures = 0
+
+    def predict_action(self, obs: dict, problems: list[PlanningProblem] | None = None) -> np.ndarray:
+        q_start = _batched(obs, "q_start", 7)
+        out = []
+        for problem in self._problems(problems, q_start):
+            result = self.expert.plan(problem, seed=int(self.rng.integers(2**31)))
+            if result is None or not result.success:
+                self.failures += 1
+                goal = problem.q_goal if problem.q_goal is not None else problem.q_start
+                out.append(segment_anchors(problem.q_start, goal, self.num_anchors))
+            else:
+                out.append(subsample_arc_length(torch.as_tensor(result.trajectory), self.num_anchors).numpy())
+        actions = np.stack(out)
+        actions[:, 0] = q_start
+        return np.clip(actions, _LO, _HI).astype(np.float32)
+
+
 #: name → agent class, as the evaluation script names them
-AGENTS = {cls.name: cls for cls in (RandomAnchorAgent, StraightLineIKAgent, PrivilegedIKAgent)}
+AGENTS = {cls.name: cls for cls in (RandomAnchorAgent, StraightLineIKAgent, PrivilegedIKAgent, ExpertAgent)}

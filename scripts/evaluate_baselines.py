@@ -1,7 +1,7 @@
 """Evaluate the reference agents (agents/baselines.py) in the vector env over a fixed set of problems.
 
     .venv/bin/python scripts/evaluate_baselines.py --num-problems 32 --seed 0 --verify bullet --json runs/baselines.json
-    .venv/bin/python scripts/evaluate_baselines.py --split problems.json --agents straight,privileged
+    .venv/bin/python scripts/evaluate_baselines.py --split problems.json --agents straight,privileged,expert
 
 1. Problems: a problems file (``--split``) or ``--num-problems`` sampled by ``raft_gym.problems.sample_problems``
    from ``--seed`` (mixed scenes and problem types) and saved (``--save-problems``) so a run can be repeated.
@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from agents.baselines import AGENTS, PrivilegedIKAgent  # noqa: E402
+from agents.baselines import AGENTS, PrivilegedAgent  # noqa: E402
 from raft_gym.envs import PlanningVectorEnv  # noqa: E402
 from raft_gym.envs.common import INFO_DTYPES, VERIFY_MODES  # noqa: E402
 from raft_gym.metrics import summarize  # noqa: E402
@@ -48,7 +48,7 @@ class Args:
     """where sampled problems are written (default runs/baselines/problems_n{N}_seed{S}.json)"""
     num_envs: int = 8
     verify: str = "bullet"
-    agents: str = "random,straight,privileged"
+    agents: str = "random,straight,privileged,expert"
     num_anchors: int = 8
     num_waypoints: int = 50
     device: str = "cpu"
@@ -91,8 +91,8 @@ def evaluate(agent_name: str, path: Path, args: Args) -> list[dict]:
     n, num_envs = len(problems), min(args.num_envs, len(problems))
     env = PlanningVectorEnv(num_envs, args.device, split=path, verify=args.verify, num_anchors=args.num_anchors,
                             num_waypoints=args.num_waypoints)
-    if AGENTS[agent_name] is PrivilegedIKAgent:
-        agent = PrivilegedIKAgent(args.num_anchors, args.seed, env=env)
+    if issubclass(AGENTS[agent_name], PrivilegedAgent):  # reads the true problems from the env
+        agent = AGENTS[agent_name](args.num_anchors, args.seed, env=env)
     else:
         agent = AGENTS[agent_name](args.num_anchors, args.seed)
     records = []

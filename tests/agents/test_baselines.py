@@ -11,8 +11,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from agents.baselines import (AGENTS, PrivilegedIKAgent, RandomAnchorAgent, StraightLineIKAgent, goal_matrices,
-                              segment_anchors, via_anchors)
+from agents.baselines import (AGENTS, ExpertAgent, PrivilegedAgent, PrivilegedIKAgent, RandomAnchorAgent,
+                              StraightLineIKAgent, goal_matrices, segment_anchors, via_anchors)
 from raft_gym.envs import PlanningEnv, PlanningVectorEnv
 from raft_gym.problems import load_problems, sample_problems, save_problems
 from raft_gym.robot import JOINT_LIMITS, fk
@@ -42,7 +42,7 @@ def env(split):
 
 def make(name, env, seed=0, num_anchors=8):
     cls = AGENTS[name]
-    return cls(num_anchors, seed, env=env) if cls is PrivilegedIKAgent else cls(num_anchors, seed)
+    return cls(num_anchors, seed, env=env) if issubclass(cls, PrivilegedAgent) else cls(num_anchors, seed)
 
 
 def test_polyline_anchors_by_hand():
@@ -76,7 +76,7 @@ def test_shapes_pinning_and_action_space(env, name):
     np.testing.assert_array_equal(actions[:, 0], obs["q_start"])
     _, _, _, _, info = env.step(actions)
     assert (info["start_pin_error"] < 1e-6).all()
-    if name != "privileged":
+    if name not in ("privileged", "expert"):
         assert make(name, env, num_anchors=5).predict_action(obs).shape == (NUM, 5, 7)
 
 
@@ -132,7 +132,7 @@ def test_privileged_beats_straight_beats_random(env):
 
 def test_determinism(env):
     obs, _ = env.reset(seed=0)
-    for name in AGENTS:
+    for name in set(AGENTS) - {"expert"}:  # the expert is checked on fewer problems below (it plans each one)
         a, b = make(name, env, seed=3), make(name, env, seed=3)
         first = a.predict_action(obs)
         np.testing.assert_array_equal(first, b.predict_action(obs))
@@ -140,6 +140,21 @@ def test_determinism(env):
         np.testing.assert_array_equal(first, a.predict_action(obs))
     r1, r2 = RandomAnchorAgent(8, 1).predict_action(obs), RandomAnchorAgent(8, 2).predict_action(obs)
     assert not np.array_equal(r1, r2)
+
+
+def test_expert_agent_follows_verified_plans(env):
+    """Solved problems: anchors start at q_start, end at the expert's goal, lie in the limits; same seed, same plan."""
+    obs, _ = env.reset(seed=0)
+    few = {k: v[:2] for k, v in obs.items()}
+    agent = ExpertAgent(8, seed=3, env=env)
+    actions = agent.predict_action(few, problems=env.problems[:2])
+    again = ExpertAgent(8, seed=3, env=env).predict_action(few, problems=env.problems[:2])
+    np.testing.assert_array_equal(actions, again)
+    assert agent.failures <= 2
+    for problem, anchors in zip(env.problems[:2], actions):
+        np.testing.assert_allclose(anchors[0], problem.q_start, atol=1e-6)
+        np.testing.assert_allclose(anchors[-1], problem.q_goal, atol=1e-5)
+    assert (actions >= JOINT_LIMITS[:, 0].numpy() - 1e-6).all() and (actions <= JOINT_LIMITS[:, 1].numpy() + 1e-6).all()
 
 
 def test_bad_input(env, problems):
