@@ -7,12 +7,15 @@ Pipeline of :meth:`GlobalExpert.solve`:
 2. OMPL ``RealVectorStateSpace(7)``, bounds = the real joint limits shrunk by 1e−3 (widened to contain
    q_start / q_goal when those lie in the shrunk margin), planner RRTConnect, BIT* or AORRTC, stopped at
    the first exact solution or at ``time_limit``.
-3. Validity = :class:`ConfigChecker` (our sphere model, pybullet only where the spheres are unsure); a motion
-   is checked by :class:`BatchedMotionValidator` in *one* batched call over all its interpolated
-   configurations (max joint step ≤ ``validity_resolution`` rad), instead of one Python callback per state.
-4. OMPL simplification (``reduceVertices``, ``partialShortcutPath``, ``smoothBSpline``, all through the
-   same batched validator), then :func:`raft_gym.experts.timing.time_parametrize` (corner blends of
-   ``max_deviation`` rad) resampled to ``num_waypoints`` configurations equally spaced in time.
+3. Validity = :class:`ConfigChecker` (our sphere models, pybullet only where the spheres are unsure); a
+   motion is checked by :class:`BatchedMotionValidator` in *one* call with one batched sphere pass over all
+   its interpolated configurations (max joint step ≤ ``validity_resolution`` rad), instead of one Python
+   callback per state (the per-call overhead dominates: measured ≈ 1.5 ms for 1 configuration, ≈ 3.5 ms for
+   50, on the shared 2-core CPU).
+4. OMPL simplification through the same validator: ``reduceVertices`` and ``partialShortcutPath``
+   (``smoothBSpline`` optional: it costs one call per new state), then
+   :func:`raft_gym.experts.timing.time_parametrize` (corner blends of ``max_deviation`` rad) resampled to
+   ``num_waypoints`` configurations equally spaced in time.
 5. Every output is verified by :class:`raft_gym.sim.BulletVerifier` (robot meshes, scene + self collision,
    limits) at ``verify_resolution`` (finer than the planner's resolutions). A failure retries the time
    parametrisation with the blend deviation quartered, then with sharp corners (stops aligned to samples:
@@ -22,7 +25,8 @@ Pipeline of :meth:`GlobalExpert.solve`:
 Determinism: ``ompl.util.RNG.setSeed`` is called before any OMPL object of a query is created, so the
 planner's and simplifier's generators (created per query) replay exactly for a given seed. Caveats: OMPL
 logs an error when the seed is changed after its first use (silenced here; it only concerns generators
-created earlier, and none are reused); a query that hits ``time_limit`` depends on the machine's speed.
+created earlier, and none are reused). The planner stops at its first exact solution, so the result does
+not depend on timing — but whether that solution comes before ``time_limit`` does (machine speed, load).
 """
 from __future__ import annotations
 

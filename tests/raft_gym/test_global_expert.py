@@ -17,13 +17,15 @@ from raft_gym.robot.spheres import load_self_collision_spheres
 from raft_gym.scene.primitives import Cuboid
 from raft_gym.sim.verifier import BulletVerifier
 
+
 def self_collision_distance(q):
     return load_self_collision_spheres().self_distance(q)
 
 
 # (scene type, problem type, seed): problems that the default expert solves in well under a second
-FAMILY_PROBLEMS = [("tabletop", "task_oriented", 1), ("cubby", "neutral_goal", 0),
-                   ("merged_cubby", "task_oriented", 3), ("dresser", "neutral_start", 1)]
+FAMILY_PROBLEMS = [("tabletop", "task_oriented", 1), ("tabletop", "neutral_goal", 0), ("cubby", "neutral_goal", 0),
+                   ("cubby", "neutral_start", 1), ("merged_cubby", "task_oriented", 3),
+                   ("merged_cubby", "neutral_goal", 1), ("dresser", "neutral_start", 1), ("dresser", "neutral_goal", 1)]
 VERIFY_RESOLUTION = 0.0025  # finer than the expert's 0.05 (coarse) / 0.01 (band) / 0.005 (its own verification)
 
 
