@@ -22,6 +22,13 @@ Pipeline of :meth:`GlobalExpert.solve`:
    the 50 waypoints' polyline is then the simplified path itself); if that fails too the query is dropped,
    with the reason in :attr:`ExpertResult.reason`, never returned as a success.
 
+Measured (RRTConnect, defaults, 40 sampled problems: 10 per family, 6 task-oriented + 2 + 2 neutral, shared
+2-core CPU): 36 verified within the 2 s limit (tabletop 10, cubby 9, merged cubby 10, dresser 7; 36 with 5 s,
+37 with 20 s); 0.19 s CPU per verified demo on the solved problems (OMPL solve 0.08, simplification 0.055,
+timing 0.008, pybullet verification 0.034; validator calls ≈ 72, 1.7 ms each, 92 % of it in the sphere
+pass), 0.41 s per verified demo counting the time spent on the unsolved ones. With 5 s, BIT* verified 32
+and AORRTC 37 of the 40, at 2× and 3.7× RRTConnect's CPU per solved problem.
+
 Determinism: ``ompl.util.RNG.setSeed`` is called before any OMPL object of a query is created, so the
 planner's and simplifier's generators (created per query) replay exactly for a given seed. Caveats: OMPL
 logs an error when the seed is changed after its first use (silenced here; it only concerns generators
@@ -283,7 +290,7 @@ def BatchedMotionValidator(si, checker: ConfigChecker):  # noqa: N802  (a class 
 class GlobalExpert:
     """OMPL joint-space expert: our sphere checker, simplification, time parametrisation, pybullet verification.
 
-    ``planner`` in PLANNERS; ``time_limit`` s of OMPL solve per query; ``validity_resolution`` (rad, max joint
+    ``planner`` in PLANNERS; ``time_limit`` s of OMPL solve per query (2 s: see the measurements above); ``validity_resolution`` (rad, max joint
     step) of motion checks, ``band_resolution`` where pybullet decides (see :class:`ConfigChecker`),
     ``verify_resolution`` of the final pybullet check (finer than ``validity_resolution``);
     ``shortcut_steps`` of OMPL's ``partialShortcutPath`` after ``reduceVertices`` (0: no simplification),
@@ -294,7 +301,7 @@ class GlobalExpert:
     ``checker_kwargs`` go to :class:`ConfigChecker` (bands and margins).
     """
 
-    def __init__(self, planner: str = "rrtconnect", time_limit: float = 5.0, validity_resolution: float = 0.05,
+    def __init__(self, planner: str = "rrtconnect", time_limit: float = 2.0, validity_resolution: float = 0.05,
                  band_resolution: float = 0.01, verify_resolution: float = 0.005, shortcut_steps: int = 50,
                  smooth_bspline: bool = False, max_deviation: float = 0.1, num_waypoints: int = 50, seed: int = 0,
                  device: str | torch.device = "cpu", planner_range: float | None = None,
