@@ -45,8 +45,8 @@ import numpy as np
 import torch
 
 from raft_gym.experts.timing import time_parametrize
-from raft_gym.problems import PlanningProblem
 from raft_gym.geometry.sdf import PreparedScene, prepare_scene, scene_sdf
+from raft_gym.problems import PlanningProblem
 from raft_gym.robot import JOINT_LIMITS, LINK_NAMES, solve_ik
 from raft_gym.robot.spheres import SphereModel, load_collision_spheres, load_self_collision_spheres
 from raft_gym.scene.primitives import Primitives
