@@ -32,7 +32,7 @@ from tqdm import tqdm  # noqa: E402
 
 from agents.baselines import AGENTS, PrivilegedAgent  # noqa: E402
 from raft_gym.envs import PlanningVectorEnv  # noqa: E402
-from raft_gym.envs.common import INFO_DTYPES, VERIFY_MODES  # noqa: E402
+from raft_gym.envs.common import INFO_DTYPES, VERIFY_MODES, resolve_split  # noqa: E402
 from raft_gym.metrics import summarize  # noqa: E402
 from raft_gym.problems import load_problems, sample_problems, save_problems  # noqa: E402
 
@@ -75,9 +75,10 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 
 def problems_file(args: Args) -> Path:
-    """The split to evaluate: --split as given, or freshly sampled problems saved for repeatability."""
+    """The split to evaluate: --split (a bundled name such as "mini", or a problems file), or freshly sampled
+    problems saved for repeatability."""
     if args.split is not None:
-        return Path(args.split)
+        return resolve_split(args.split)
     path = Path(args.save_problems or f"runs/baselines/problems_n{args.num_problems}_seed{args.seed}.json")
     path.parent.mkdir(parents=True, exist_ok=True)
     print(f"sampling {args.num_problems} problems (seed {args.seed}) → {path}", file=sys.stderr)
