@@ -21,6 +21,7 @@ file that does not match. The bundled root is ``raft_gym/data/splits/``.
 from __future__ import annotations
 
 import datetime
+import gzip
 import hashlib
 import inspect
 import json
@@ -64,15 +65,25 @@ def type_counts(n: int) -> dict[str, int]:
     return {"task_oriented": n - 2 * third, "neutral_start": third, "neutral_goal": third}
 
 
-def _canonical(problems: Sequence[PlanningProblem]) -> bytes:
-    return json.dumps([p.to_dict() for p in problems], sort_keys=True, separators=(",", ":"),
-                      allow_nan=False, ensure_ascii=True).encode("ascii")
+def _canonical(problems: Sequence) -> bytes:
+    dicts = [p.to_dict() if isinstance(p, PlanningProblem) else p for p in problems]
+    return json.dumps(dicts, sort_keys=True, separators=(",", ":"), allow_nan=False, ensure_ascii=True).encode("ascii")
 
 
-def checksum(problems: Sequence[PlanningProblem]) -> str:
-    """SHA-256 (hex) of the canonical JSON of the problems: their ``to_dict`` list with sorted keys and no
-    whitespace (independent of gzip headers and of the file's key order)."""
+def checksum(problems: Sequence) -> str:
+    """SHA-256 (hex) of the canonical JSON of the problems: their ``to_dict`` list (or the dicts themselves, as
+    stored in a file) with sorted keys and no whitespace, independent of gzip headers and key order.
+
+    Loading verifies the stored dicts, not re-created objects: constructing a primitive renormalises its
+    quaternion, which can move the last bit, so ``from_dict`` then ``to_dict`` is not always bit-identical."""
     return hashlib.sha256(_canonical(problems)).hexdigest()
+
+
+def _stored_dicts(path: Path) -> list:
+    """The problem dicts exactly as stored in a problems file (gzip or plain JSON)."""
+    raw = path.read_bytes()
+    data = json.loads((gzip.decompress(raw) if raw[:2] == b"\x1f\x8b" else raw).decode("utf-8"))
+    return data["problems"]
 
 
 def _check_counts(counts) -> dict[str, int]:
@@ -287,9 +298,10 @@ def write_split(name: str, problems: Sequence[PlanningProblem], record: dict, ve
     path = root / f"{name}.json.gz"
     tmp = root / f".{name}.tmp.json.gz"
     save_problems(tmp, problems)
+    digest = checksum(_stored_dicts(tmp))
     os.replace(tmp, path)
     index = _index(root)
-    index["splits"][name] = {"file": path.name, "version": version, "sha256": checksum(problems), **record}
+    index["splits"][name] = {"file": path.name, "version": version, "sha256": digest, **record}
     index["splits"] = dict(sorted(index["splits"].items()))
     write_json_atomic(root / INDEX_NAME, index)
     return path
@@ -328,8 +340,8 @@ def _verified_load(name: str, root) -> tuple[Path, list[PlanningProblem] | None]
     key = (str(path.resolve()), st.st_size, st.st_mtime_ns, entry["sha256"])
     if key in _VERIFIED:
         return path, None
-    problems = load_problems(path)
-    digest = checksum(problems)
+    problems = load_problems(path)  # validates the file
+    digest = checksum(_stored_dicts(path))
     if digest != entry["sha256"]:
         raise ValueError(f"split {name!r} ({path}) fails its checksum: sha256 {digest}, the registry "
                          f"{_root(root) / INDEX_NAME} records {entry['sha256']} (version {entry['version']}); the "

@@ -14,7 +14,7 @@ from raft_gym.data.splits import (DEFAULT_EXPERT, FULL_COUNTS, MINI_COUNTS, SPLI
                                   build_split, checksum, load_split, split_info, type_counts, write_split)
 from raft_gym.experts.global_expert import GlobalExpert
 from raft_gym.envs.common import BUNDLED_SPLITS, EnvConfig, resolve_split
-from raft_gym.problems import PROBLEM_TYPES, load_problems, sample_problem, save_problems
+from raft_gym.problems import PROBLEM_TYPES, sample_problem
 from raft_gym.scene.scenes import SCENE_TYPES
 
 
@@ -46,11 +46,12 @@ def test_mini_counts_and_checksum(mini):
     assert len({p.seed for p in mini}) == 60
     info = split_info("mini")
     assert info["version"] == 1 and info["num_problems"] == 60 and info["expert"]["planner"] == "rrtconnect"
-    # the checksum: SHA-256 of the problems' to_dict list as sorted-key, whitespace-free JSON
-    canonical = json.dumps([p.to_dict() for p in mini], sort_keys=True, separators=(",", ":"))
-    assert info["sha256"] == hashlib.sha256(canonical.encode()).hexdigest() == checksum(mini)
+    # the checksum: SHA-256 of the stored problem dicts as sorted-key, whitespace-free JSON
     with gzip.open(SPLITS_DIR / "mini.json.gz", "rt") as f:
-        assert json.load(f)["format"] == "raft_gym.problems"
+        stored = json.load(f)
+    assert stored["format"] == "raft_gym.problems"
+    canonical = json.dumps(stored["problems"], sort_keys=True, separators=(",", ":"))
+    assert info["sha256"] == hashlib.sha256(canonical.encode()).hexdigest() == checksum(stored["problems"])
 
 
 def test_mini_problems_replay_and_are_solvable(mini):
@@ -63,9 +64,19 @@ def test_mini_problems_replay_and_are_solvable(mini):
     np.testing.assert_allclose(result.trajectory[0], problem.q_start)
 
 
-def test_checksum_ignores_the_file_encoding(mini, tmp_path):
-    save_problems(tmp_path / "plain.json", mini)
-    assert checksum(load_problems(tmp_path / "plain.json")) == split_info("mini")["sha256"]
+def test_checksum_ignores_the_file_encoding(tmp_path):
+    """The same problems re-encoded (plain JSON, indented, keys reversed) still pass the registered checksum."""
+    root = _copy_registry(tmp_path)
+    with gzip.open(root / "mini.json.gz", "rt") as f:
+        data = json.load(f)
+
+    def reverse(x):
+        if isinstance(x, dict):
+            return {k: reverse(x[k]) for k in reversed(list(x))}
+        return [reverse(v) for v in x] if isinstance(x, list) else x
+
+    (root / "mini.json.gz").write_text(json.dumps(reverse(data), indent=2))
+    assert len(load_split("mini", root=root)) == 60
 
 
 def _copy_registry(tmp_path):
