@@ -88,9 +88,9 @@ class PlanningEnv(gym.Env):
 
     * `scene="mixed"`: "tabletop", "cubby", "merged_cubby", "dresser" or "mixed".
     * `problem_type="mixed"`: "task_oriented", "neutral_start", "neutral_goal" or "mixed".
-    * `split=None`: None (procedural sampling) or a problems file written by
-      :func:`raft_gym.problems.save_problems`, filtered to `scene` / `problem_type` unless "mixed" (bundled
-      split names arrive later; see :func:`raft_gym.envs.common.resolve_split`).
+    * `split=None`: None (procedural sampling), a bundled split name (`"mini"`, `"global_solvable"`: see
+      :func:`raft_gym.data.splits.available_splits`; the checksum is verified) or a problems file written by
+      :func:`raft_gym.problems.save_problems`; filtered to `scene` / `problem_type` unless "mixed".
     * `problem_order="sequential"`: "sequential" or "random" (split only).
     * `num_anchors=8`, `num_waypoints=50`: ints ≥ 2.
     * `verify="bullet"`: "bullet" or "spheres".
