@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from raft_gym.robot.points import RobotPointSampler
-from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives, quat_to_matrix
+from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives, quat_to_matrix, quat_to_rotation
 
 __all__ = ["POINTS_PER_OBSTACLE", "LABEL_ROBOT", "LABEL_OBSTACLE", "LABEL_TARGET", "surface_area",
            "obstacle_point_counts", "surface_points", "sample_obstacle_points", "sample_obstacle_points_batch",
@@ -99,14 +99,6 @@ def _local_samples(xp, is_cyl, dims, radius, height, u):
     return xp.stack([xp.where(is_cyl, c, b) for c, b in zip(cyl, box)], -1)
 
 
-def _quat_matrices(q: np.ndarray) -> np.ndarray:
-    """(K, 4) unit quaternions (w, x, y, z) → (K, 3, 3)."""
-    w, x, y, z = q.T
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
-
-
 def _obstacle_arrays(obstacles: list[Cuboid | Cylinder]) -> dict[str, np.ndarray]:
     """Per-obstacle float64 parameters (K, …) for :func:`_local_samples` and the pose."""
     cyl = np.array([isinstance(o, Cylinder) for o in obstacles])
@@ -115,7 +107,7 @@ def _obstacle_arrays(obstacles: list[Cuboid | Cylinder]) -> dict[str, np.ndarray
         "dims": np.array([np.zeros(3) if c else o.dims for o, c in zip(obstacles, cyl)]),
         "radius": np.array([o.radius if c else 0.0 for o, c in zip(obstacles, cyl)]),
         "height": np.array([o.height if c else 0.0 for o, c in zip(obstacles, cyl)]),
-        "rot": _quat_matrices(np.array([o.quat for o in obstacles])),
+        "rot": quat_to_rotation(np.array([o.quat for o in obstacles])),
         "center": np.array([o.center for o in obstacles]),
     }
 

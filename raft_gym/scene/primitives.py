@@ -24,11 +24,17 @@ def _unit_quat(q) -> np.ndarray:
 
 
 def quat_to_rotation(quat) -> np.ndarray:
-    """(4,) quaternion (w, x, y, z), normalised here, → (3, 3) rotation matrix (numpy float64)."""
-    w, x, y, z = _unit_quat(quat)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    """(..., 4) quaternions (w, x, y, z), normalised here, → (..., 3, 3) rotation matrices (numpy float64)."""
+    q = np.asarray(quat, dtype=np.float64)
+    if q.ndim == 0 or q.shape[-1] != 4:
+        raise ValueError(f"quaternion must have shape (..., 4), got {q.shape}")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.isfinite(q).all() or (n < 1e-12).any():
+        raise ValueError(f"quaternion must be finite and non-zero, got {q.tolist()}")
+    w, x, y, z = np.moveaxis(q / n, -1, 0)
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(*q.shape[:-1], 3, 3)
 
 
 def _box_sdf(q: np.ndarray) -> float:

@@ -34,7 +34,7 @@ from typing import Sequence
 
 import numpy as np
 
-from raft_gym.scene.primitives import Cuboid, Cylinder
+from raft_gym.scene.primitives import Cuboid, Cylinder, quat_to_rotation
 
 __all__ = ["CameraConfig", "NoiseModel", "render_depth", "depth_to_points", "apply_depth_noise",
            "partial_view_points", "MPINETS_CAMERA_POSITIONS", "WORKSPACE_TARGET"]
@@ -55,13 +55,6 @@ def _vec3(x, name: str) -> np.ndarray:
     if v.shape != (3,) or not np.isfinite(v).all():
         raise ValueError(f"{name} must be 3 finite numbers, got {x!r}")
     return v
-
-
-def _quat_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -125,7 +118,7 @@ class CameraConfig:
                 raise ValueError(f"quat must be 4 finite numbers (w, x, y, z), not all zero; got {self.quat!r}")
             q = q / np.linalg.norm(q)
             object.__setattr__(self, "quat", tuple(q.tolist()))
-            rot = _quat_matrix(q)
+            rot = quat_to_rotation(q)
         rot.setflags(write=False)
         object.__setattr__(self, "rotation", rot)
 
