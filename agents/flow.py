@@ -26,7 +26,10 @@ LOGIT_NORMAL_MEAN = -0.8  # JiT (Li & He 2025) P_mean: t = sigmoid(N(μ, σ²)),
 LOGIT_NORMAL_STD = 0.8  # JiT P_std
 
 
-def _check_anchors(x: torch.Tensor, name: str) -> torch.Tensor:
+def check_anchors(x: torch.Tensor, name: str = "anchors") -> torch.Tensor:
+    """Validate an anchor tensor (B, N, 7), N >= 2, floating and finite; ValueError naming ``name`` otherwise."""
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     check_q(x, name)
     if x.ndim != 3 or x.shape[1] < 2:
         raise ValueError(f"{name} must have shape (B, N, 7) with N >= 2, got {tuple(x.shape)}")
@@ -90,8 +93,8 @@ def noisy_anchors(x1: torch.Tensor, x0: torch.Tensor, t_interior: torch.Tensor) 
 
     x1, x0 (B, N, 7) normalised; t_interior (B,) in [0, 1]. Returns x_t (B, N, 7) and per-anchor t (B, N).
     """
-    _check_anchors(x1, "x1")
-    _check_anchors(x0, "x0")
+    check_anchors(x1, "x1")
+    check_anchors(x0, "x0")
     if x0.shape != x1.shape:
         raise ValueError(f"x0 shape {tuple(x0.shape)} != x1 shape {tuple(x1.shape)}")
     _check_time(t_interior, x1.shape[:1], "t_interior")
@@ -154,7 +157,7 @@ def sample_anchors(model, feature: torch.Tensor, q_start: torch.Tensor, q_goal: 
         noise = gaussian_noise((batch, num_anchors, 7), generator, device, dtype)
     elif noise.shape[:1] != (batch,) or noise.ndim != 3 or noise.shape[-1] != 7:
         raise ValueError(f"noise must be (B={batch}, N, 7), got {tuple(noise.shape)}")
-    _check_anchors(noise, "noise")
+    check_anchors(noise, "noise")
     x = pin_endpoints(noise.to(device, dtype), normalize_joints(q_start).to(device, dtype),
                       normalize_joints(q_goal).to(device, dtype))
     chain = [x]

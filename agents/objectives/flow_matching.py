@@ -23,9 +23,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from agents.flow import (TIME_DISTRIBUTIONS, gaussian_noise, noisy_anchors, pin_endpoints, sample_flow_time,
-                         velocity)
-from raft_gym.robot import JOINT_LIMITS, check_q, jacobian, normalize_joints, unnormalize_joints
+from agents.flow import (TIME_DISTRIBUTIONS, check_anchors, gaussian_noise, noisy_anchors, pin_endpoints,
+                         sample_flow_time, velocity)
+from raft_gym.robot import JOINT_LIMITS, jacobian, normalize_joints, unnormalize_joints
 
 
 class FlowMatchingLoss(LossModule):
@@ -121,7 +121,7 @@ class FlowMatchingLoss(LossModule):
         anchors (None: all N; interior only: mask[1:-1] = True). ``kin=True`` adds λ·(the same mean of
         ||J D e_i||²) when the loss was built with ``use_kin``. Differentiable with respect to the model.
         """
-        _check_anchors_tensor(x1, "x1")
+        check_anchors(x1, "x1")
         batch, n = x1.shape[:2]
         feat = self._feature(feature, points, batch)
         if anchor_mask is None:
@@ -145,7 +145,7 @@ class FlowMatchingLoss(LossModule):
         for key, value in zip(self.in_keys, (points, anchors)):
             if value is None:
                 raise KeyError(f"input tensordict has no {key!r} entry (see set_keys)")
-        _check_anchors_tensor(anchors, "anchors")
+        check_anchors(anchors, "anchors")
         batch = anchors.shape[0]
         _check_points(points, batch)
         x1 = normalize_joints(anchors)
@@ -162,14 +162,6 @@ class FlowMatchingLoss(LossModule):
             "anchor_error": fm.detach().mean(0),
             "t_mean": t.mean().detach(),
         }, batch_size=[])
-
-
-def _check_anchors_tensor(x: torch.Tensor, name: str) -> None:
-    if not isinstance(x, torch.Tensor):
-        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-    check_q(x, name)
-    if x.ndim != 3 or x.shape[1] < 2:
-        raise ValueError(f"{name} must have shape (B, N, 7) with N >= 2, got {tuple(x.shape)}")
 
 
 def _check_points(points: torch.Tensor, batch: int) -> None:
