@@ -1,0 +1,158 @@
+"""Point-cloud collision geometry: brute-force and primitive-SDF references, only the given points, densify, errors."""
+
+import numpy as np
+import pytest
+import torch
+
+from raft_gym.geometry.clearance import config_clearance
+from raft_gym.geometry.reconstruct import (PointCloudGeometry, configuration_clearance, densify_trajectories,
+                                           trajectory_collision)
+from raft_gym.robot import JOINT_LIMITS, NEUTRAL
+from raft_gym.scene.pointcloud import surface_points
+from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
+
+BACKENDS = ["kdtree", "cdist"]
+SCENE = [Cuboid([0.55, 0.0, 0.3], [0.2, 0.4, 0.3], [0.96, 0.0, 0.0, 0.28]),
+         Cylinder([0.2, -0.5, 0.4], 0.06, 0.35, [0.9, 0.3, 0.1, 0.0]),
+         Cuboid([0.3, 0.45, 0.1], [0.5, 0.02, 0.6])]          # a thin board
+
+
+def dense_cloud(obstacles, per_obstacle: int, seed: int = 0) -> np.ndarray:
+    return surface_points(obstacles, np.full(len(obstacles), per_obstacle), np.random.default_rng(seed))
+
+
+def true_distance(x: torch.Tensor, obstacles) -> torch.Tensor:
+    """Unsigned distance to the union's surface for points outside every obstacle (the primitive SDF)."""
+    return torch.tensor([min(o.sdf(p) for o in obstacles) for p in x.numpy()], dtype=x.dtype)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_distance_is_the_brute_force_nearest_point(backend, dtype):
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-1, 1, (500, 3))
+    x = torch.as_tensor(rng.uniform(-1.5, 1.5, (7, 11, 3)), dtype=dtype)
+    geo = PointCloudGeometry(torch.as_tensor(pts, dtype=dtype), backend=backend)
+    ref = np.linalg.norm(x.double().numpy()[..., None, :] - pts, axis=-1).min(-1)
+    d = geo.distance(x)
+    assert d.shape == (7, 11) and d.dtype == dtype
+    np.testing.assert_allclose(d.double().numpy(), ref, atol=1e-6 if dtype == torch.float32 else 1e-12)
+    bounded = geo.distance(x, max_distance=0.1)
+    np.testing.assert_allclose(bounded.double().numpy(), np.minimum(ref, 0.1), atol=1e-6)
+    radii = torch.linspace(0.01, 0.1, 11, dtype=dtype)
+    c = PointCloudGeometry(pts, margin=0.02, backend=backend).clearance(x, radii, max_clearance=0.05)
+    np.testing.assert_allclose(c.double().numpy(), np.minimum(ref - radii.double().numpy() - 0.02, 0.05), atol=1e-6)
+
+
+def test_clearance_against_primitive_sdf_within_point_spacing():
+    """Dense surface samples: distance ≥ the true surface distance and ≤ it plus the samples' covering radius."""
+    geo = PointCloudGeometry(dense_cloud(SCENE, 6000))
+    # covering radius estimate: farthest fresh surface sample from the cloud
+    eps = float(geo.distance(torch.as_tensor(dense_cloud(SCENE, 4000, seed=7))).max())
+    assert eps < 0.02
+    rng = np.random.default_rng(2)
+    x = torch.as_tensor(rng.uniform([-0.1, -0.8, -0.3], [0.9, 0.8, 0.9], (3000, 3)))
+    ref = true_distance(x, SCENE)
+    x, ref = x[ref > 0], ref[ref > 0]
+    d = geo.distance(x)
+    assert (d >= ref - 1e-9).all()
+    assert (d - ref).max() <= eps
+    assert (d - ref).mean() < eps / 3
+
+
+def test_from_observation_reads_only_obstacle_points():
+    rng = np.random.default_rng(3)
+    obstacle = rng.uniform(-1, 1, (300, 3))
+    robot, target = rng.uniform(-1, 1, (200, 3)), rng.uniform(-1, 1, (50, 3))
+    obs = np.concatenate([np.c_[robot, np.zeros(200)], np.c_[obstacle, np.ones(300)], np.c_[target, np.full(50, 2)]])
+    x = torch.as_tensor(rng.uniform(-1, 1, (400, 3)))
+    geo = PointCloudGeometry.from_observation(obs.astype(np.float32))
+    ref = PointCloudGeometry(obstacle.astype(np.float32)).distance(x)
+    assert geo.num_points == 300
+    torch.testing.assert_close(geo.distance(x), ref)
+    moved = obs.copy()
+    moved[:200, :3] = x[:200].numpy()        # robot / target points exactly at the queries change nothing
+    moved[500:, :3] = x[200:250].numpy()
+    torch.testing.assert_close(PointCloudGeometry.from_observation(moved).distance(x), ref)
+
+
+def _sweep(q0: torch.Tensor, joint: int, lo: float, hi: float, num: int) -> torch.Tensor:
+    q = q0.repeat(num, 1)
+    q[:, joint] = torch.linspace(lo, hi, num, dtype=q0.dtype)
+    return q
+
+
+def test_configuration_clearance_against_the_true_scene():
+    """Sphere-model clearance from a dense cloud vs from the primitives on random configurations: never below it
+    where free (margin 0), at most the covering radius above; penetrations deeper than 5 mm are all flagged."""
+    geo = PointCloudGeometry(dense_cloud(SCENE, 8000))
+    lo, hi = JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]
+    q = lo + (hi - lo) * torch.rand(400, 7, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    true = config_clearance(q, Primitives.from_scene(SCENE, torch.float64))
+    est = configuration_clearance(geo, q)
+    free, deep = true >= 0, true < -0.005
+    assert free.sum() > 100 and deep.sum() > 20
+    assert (est[free] >= true[free] - 1e-9).all()
+    assert (est[free] - true[free]).max() < 0.01
+    assert (est[deep] < 0).all()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_trajectory_collision_and_densify(backend):
+    """A two-waypoint jump across the thin board is missed at its waypoints and caught with densify."""
+    board = [Cuboid([0.3, 0.0, 0.45], [0.01, 1.2, 1.2])]
+    geo = PointCloudGeometry(dense_cloud(board, 20000), backend=backend)
+    q0 = NEUTRAL.double().clone()
+    q0[0] = -1.2
+    jump = torch.stack([q0, _sweep(q0, 0, 1.2, 1.2, 1)[0]])[None]     # base yaw −1.2 → 1.2: the arm sweeps the board
+    truth = config_clearance(densify_trajectories(jump, 64), Primitives.from_scene(board, torch.float64))
+    assert truth[0, 0] > 0 and truth[0, -1] > 0 and truth.min() < 0
+    coarse = trajectory_collision(geo, jump)
+    fine = trajectory_collision(geo, jump, densify=64)
+    assert not coarse.collides[0] and fine.collides[0]
+    assert fine.depth[0] == -fine.min_clearance[0] > 0 and coarse.depth[0] == 0
+    capped = trajectory_collision(geo, jump, densify=64, max_clearance=0.0)
+    torch.testing.assert_close(capped.depth, fine.depth)
+    assert capped.min_clearance[0] == fine.min_clearance[0]
+    shifted = trajectory_collision(PointCloudGeometry(geo.points, margin=0.01, backend=backend), jump)
+    torch.testing.assert_close(shifted.min_clearance, coarse.min_clearance - 0.01)
+
+
+def test_densify_trajectories_inserts_linear_steps():
+    traj = torch.randn(3, 4, 7, dtype=torch.float64)
+    dense = densify_trajectories(traj, 5)
+    assert dense.shape == (3, 16, 7)
+    torch.testing.assert_close(dense[:, ::5], traj, rtol=0, atol=0)
+    torch.testing.assert_close(dense[:, 2], traj[:, 0] + 0.4 * (traj[:, 1] - traj[:, 0]))
+    assert densify_trajectories(traj, 1) is traj
+
+
+def test_bad_input_raises():
+    pts = np.random.default_rng(0).uniform(-1, 1, (10, 3))
+    with pytest.raises(ValueError, match="points"):
+        PointCloudGeometry(pts[:, :2])
+    with pytest.raises(ValueError, match="P >= 1"):
+        PointCloudGeometry(np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        PointCloudGeometry(np.full((4, 3), np.nan))
+    with pytest.raises(ValueError, match="margin"):
+        PointCloudGeometry(pts, margin=-0.1)
+    with pytest.raises(ValueError, match="backend"):
+        PointCloudGeometry(pts, backend="octree")
+    with pytest.raises(ValueError, match="labels"):
+        PointCloudGeometry.from_observation(np.c_[pts, np.full(10, 3.0)])
+    with pytest.raises(ValueError, match="no obstacle points"):
+        PointCloudGeometry.from_observation(np.c_[pts, np.zeros(10)])
+    geo = PointCloudGeometry(pts)
+    with pytest.raises(ValueError, match="max_distance"):
+        geo.distance(torch.zeros(2, 3), max_distance=-1.0)
+    with pytest.raises(ValueError, match="radii"):
+        geo.clearance(torch.zeros(2, 3), torch.zeros(3))
+    with pytest.raises(ValueError, match="radii must be >= 0"):
+        geo.clearance(torch.zeros(2, 3), -torch.ones(2))
+    with pytest.raises(ValueError, match="trajectories"):
+        trajectory_collision(geo, torch.zeros(5, 7, dtype=torch.float64))
+    with pytest.raises(ValueError, match="densify"):
+        trajectory_collision(geo, JOINT_LIMITS.mean(1)[None, None].repeat(1, 2, 1), densify=0)
+    with pytest.raises(ValueError, match="geometry"):
+        configuration_clearance(object(), NEUTRAL[None])
