@@ -2,7 +2,7 @@
 
     raft-gym demo     FK, multi-solution IK, spline and clearance of a sample problem, as a table
     raft-gym bench    speed of the geometry kernels (FK, Jacobian, signed distance, pybullet, IK)
-    raft-gym generate global-expert demonstrations in resumable HDF5 shards (multi-process)
+    raft-gym generate expert demonstrations (global / hybrid / both) in resumable HDF5 shards (multi-process)
     raft-gym merge    concatenate the shards of a generate run into one HDF5 file
     raft-gym make-split  build, checksum and register a frozen benchmark split
 
@@ -41,7 +41,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     cfg = GenerateConfig(out=args.out, num_demos=args.num_demos, scene=args.scene, problem_type=args.problem_type,
                          workers=args.workers, shard_size=args.shard_size, planner=args.planner,
                          time_limit=args.time_limit, seed=args.seed, backend=args.backend,
-                         max_attempts=args.max_attempts, progress=not args.no_progress)
+                         max_attempts=args.max_attempts, progress=not args.no_progress, expert=args.expert)
     try:
         manifest = generate(cfg)
     except ImportError as e:  # the ray backend without the ray extra
@@ -109,11 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", default=None, help="also write the results to this JSON file")
     bench.set_defaults(func=_cmd_bench)
 
-    from raft_gym.data.generate import BACKENDS, PROBLEM_TYPES, SCENE_TYPES
+    from raft_gym.data.generate import BACKENDS, EXPERTS, PROBLEM_TYPES, SCENE_TYPES
     from raft_gym.experts.global_expert import PLANNERS
 
-    gen = sub.add_parser("generate", help="global-expert demos in resumable HDF5 shards (rerun to resume)",
-                         description="Sample problems, solve them with the global expert and write verified demos "
+    gen = sub.add_parser("generate", help="expert demos in resumable HDF5 shards (rerun to resume)",
+                         description="Sample problems, solve them with the global (or hybrid) expert and write "
+                                     "verified demos "
                                      "as shard_KKKKK.h5 files plus manifest.json under --out. Killed and run again "
                                      "with the same arguments, it redoes only the unfinished shards.")
     gen.add_argument("--out", required=True, help="output directory (shards + manifest.json)")
@@ -127,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--backend", default="mp", choices=BACKENDS, help="multiprocessing or ray (the ray extra)")
     gen.add_argument("--max-attempts", type=int, default=10, help="problems tried per demo slot")
+    gen.add_argument("--expert", default="global", choices=EXPERTS,
+                     help="global: OMPL joint-space demos (default); hybrid: task-space plan + reactive controller "
+                          "demos in hybrid_solutions; both: global-solved problems with their hybrid demo too")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(func=_cmd_generate)
 

@@ -9,6 +9,14 @@ first verified plan fills the slot, a slot whose attempts all fail stays empty (
 rows are therefore a function of (seed, k, the settings) alone — except that a plan which runs into
 ``time_limit`` depends on the machine's speed.
 
+Experts (``expert``): "global" as above; "hybrid" fills a slot with the first attempt that the hybrid expert
+(:class:`raft_gym.experts.HybridExpert`, an open re-implementation of upstream's task-space plan + geometric
+fabrics tracking) solves, its demo in ``hybrid_solutions`` and zeros in ``global_solutions``; "both" with the
+first attempt the global expert solves (upstream's rule) plus the hybrid expert's demo of that problem when it
+passes (zeros otherwise). Hybrid attempts of a shard run in rounds, batched through the controller
+(:func:`_run_hybrid_shard`). The default leaves ``expert`` out of the stored settings, so shards written before
+the option existed are resumed as they are.
+
 Mix ("mixed", the final set of upstream, benchmark spec §3.3): scene types tabletop 1/3, cubby 1/6, merged
 cubby 1/6, dresser 1/3; problem types task-oriented 1/2, neutral start 1/4, neutral goal 1/4 (neutral pairs are
 planned both ways upstream, so start / goal are equally frequent).
@@ -44,12 +52,14 @@ from raft_gym import __version__
 from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.scene.scenes import SCENE_TYPES
 
-__all__ = ["SCENE_MIX", "PROBLEM_MIX", "BACKENDS", "MANIFEST_NAME", "GenerateConfig", "ShardTask", "shard_tasks",
+__all__ = ["SCENE_MIX", "PROBLEM_MIX", "BACKENDS", "EXPERTS", "MANIFEST_NAME", "GenerateConfig", "ShardTask",
+           "shard_tasks",
            "shard_path", "run_shard", "read_shard_summary", "generate", "merge_run", "worker_pool", "write_json_atomic"]
 
 SCENE_MIX = {"tabletop": 1 / 3, "cubby": 1 / 6, "merged_cubby": 1 / 6, "dresser": 1 / 3}
 PROBLEM_MIX = {"task_oriented": 1 / 2, "neutral_start": 1 / 4, "neutral_goal": 1 / 4}
 BACKENDS = ("mp", "ray")
+EXPERTS = ("global", "hybrid", "both")
 MANIFEST_NAME = "manifest.json"
 SHARD_ATTR = "raft_gym_shard"
 RAY_MISSING = "backend 'ray' needs the optional ray extra, which is not installed: pip install 'raft-gym[ray]'"
@@ -65,7 +75,8 @@ def _int(name: str, value, minimum: int) -> int:
 @dataclass(frozen=True)
 class GenerateConfig:
     """Settings of a generation run (validated; ValueError naming the bad one). ``scene`` / ``problem_type``:
-    a type or "mixed"; ``planner`` / ``time_limit`` (s) go to the GlobalExpert."""
+    a type or "mixed"; ``planner`` / ``time_limit`` (s) go to the expert(s); ``expert`` (module docstring,
+    "Experts") which expert fills the slots: "global" (default), "hybrid" or "both"."""
 
     out: str
     num_demos: int
@@ -79,6 +90,7 @@ class GenerateConfig:
     backend: str = "mp"
     max_attempts: int = 10
     progress: bool = True
+    expert: str = "global"
 
     def __post_init__(self):
         object.__setattr__(self, "out", os.fspath(self.out))
@@ -88,7 +100,8 @@ class GenerateConfig:
 
         for name, value, allowed in (("scene", self.scene, (*SCENE_TYPES, "mixed")),
                                      ("problem_type", self.problem_type, (*PROBLEM_TYPES, "mixed")),
-                                     ("planner", self.planner, PLANNERS), ("backend", self.backend, BACKENDS)):
+                                     ("planner", self.planner, PLANNERS), ("backend", self.backend, BACKENDS),
+                                     ("expert", self.expert, EXPERTS)):
             if value not in allowed:
                 raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
         t = self.time_limit
@@ -97,9 +110,19 @@ class GenerateConfig:
         object.__setattr__(self, "time_limit", float(t))
 
     def fingerprint(self) -> dict:
-        """The settings that decide the rows (everything but ``out``, ``workers``, ``backend``, ``progress``)."""
-        skip = {"out", "workers", "backend", "progress"}
+        """The settings that decide the rows (everything but ``out``, ``workers``, ``backend``, ``progress``).
+        ``expert`` appears only when it is not "global", so shards written before the option existed (without
+        the key) keep matching a default run."""
+        skip = {"out", "workers", "backend", "progress"} | ({"expert"} if self.expert == "global" else set())
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
+
+
+def _same_settings(stored, settings: dict) -> bool:
+    """Stored shard / manifest settings equal ``settings``, a missing ``expert`` key counting as "global"."""
+    if not isinstance(stored, dict):
+        return False
+    norm = lambda s: {k: v for k, v in s.items() if not (k == "expert" and v == "global")}  # noqa: E731
+    return norm(stored) == norm(settings)
 
 
 @dataclass(frozen=True)
@@ -139,14 +162,17 @@ def _init_worker(events=None) -> None:
     _WORKER["events"] = events
 
 
-def _expert(planner: str, time_limit: float):
-    """This process's GlobalExpert for (planner, time_limit), created on first use."""
-    key = (os.getpid(), planner, time_limit)
+def _expert(planner: str, time_limit: float, kind: str = "global"):
+    """This process's GlobalExpert (``kind`` "global") or HybridExpert ("hybrid") for (planner, time_limit),
+    created on first use."""
+    key = (os.getpid(), planner, time_limit, kind)
     if key not in _WORKER["experts"]:
         from raft_gym.experts.global_expert import GlobalExpert
+        from raft_gym.experts.hybrid_expert import HybridExpert
 
         _WORKER["experts"] = {k: v for k, v in _WORKER["experts"].items() if k[0] == os.getpid()}
-        _WORKER["experts"][key] = GlobalExpert(planner=planner, time_limit=time_limit)
+        _WORKER["experts"][key] = (GlobalExpert if kind == "global" else HybridExpert)(planner=planner,
+                                                                                        time_limit=time_limit)
     return _WORKER["experts"][key]
 
 
@@ -161,6 +187,8 @@ def run_shard(task: ShardTask) -> dict:
     from raft_gym.problems import sample_problem
 
     s = task.settings
+    if s.get("expert", "global") != "global":
+        return _run_hybrid_shard(task)
     expert = _expert(s["planner"], s["time_limit"])
     t0 = time.perf_counter()
     stats: dict = {}
@@ -200,6 +228,92 @@ def run_shard(task: ShardTask) -> dict:
     return summary
 
 
+def _run_hybrid_shard(task: ShardTask) -> dict:
+    """:func:`run_shard` for ``expert`` "hybrid" / "both", in rounds: round r gives every slot still empty its
+    r-th attempt (the same problem seeds as the global run), plans the attempts' task-space paths, and tracks
+    them in one batched controller run. "hybrid": the first attempt the hybrid expert solves fills the slot
+    (global_solutions zeros). "both": the first attempt the global expert solves fills it, as upstream (a pair
+    whose global plan fails is dropped) and the hybrid expert's demo of it is stored when it passes
+    (hybrid_solutions zeros otherwise). Rows keep the sampled problem; the hybrid demo's target is FK of its
+    last configuration (hindsight goal revision, spec §4.2)."""
+    from raft_gym.data.hdf5 import SEQUENCE_LENGTH, DemoRecord, write_shard
+    from raft_gym.problems import sample_problem
+
+    s = task.settings
+    mode = s["expert"]
+    hybrid = _expert(s["planner"], s["time_limit"], "hybrid")
+    glob = _expert(s["planner"], s["time_limit"]) if mode == "both" else None
+    t0 = time.perf_counter()
+    stats: dict = {}
+    rngs, families = [], []
+    for j in range(task.num_slots):
+        rng = np.random.default_rng([s["seed"], task.index, j])
+        families.append((_draw(rng, s["scene"], SCENE_MIX), _draw(rng, s["problem_type"], PROBLEM_MIX)))
+        rngs.append(rng)
+    filled: dict = {}
+    for _ in range(s["max_attempts"]):
+        open_slots = [j for j in range(task.num_slots) if j not in filled]
+        if not open_slots:
+            break
+        batch = []  # (slot, problem, seed, global result or None)
+        for j in open_slots:
+            scene, kind = families[j]
+            st = stats.setdefault(scene, {}).setdefault(kind, {**_empty_stats(), "hybrid_demos": 0})
+            seed = int(rngs[j].integers(2**62))
+            st["attempts"] += 1
+            t = time.perf_counter()
+            try:
+                problem = sample_problem(scene, kind, seed)
+            except RuntimeError:
+                problem = None
+            st["sample_s"] += time.perf_counter() - t
+            if problem is None:
+                reason = "sampling: no valid problem in the scenes tried"
+                st["failures"][reason] = st["failures"].get(reason, 0) + 1
+                continue
+            g = None
+            if glob is not None:
+                t = time.perf_counter()
+                g = glob.plan(problem, seed=seed)
+                st["plan_s"] += time.perf_counter() - t
+                if g is None:
+                    reason = glob.last_result.reason or "expert failed"
+                    st["failures"][reason] = st["failures"].get(reason, 0) + 1
+                    if _WORKER["events"] is not None:
+                        _WORKER["events"].put((scene, kind, False))
+                    continue
+            batch.append((j, problem, seed, g))
+        if not batch:
+            continue
+        t = time.perf_counter()
+        results = hybrid.solve_batch([b[1] for b in batch], [b[2] for b in batch])
+        share = (time.perf_counter() - t) / len(batch)
+        for (j, problem, seed, g), h in zip(batch, results):
+            scene, kind = families[j]
+            st = stats[scene][kind]
+            st["plan_s"] += share
+            ok = h.success or g is not None
+            if not h.success:
+                reason = f"hybrid: {h.reason or 'failed'}"
+                st["failures"][reason] = st["failures"].get(reason, 0) + 1
+            if _WORKER["events"] is not None:
+                _WORKER["events"].put((scene, kind, ok))
+            if not ok:
+                continue
+            st["demos"] += 1
+            st["hybrid_demos"] += int(h.success)
+            global_traj = g.trajectory if g is not None else np.zeros((SEQUENCE_LENGTH, 7))
+            filled[j] = DemoRecord.from_problem(
+                problem, global_traj, h.trajectory if h.success else None, expert=mode,
+                planning_time=float((g.planning_time if g is not None else 0.0) + h.planning_time))
+    empty = [j for j in range(task.num_slots) if j not in filled]
+    records = [filled[j] for j in sorted(filled)]
+    summary = {"index": task.index, "settings": s, "slots": task.num_slots, "demos": len(records),
+               "empty_slots": empty, "stats": stats, "wall_s": time.perf_counter() - t0}
+    write_shard(task.path, records, attrs={SHARD_ATTR: json.dumps(summary)})
+    return summary
+
+
 def _ray_shard(task: ShardTask) -> dict:
     _init_worker(None)
     return run_shard(task)
@@ -214,12 +328,13 @@ def read_shard_summary(path: str, settings: dict) -> dict | None:
     if not os.path.exists(path):
         return None
     try:
-        reader = DatasetReader(path)
-        summary = json.loads(reader.attrs[SHARD_ATTR])
+        summary = json.loads(DatasetReader(path).attrs[SHARD_ATTR])
+        reader = DatasetReader(path, expert="hybrid" if summary.get("settings", {}).get("expert") == "hybrid"
+                               else "global")
     except (ValueError, KeyError, json.JSONDecodeError) as e:
         raise ValueError(f"{path} is not a finished raft-gym generate shard ({type(e).__name__}: {e}); remove it "
                          f"or use another --out directory") from None
-    if summary.get("settings") != settings:
+    if not _same_settings(summary.get("settings"), settings):
         raise ValueError(f"{path} was written with settings {summary.get('settings')}, this run has {settings}; "
                          f"use another --out directory")
     if len(reader) != summary["demos"]:
@@ -315,6 +430,8 @@ def _totals(summaries: list[dict]) -> dict:
                 acc = by_family.setdefault(scene, {}).setdefault(kind, _empty_stats())
                 for key in ("attempts", "demos", "sample_s", "plan_s"):
                     acc[key] += v[key]
+                if "hybrid_demos" in v:  # expert "hybrid" / "both"
+                    acc["hybrid_demos"] = acc.get("hybrid_demos", 0) + v["hybrid_demos"]
                 for reason, n in v["failures"].items():
                     acc["failures"][reason] = acc["failures"].get(reason, 0) + n
     per_core, solved = {}, {}
@@ -351,7 +468,7 @@ def _load_runs(path: str, settings: dict) -> list:
             old = json.load(f)
     except (OSError, json.JSONDecodeError):
         return []
-    if old.get("settings") != settings:
+    if not _same_settings(old.get("settings"), settings):
         raise ValueError(f"{path} belongs to a run with settings {old.get('settings')}, this run has {settings}; "
                          f"use another --out directory")
     return list(old.get("runs", []))

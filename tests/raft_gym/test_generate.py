@@ -210,3 +210,51 @@ def test_cli_help_lists_the_options(capsys):
         assert exc.value.code == 0
         text = capsys.readouterr().out
         assert all(o in text for o in options), command
+
+
+def test_shards_without_the_expert_key_are_resumed_by_a_default_run(reference):
+    """Shards written before the ``expert`` option existed carry settings without the key: a default run (or one
+    naming expert="global") skips them untouched; a hybrid run refuses the directory."""
+    out, _ = reference
+    for k in range(3):
+        stored = json.loads(DatasetReader(shard_path(out, k)).attrs["raft_gym_shard"])["settings"]
+        assert "expert" not in stored  # the pre-option layout
+    assert "expert" not in GenerateConfig(out="x", num_demos=1).fingerprint()
+    mtimes = [os.stat(shard_path(out, k)).st_mtime_ns for k in range(3)]
+    for kwargs in ({}, {"expert": "global"}):
+        manifest = generate(GenerateConfig(out=str(out), progress=False, **SETTINGS, **kwargs))
+        assert manifest["runs"][-1]["shards_skipped"] == 3 and manifest["runs"][-1]["shards_done"] == 0
+    assert [os.stat(shard_path(out, k)).st_mtime_ns for k in range(3)] == mtimes
+    with pytest.raises(ValueError, match="another --out"):
+        generate(GenerateConfig(out=str(out), progress=False, expert="hybrid", **SETTINGS))
+
+
+def test_hybrid_and_both_experts_write_hybrid_solutions(tmp_path):
+    common = dict(num_demos=1, shard_size=1, scene="tabletop", problem_type="task_oriented", time_limit=20.0, seed=0,
+                  max_attempts=4, progress=False)
+    for expert in ("hybrid", "both"):
+        out = tmp_path / expert
+        assert main(["generate", "--out", str(out), "--num-demos", "1", "--shard-size", "1", "--scene", "tabletop",
+                     "--problem-type", "task_oriented", "--time-limit", "20", "--max-attempts", "4", "--expert", expert,
+                     "--no-progress"]) == 0
+        manifest = json.loads((out / "manifest.json").read_text())
+        assert manifest["settings"]["expert"] == expert == GenerateConfig(out=str(out), expert=expert,
+                                                                           **common).fingerprint()["expert"]
+        counts = manifest["counts"]["by_family"]["tabletop"]["task_oriented"]
+        hybrid = DatasetReader(shard_path(out, 0), expert="hybrid")
+        assert len(hybrid) == counts["hybrid_demos"] == (1 if expert == "hybrid" else len(hybrid))
+        glob = DatasetReader(shard_path(out, 0), expert="global")
+        assert len(glob) == (0 if expert == "hybrid" else 1)  # hybrid rows leave global_solutions at zeros
+        for i in range(len(hybrid)):
+            item, problem = hybrid[i], hybrid.problem(i)
+            assert item["expert"] == expert
+            traj = item["trajectory"].astype(np.float64)
+            np.testing.assert_allclose(traj[0], problem.q_start, atol=1e-6)
+            end = fk(torch.as_tensor(traj[-1])).numpy()
+            assert np.linalg.norm(end[:3, 3] - problem.goal_pose[:3, 3]) <= 0.05 + 1e-6  # the hybrid miss rule
+            np.testing.assert_allclose(item["target_pose"][:3], end[:3, 3], atol=1e-5)  # hindsight target
+        # rerun with the same arguments: the finished shard is kept (resume works for the new settings too)
+        again = generate(GenerateConfig(out=str(out), expert=expert, **common))
+        assert again["runs"][-1]["shards_skipped"] == 1
+    with pytest.raises(ValueError, match="expert"):
+        GenerateConfig(out="x", num_demos=1, expert="lula")
