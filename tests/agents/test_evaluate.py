@@ -12,12 +12,14 @@ import pytest
 import torch
 
 from agents.baselines import RandomAnchorAgent, StraightLineIKAgent
+from agents.pointcloud_agent import PointCloudOMPLAgent
 from agents.evaluate import (evaluate, main, save_h5, score_candidates, split_problems,
                              summarize_records, to_json, to_markdown)
+from raft_gym.envs import PlanningVectorEnv
 from raft_gym.geometry.clearance import min_clearance
 from raft_gym.geometry.spline import interpolate
 from raft_gym.problems import PlanningProblem, save_problems
-from raft_gym.robot import within_limits
+from raft_gym.robot import fk, within_limits
 from raft_gym.robot.spheres import self_collision
 from raft_gym.scene.primitives import Cuboid, Cylinder
 from raft_gym.sim import BulletVerifier
@@ -133,6 +135,22 @@ class TruncatedAgent(StraightLineIKAgent):
 
     def predict_action(self, obs):
         return super().predict_action(obs)[:, :5]
+
+
+def test_pointcloud_agent_actions_and_the_no_motion_plan(subset):
+    path, problems = subset
+    env = PlanningVectorEnv(2, split=path, verify="spheres")
+    obs, _ = env.reset(seed=0)
+    env.close()
+    obs["goal_pose"][1, :3] = [2.5, 0.0, 0.5]                  # out of reach: no IK solution
+    plans = PointCloudOMPLAgent(seed=0).plan(obs)
+    assert not plans[1].found and "IK" in plans[1].reason
+    np.testing.assert_array_equal(plans[1].anchors, np.repeat(obs["q_start"][1:2].astype(np.float64), 50, 0))
+    assert plans[0].found and plans[0].anchors.shape == (50, 7) and plans[0].anchors.dtype == np.float64
+    np.testing.assert_array_equal(plans[0].anchors[0], obs["q_start"][0].astype(np.float64))
+    end = fk(torch.as_tensor(plans[0].anchors[-1])).numpy()
+    assert np.linalg.norm(end[:3, 3] - obs["goal_pose"][0, :3]) < 1e-3
+    assert plans[0].timings["total"] >= plans[0].timings["plan"] > 0
 
 
 def _obstacles(f, i):
