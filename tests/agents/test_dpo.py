@@ -246,3 +246,17 @@ def test_bad_input():
         loss(TensorDict({k: v[:, :2] if k != "points" else v for k, v in td.items()}, batch_size=[3]))
     with pytest.raises(ValueError, match="expert"):
         loss(TensorDict({**td.to_dict(), "anchors": td["anchors"][:2]}, batch_size=[]))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    td = pair_batch(dtype=torch.float64)
+    cpu = DPOLoss(TinyFlowNet(dtype=torch.float64), beta=5.0, seed=1)
+    with torch.no_grad():
+        for p in cpu.policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    gpu = DPOLoss(TinyFlowNet(dtype=torch.float64), beta=5.0, seed=1)
+    gpu.load_state_dict(cpu.state_dict())
+    out_cpu, out_gpu = cpu(td), gpu.to("cuda")(td.to("cuda"))
+    for key in cpu.out_keys:
+        torch.testing.assert_close(out_gpu[key].cpu(), out_cpu[key], rtol=1e-9, atol=1e-12)

@@ -308,3 +308,21 @@ def test_bad_input():
         sample_noisy_chain(lambda *a: None, torch.zeros(2, 3), q_start, q_goal, 0.1)
     with pytest.raises(ValueError, match="q_start"):
         sample_noisy_chain(TinyFlowNet(), torch.zeros(2, 6), q_start[:1], q_goal, 0.1)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    cpu = FlowPPOLoss(TinyFlowNet(dtype=torch.float64), sigma=0.1, kl_coef=0.1)
+    gpu = FlowPPOLoss(TinyFlowNet(dtype=torch.float64), sigma=0.1, kl_coef=0.1).to("cuda")
+    points, q_start, q_goal = problems(4, torch.float64)
+    td_cpu = cpu.sample(points, q_start, q_goal, torch.Generator().manual_seed(5))
+    td_gpu = gpu.sample(points.cuda(), q_start.cuda(), q_goal.cuda(), torch.Generator().manual_seed(5))
+    for key in ("anchors", "chain", "log_prob"):
+        torch.testing.assert_close(td_gpu[key].cpu(), td_cpu[key], rtol=1e-9, atol=1e-9)
+    extra = {"points": points, "reward": torch.tensor(REWARDS[:4], dtype=torch.float64),
+             "group": torch.tensor(GROUPS[:4])}
+    td_cpu.update(extra)
+    td_gpu.update({k: v.cuda() for k, v in extra.items()})
+    out_cpu, out_gpu = cpu(td_cpu), gpu(td_gpu)
+    for key in cpu.out_keys:
+        torch.testing.assert_close(out_gpu[key].cpu(), out_cpu[key], rtol=1e-9, atol=1e-9)

@@ -186,3 +186,13 @@ def test_bad_input():
             loss(bad)
     with pytest.raises(ValueError, match="group"):
         group_advantages(torch.zeros(3), torch.zeros(4, dtype=torch.long))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    td = sample_batch(REWARDS, GROUPS, dtype=torch.float64)
+    cpu = RWRLoss(TinyFlowNet(dtype=torch.float64), beta=2.0, seed=1)
+    gpu = RWRLoss(TinyFlowNet(dtype=torch.float64), beta=2.0, seed=1).to("cuda")
+    out_cpu, out_gpu = cpu(td), gpu(td.to("cuda"))
+    for key in cpu.out_keys:
+        torch.testing.assert_close(out_gpu[key].cpu(), out_cpu[key], rtol=1e-9, atol=1e-12)
