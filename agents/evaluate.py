@@ -34,7 +34,9 @@ the true q_start) and the scored ``trajectory`` (50, 7). Feasibility (the paper:
   by the env's own scoring (:func:`raft_gym.envs.common.score`, the same ``verify`` mode: pybullet meshes on
   the true scene for "bullet", the sphere model for "spheres") — privileged, evaluation only; feasible ⇔ no
   scene collision, no self collision, no joint-limit violation (reaching the goal is not required). The record
-  gets ``num_candidates``, ``num_feasible_candidates``, ``chosen`` and ``chosen_feasible``;
+  gets ``num_candidates``, ``num_feasible_candidates``, ``chosen``, ``chosen_feasible`` and, when the plan
+  carries its own per-candidate ``feasible`` flags (the planner's observed-cloud filter),
+  ``chosen_filter_feasible``;
 * a dense reference plan is its own one candidate (feasible ⇔ a plan was found and has no violation);
 * otherwise :func:`raft_gym.metrics.summarize` counts the record as one candidate.
 
@@ -176,7 +178,8 @@ def _act(agent, obs: dict, env: PlanningVectorEnv) -> tuple[np.ndarray, list | N
     return actions, plans, time.perf_counter() - t
 
 
-def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, verifier, device) -> dict:
+def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, verifier, device,
+                 num_waypoints: int) -> dict:
     """Candidate counts, plan_found, chosen index and timings of one plan (module doc)."""
     out = {}
     timings = getattr(plan, "timings", None) or {}
@@ -185,11 +188,14 @@ def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, v
         out["time"] = float(timings["total"])
     candidates = getattr(plan, "candidates", None)
     if candidates is not None:
-        feasible = score_candidates(_numpy(candidates), problem, verify, verifier, device=device)["feasible"]
+        feasible = score_candidates(_numpy(candidates), problem, verify, verifier, num_waypoints,
+                                    device)["feasible"]
         out.update(num_candidates=len(feasible), num_feasible_candidates=int(feasible.sum()))
         chosen = getattr(plan, "chosen", None)
         if chosen is not None:
             out.update(chosen=int(chosen), chosen_feasible=bool(feasible[int(chosen)]))
+            if getattr(plan, "feasible", None) is not None:   # the planner's own (observed-cloud) verdict
+                out["chosen_filter_feasible"] = bool(_numpy(plan.feasible)[int(chosen)])
     elif hasattr(plan, "found"):
         out.update(plan_found=bool(plan.found), num_candidates=1,
                    num_feasible_candidates=int(bool(plan.found) and not violation))
@@ -198,10 +204,12 @@ def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, v
 
 def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", num_envs: int = 8,
              device: str | torch.device = "cpu", seed: int = 0, verify: str = "bullet", num_anchors: int = 8,
-             progress: bool = True, num_problems: int | None = None) -> list[dict]:
+             progress: bool = True, num_problems: int | None = None, num_waypoints: int = DENSE_WAYPOINTS
+             ) -> list[dict]:
     """Records (module doc) of every agent on the split's first ``num_problems`` problems, agents in the
     mapping's order. ``num_anchors`` is the env's for agents that do not tell theirs (``agent.num_anchors`` or
-    their model's config)."""
+    their model's config); ``num_waypoints`` of the env's spline (and of the candidates' scoring; dense paths
+    are reproduced exactly only with their own 50)."""
     from tqdm import tqdm
 
     if not agents:
@@ -218,7 +226,7 @@ def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", nu
         for name, agent in agents.items():
             count = _num_anchors(agent, num_anchors)
             env = PlanningVectorEnv(width, device, split=path, verify=verify, num_anchors=count,
-                                    num_waypoints=DENSE_WAYPOINTS)
+                                    num_waypoints=num_waypoints)
             agent.reset(seed)
             try:
                 for start in tqdm(range(0, n, width), desc=name, leave=False, file=sys.stderr, disable=not progress):
@@ -239,7 +247,8 @@ def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", nu
                         if plans is not None:
                             violation = record["collision"] or record["self_collision"] or \
                                 record["joint_limit_violation"]
-                            record.update(_plan_fields(plans[k], problem, violation, verify, verifier, device))
+                            record.update(_plan_fields(plans[k], problem, violation, verify, verifier, device,
+                                                       num_waypoints))
                         anchors = actions[k].astype(np.float64)
                         anchors[0] = problem.q_start                          # as the env pinned it
                         record["arrays"] = {"anchors": anchors, "trajectory": trajectories[k]}

@@ -5,11 +5,12 @@
 
 1. Problems: a problems file (``--split``) or ``--num-problems`` sampled by ``raft_gym.problems.sample_problems``
    from ``--seed`` (mixed scenes and problem types) and saved (``--save-problems``) so a run can be repeated.
-2. For each agent: one PlanningVectorEnv of ``--num-envs`` envs on that file, reset with the seed, then batches of
-   problems in file order (``problem_index`` reset option; the last batch is padded by wrapping around and the
-   padding's results are dropped); ``predict_action`` → ``step`` → one record per problem: the step's info
-   (reward = ``min_clearance``) + scene_type / problem_type / problem_index + ``time`` (the agent's batch time
-   divided by the batch size, s).
+2. For each agent: :func:`agents.evaluate.evaluate` — one PlanningVectorEnv of ``--num-envs`` envs on that file,
+   reset with the seed, then batches of problems in file order (``problem_index`` reset option; the last batch is
+   padded by wrapping around and the padding's results are dropped); ``predict_action`` → ``step`` → one record
+   per problem: the step's info (reward = ``min_clearance``) + scene_type / problem_type / problem_index +
+   ``time`` (the agent's batch time divided by the batch size, s). ``raft-gym evaluate`` (agents/evaluate.py) is
+   the benchmark's evaluation (planner regimes, point-cloud and privileged references, feasibility, HDF5).
 3. ``raft_gym.metrics.summarize`` per agent, printed as Markdown (overall, per scene, per problem type), a
    one-line-per-agent comparison, and ``--json``: {"problems_file", "args", "agents": {name: {"mean_reward",
    "table", "records"}}}.
@@ -20,7 +21,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -28,13 +28,12 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: idle 
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from tqdm import tqdm  # noqa: E402
 
-from agents.baselines import AGENTS, PrivilegedAgent  # noqa: E402
-from raft_gym.envs import PlanningVectorEnv  # noqa: E402
-from raft_gym.envs.common import INFO_DTYPES, VERIFY_MODES, resolve_split  # noqa: E402
+from agents.baselines import AGENTS, PrivilegedIKAgent  # noqa: E402
+from agents.evaluate import evaluate as evaluate_agents  # noqa: E402
+from raft_gym.envs.common import VERIFY_MODES, resolve_split  # noqa: E402
 from raft_gym.metrics import summarize  # noqa: E402
-from raft_gym.problems import load_problems, sample_problems, save_problems  # noqa: E402
+from raft_gym.problems import sample_problems, save_problems  # noqa: E402
 
 
 @dataclass
@@ -87,31 +86,14 @@ def problems_file(args: Args) -> Path:
 
 
 def evaluate(agent_name: str, path: Path, args: Args) -> list[dict]:
-    """One record per problem of ``path`` for one agent (module doc, step 2)."""
-    problems = load_problems(path)
-    n, num_envs = len(problems), min(args.num_envs, len(problems))
-    env = PlanningVectorEnv(num_envs, args.device, split=path, verify=args.verify, num_anchors=args.num_anchors,
-                            num_waypoints=args.num_waypoints)
-    if issubclass(AGENTS[agent_name], PrivilegedAgent):  # reads the true problems from the env
-        agent = AGENTS[agent_name](args.num_anchors, args.seed, env=env)
-    else:
-        agent = AGENTS[agent_name](args.num_anchors, args.seed)
-    records = []
-    for start in tqdm(range(0, n, num_envs), desc=agent_name, leave=False, file=sys.stderr):
-        indices = [(start + k) % n for k in range(num_envs)]
-        obs, _ = env.reset(seed=args.seed if start == 0 else None, options={"problem_index": indices})
-        t0 = time.perf_counter()
-        actions = agent.predict_action(obs)
-        elapsed = time.perf_counter() - t0
-        _, rewards, _, _, info = env.step(actions)
-        for k in range(min(num_envs, n - start)):
-            problem = problems[indices[k]]
-            record = {key: info[key][k].item() for key in INFO_DTYPES}
-            record.update(reward=float(rewards[k]), scene_type=problem.scene_type,
-                          problem_type=problem.problem_type, problem_index=indices[k], time=elapsed / num_envs)
-            records.append(record)
-    env.close()
-    return records
+    """One record per problem of ``path`` for one agent (module doc, step 2): the loop of
+    :func:`agents.evaluate.evaluate`, without its ``agent`` name and ``arrays``."""
+    cls = AGENTS[agent_name]
+    kwargs = {"num_waypoints": args.num_waypoints} if cls is PrivilegedIKAgent else {}
+    agent = cls(args.num_anchors, args.seed, **kwargs)  # privileged agents get the env's problems per batch
+    records = evaluate_agents({agent_name: agent}, path, args.num_envs, args.device, args.seed, args.verify,
+                              args.num_anchors, num_waypoints=args.num_waypoints)
+    return [{k: v for k, v in r.items() if k not in ("agent", "arrays")} for r in records]
 
 
 def comparison(results: dict[str, list[dict]]) -> str:

@@ -2,7 +2,6 @@
 the dense privileged expert through a 50-anchor env, the JSON schema and Markdown, --save round trip re-verified
 independently with BulletVerifier, CLI errors, and (when agents.planner exists) the planner regimes with a tiny
 randomly initialised model."""
-import importlib.util
 import json
 from types import SimpleNamespace
 
@@ -235,6 +234,39 @@ def test_cli_errors(subset, capsys):
         assert message in capsys.readouterr().err
 
 
-@pytest.mark.skipif(importlib.util.find_spec("agents.planner") is None, reason="agents.planner not written yet")
 def test_planner_regimes_with_a_tiny_random_model(subset, tmp_path):
-    pytest.skip("integration test enabled once agents.planner lands")
+    """The four regimes of a randomly initialised tiny model from a checkpoint file, through the CLI; the
+    regimes' candidate counts follow their goals × samples, and every candidate is scored against the true
+    scene (results need not be good)."""
+    from agents.models.anchor_flow import AnchorFlowModel, FlowModelConfig
+    from agents.train.checkpoint import save_checkpoint
+
+    cfg = FlowModelConfig(num_anchors=6, d_model=16, num_layers=2, num_heads=2, ffn_dim=32, dropout=0.0,
+                          feature_dim=16, num_robot_points=64, num_obstacle_points=128, sa1_centroids=32,
+                          sa1_radius=0.1, sa1_neighbours=8, sa1_mlp=(8,), sa2_centroids=8, sa2_radius=0.3,
+                          sa2_neighbours=8, sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
+    model = AnchorFlowModel(cfg, generator=torch.Generator().manual_seed(0))
+    ckpt = save_checkpoint(tmp_path / "tiny.pt", {"model_config": cfg.to_dict(), "model": model.state_dict(),
+                                                   "step": 0})
+    path, problems = subset
+    out = tmp_path / "p.json"
+    assert main(["--checkpoint", str(ckpt), "--split", str(path), "--num-problems", "3", "--references", "none",
+                 "--verify", "spheres", "--num-envs", "3", "--json", str(out), "--save", str(tmp_path / "p.h5"),
+                 "--quiet"]) == 0
+    doc = json.loads(out.read_text())
+    assert list(doc["agents"]) == [f"neurraft_{r}" for r in ("1x1", "Kx1", "1x5", "Kx5")]
+    counts = {}
+    for name, entry in doc["agents"].items():
+        assert entry["num_anchors"] == 6 and len(entry["records"]) == 3
+        counts[name] = [r["num_candidates"] for r in entry["records"]]
+        for r in entry["records"]:
+            assert 0 <= r["num_feasible_candidates"] <= r["num_candidates"]
+            assert r["chosen_feasible"] == (not (r["collision"] or r["self_collision"] or r["joint_limit_violation"]))
+            assert {"time_ik", "time_encoder", "time_flow", "time_spline", "time_filter"} <= set(r)
+        table = entry["table"]["groups"]["overall"]
+        assert table["num_candidates"] == sum(counts[name])
+    assert counts["neurraft_1x1"] == [1, 1, 1] and counts["neurraft_1x5"] == [5, 5, 5]
+    assert all(k >= 1 for k in counts["neurraft_Kx1"])
+    assert [5 * k for k in counts["neurraft_Kx1"]] == counts["neurraft_Kx5"]     # same IK goals, 5 samples each
+    with h5py.File(tmp_path / "p.h5", "r") as f:
+        assert f["anchors"].shape == (12, 6, 7) and f["trajectory"].shape == (12, 50, 7)
