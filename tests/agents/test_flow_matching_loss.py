@@ -314,3 +314,50 @@ def test_float32_and_device(device):
     if device == "cuda":
         cpu = FlowMatchingLoss(model.cpu(), seed=1)(td.cpu())
         torch.testing.assert_close(out["loss_fm"].cpu(), cpu["loss_fm"], rtol=1e-4, atol=0)
+
+
+# ---------------------------------------------------------------- with the real network
+
+def test_real_model_overfits_one_batch_with_fresh_noise():
+    """Fixed data, fresh x0 and t every step: the expected total loss (16 held-out draws) falls ≥ 10×, the interior
+    anchors' error ≥ 3× (not only the endpoints), within 200 Adam steps of a tiny AnchorFlowModel."""
+    from agents.flow import sample_anchors
+    from agents.models import AnchorFlowModel, FlowModelConfig
+
+    cfg = FlowModelConfig(num_anchors=6, d_model=32, num_layers=3, num_heads=2, ffn_dim=64, dropout=0.0,
+                          feature_dim=16, num_robot_points=32, num_obstacle_points=32, sa1_centroids=16,
+                          sa1_radius=0.3, sa1_neighbours=8, sa1_mlp=(8, 8), sa2_centroids=8, sa2_radius=0.6,
+                          sa2_neighbours=8, sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
+    g = torch.Generator().manual_seed(0)
+    model = AnchorFlowModel(cfg, generator=g)
+    td = make_batch(batch=4, n=6, points=64, dtype=torch.float32)
+    td["points"][..., 3] = (torch.arange(64) >= 32).float()  # labels: robot, obstacle
+
+    def expected():
+        held_out = FlowMatchingLoss(model, seed=123)
+        with torch.no_grad():
+            outs = [held_out(td) for _ in range(16)]
+        return (sum((o["loss_fm"] + o["loss_kin"]).item() for o in outs) / 16,
+                sum(o["anchor_error"][1:-1].mean().item() for o in outs) / 16)
+
+    loss = FlowMatchingLoss(model, seed=1)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    (total0, interior0), start = expected(), time.perf_counter()
+    for _ in range(200):
+        out = loss(td)
+        opt.zero_grad()
+        (out["loss_fm"] + out["loss_kin"]).backward()
+        opt.step()
+    elapsed = time.perf_counter() - start
+    total1, interior1 = expected()
+    assert total1 < total0 / 10, (total0, total1)
+    assert interior1 < interior0 / 3, (interior0, interior1)
+    assert elapsed < 30, elapsed
+
+    model.eval()
+    q_s, q_g = td["anchors"][:, 0], td["anchors"][:, -1]
+    feature = model.encode(td["points"]).detach()
+    a = sample_anchors(model, feature, q_s, q_g, generator=torch.Generator().manual_seed(5))
+    b = sample_anchors(model, feature, q_s, q_g, generator=torch.Generator().manual_seed(5))
+    assert a.shape == (4, 6, 7) and torch.equal(a, b)
+    assert torch.equal(a[:, 0], q_s) and torch.equal(a[:, -1], q_g)
