@@ -13,7 +13,7 @@ Pipeline of :meth:`HybridExpert.solve_batch` (:meth:`solve` is a batch of one):
    gripper path under a table is one the arm cannot follow), planner RRTConnect / BIT* / AORRTC (the bindings
    have no AIT*), stopped at the first exact solution or ``time_limit``. Validity: the hand and finger spheres
    of the conservative collision-sphere set, posed by the gripper frame, against the scene — valid iff their
-   clearance ≥ min(``margin``, clearance at the start, clearance at the goal) (the spheres over-cover the
+   clearance ≥ min(``margin``, clearance at the start, clearance at the goal) − 1 µm (the spheres over-cover the
    meshes by up to ~3 cm and problem poses often sit that close to a surface; the controller and pybullet
    decide the rest). Motions are checked in one batched sphere pass (position step ≤ ``position_resolution``
    m, rotation step ≤ ``rotation_resolution`` rad). Then OMPL ``reduceVertices`` + ``partialShortcutPath`` +
@@ -28,6 +28,14 @@ Pipeline of :meth:`HybridExpert.solve_batch` (:meth:`solve` is a batch of one):
    bullet self collision (:class:`raft_gym.sim.BulletVerifier` at ``verify_resolution``), ``joint limit``
    (real limits ± 1e−5). A rejected query has ``success`` False and a ``reason``; it is never returned as a
    demonstration. The reached pose FK(q_49) is the demonstration's goal (hindsight goal revision, §4.2).
+
+Measured (``benchmarks/bench_experts.py --per-type 2``: 6 problems per family, 2 per problem type, seeds 0–1,
+shared 2-core CPU, one torch thread; global expert on the same problems for comparison): accepted tabletop 6/6,
+cubby 1/6, merged cubby 2/6, dresser 0/6 (global 6, 5, 6, 4); 0.14 / 0.03 / 0.09 / 0 demos/s per core
+(global 4.1 / 0.76 / 1.3 / 0.55); mean EE path length of accepted demos 0.44 / 0.58 / 0.71 m (global 0.67 / 2.1 /
+1.7 m); EE SPARC −1.66 / −1.68 / −2.19 (global −1.86 / −2.20 / −2.11). Failures: misses (the controller stalls
+at joint limits or in narrow pockets), pybullet contacts and sphere self collisions. The tracking loop costs
+≈ 5 ms per 5 ms control step for 8 problems at once on CPU; it dominates the run time.
 
 Determinism: OMPL is seeded per query (``ompl.util.RNG.setSeed``) and the controller has no randomness; as for
 the global expert, whether the first exact plan comes before ``time_limit`` depends on the machine's speed.
@@ -231,7 +239,7 @@ class HybridExpert:
         start, goal = (self._pose(p, name) for p, name in ((start_pose, "start_pose"), (goal_pose, "goal_pose")))
         checker = GripperChecker(obstacles)
         ends = checker.clearance(np.stack([start[:3, 3], goal[:3, 3]]), np.stack([start[:3, :3], goal[:3, :3]]))
-        threshold = min(self.margin, float(ends.min()))
+        threshold = min(self.margin, float(ends.min())) - 1e-6  # 1 µm: the ends' quaternion round trip
         ob, og, ou = _ompl()
         level = ou.getLogLevel()
         ou.setLogLevel(ou.LOG_NONE)

@@ -57,7 +57,7 @@ def test_task_space_plan(expert):
     np.testing.assert_allclose(poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1), np.tile(np.eye(3), (300, 1, 1)),
                                atol=1e-9)
     clear = GripperChecker([wall]).clearance(poses[:, :3, 3], poses[:, :3, :3])
-    assert (clear >= expert.margin - 1e-9).all()  # waypoints; the straight line would cross the wall
+    assert (clear >= expert.margin - 1e-6 - 1e-9).all()  # waypoints; the straight line would cross the wall
     again, _ = expert.plan_task_space([wall], start, goal, seed=3)
     np.testing.assert_array_equal(poses, again)
     near = goal.copy()
@@ -65,7 +65,7 @@ def test_task_space_plan(expert):
     stats = {}
     expert.plan_task_space([wall], start, near, seed=3, stats=stats)
     depth = float(GripperChecker([wall]).clearance(near[None, :3, 3], near[None, :3, :3])[0])
-    assert depth < 0 and stats["task_threshold"] == depth
+    assert depth < 0 and stats["task_threshold"] == pytest.approx(depth - 1e-6, abs=1e-12)
 
 
 def test_accepted_trajectories_pass_pybullet_and_the_rules(solved, expert):

@@ -1,0 +1,89 @@
+"""Global vs hybrid expert on the same sampled problems: solve rate, demos/s, SPARC and path length per family.
+
+    .venv/bin/python benchmarks/bench_experts.py [--per-type 2] [--seed 0] [--json out.json]
+
+Problems: ``sample_problem(family, problem_type, seed + i)`` for i < per_type, every family and problem type.
+Global expert: ``GlobalExpert()`` defaults, one problem at a time. Hybrid expert: ``HybridExpert()`` defaults, all
+problems of a family in one ``solve_batch`` (the controller runs them at once). demos/s = accepted demos / wall
+seconds of the expert calls (one torch thread, problem sampling excluded). Smoothness and length of the accepted
+demos, scored by ``BulletVerifier.evaluate`` (dt = 0.08 s as the benchmark): joint and EE SPARC (more negative =
+less smooth), EE path length (m); the hybrid demo against its reached pose (hindsight goal), the global one
+against the problem's goal.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from raft_gym.experts import GlobalExpert, HybridExpert
+from raft_gym.problems import PROBLEM_TYPES, sample_problem
+from raft_gym.scene.scenes import SCENE_TYPES
+from raft_gym.sim.verifier import BulletVerifier
+
+
+def _scores(verifier: BulletVerifier, problem, traj, target) -> dict:
+    verifier.set_scene(problem.obstacles)
+    info = verifier.evaluate(traj, target)
+    return {k: float(info[k]) for k in ("joint_sparc", "ee_sparc", "ee_path_length")}
+
+
+def _summary(rows: list[dict], seconds: float) -> dict:
+    ok = [r for r in rows if r is not None]
+    mean = lambda k: float(np.mean([r[k] for r in ok])) if ok else None  # noqa: E731
+    return {"problems": len(rows), "solved": len(ok), "solve_rate": len(ok) / len(rows) if rows else None,
+            "demos_per_s": len(ok) / seconds if seconds > 0 else None, "seconds": seconds,
+            "joint_sparc": mean("joint_sparc"), "ee_sparc": mean("ee_sparc"), "ee_path_length": mean("ee_path_length")}
+
+
+def run(per_type: int, seed: int) -> dict:
+    torch.set_num_threads(1)
+    glob, hybrid, verifier = GlobalExpert(), HybridExpert(), BulletVerifier()
+    out = {}
+    for family in SCENE_TYPES:
+        problems = [sample_problem(family, kind, seed + i) for kind in PROBLEM_TYPES for i in range(per_type)]
+        t0 = time.perf_counter()
+        g = [glob.plan(p, seed=p.seed) for p in problems]
+        g_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        h = hybrid.solve_batch(problems, seeds=[p.seed for p in problems])
+        h_s = time.perf_counter() - t0
+        g_rows = [None if r is None else _scores(verifier, p, r.trajectory, p.goal_pose) for p, r in zip(problems, g)]
+        h_rows = [_scores(verifier, p, r.trajectory, r.reached_pose) if r.success else None
+                  for p, r in zip(problems, h)]
+        reasons: dict = {}
+        for r in h:
+            if not r.success:
+                key = r.reason.split(":")[0]
+                reasons[key] = reasons.get(key, 0) + 1
+        out[family] = {"global": _summary(g_rows, g_s), "hybrid": {**_summary(h_rows, h_s), "failures": reasons},
+                       "both": sum(a is not None and b is not None for a, b in zip(g_rows, h_rows))}
+    glob.close(), hybrid.close(), verifier.close()
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--per-type", type=int, default=2, help="problems per (family, problem type)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    results = run(args.per_type, args.seed)
+    fmt = lambda x, f: "-" if x is None else format(x, f)  # noqa: E731
+    print(f"{'family':13s} {'expert':7s} {'solved':>7s} {'demos/s':>8s} {'jSPARC':>7s} {'eeSPARC':>8s} {'EE m':>6s}")
+    for family, res in results.items():
+        for name in ("global", "hybrid"):
+            r = res[name]
+            print(f"{family:13s} {name:7s} {r['solved']:>3d}/{r['problems']:<3d} {fmt(r['demos_per_s'], '8.3f')} "
+                  f"{fmt(r['joint_sparc'], '7.2f')} {fmt(r['ee_sparc'], '8.2f')} {fmt(r['ee_path_length'], '6.2f')}")
+        print(f"{'':13s} both solved {res['both']}; hybrid failures {res['hybrid']['failures']}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
