@@ -30,8 +30,8 @@ Pipeline of :meth:`HybridExpert.solve_batch` (:meth:`solve` is a batch of one):
    demonstration. The reached pose FK(q_49) is the demonstration's goal (hindsight goal revision, §4.2).
 
 Measured (``benchmarks/bench_experts.py --per-type 2``: 6 problems per family, 2 per problem type, seeds 0–1,
-shared 2-core CPU, one torch thread; global expert on the same problems for comparison; measured before the 1 µm
-threshold slack, whose absence failed two dresser plans as 'Invalid start/goal'): accepted tabletop 6/6,
+shared 2-core CPU, one torch thread; global expert on the same problems for comparison; measured before the
+1 µm threshold slack, whose absence failed two dresser plans as 'Invalid start/goal'): accepted tabletop 6/6,
 cubby 1/6, merged cubby 2/6, dresser 0/6 (global 6, 5, 6, 4); 0.14 / 0.03 / 0.09 / 0 demos/s per core
 (global 4.1 / 0.76 / 1.3 / 0.55); mean EE path length of accepted demos 0.44 / 0.58 / 0.71 m (global 0.67 / 2.1 /
 1.7 m); EE SPARC −1.66 / −1.68 / −2.19 (global −1.86 / −2.20 / −2.11). Failures: misses (the controller stalls
