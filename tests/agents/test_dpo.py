@@ -260,3 +260,30 @@ def test_cuda_matches_cpu():
     out_cpu, out_gpu = cpu(td), gpu.to("cuda")(td.to("cuda"))
     for key in cpu.out_keys:
         torch.testing.assert_close(out_gpu[key].cpu(), out_cpu[key], rtol=1e-9, atol=1e-12)
+
+
+def test_with_the_anchor_flow_model():
+    """The real network (tiny config, dropout 0.2 in eval mode): log 2 at initialisation, then 15 DPO steps on one
+    pair lower the DPO loss and leave the reference untouched."""
+    from agents.models import AnchorFlowModel, FlowModelConfig
+
+    cfg = FlowModelConfig(num_anchors=N, d_model=32, num_layers=3, num_heads=2, ffn_dim=64, dropout=0.2,
+                          feature_dim=16, num_robot_points=16, num_obstacle_points=16, sa1_centroids=16,
+                          sa1_radius=0.3, sa1_neighbours=8, sa1_mlp=(8, 8), sa2_centroids=8, sa2_radius=0.6,
+                          sa2_neighbours=8, sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
+    model = AnchorFlowModel(cfg, generator=torch.Generator().manual_seed(0)).eval()
+    td = pair_batch(batch=2)
+    td["points"] = 0.3 * torch.randn(2, 32, 4, generator=torch.Generator().manual_seed(1))
+    td["points"][..., 3] = (torch.arange(32) >= 16).float()  # robot / obstacle labels
+    loss = DPOLoss(model, beta=1.0)
+    out = loss(td)
+    assert out["loss_dpo"].item() == pytest.approx(math.log(2), abs=1e-7) and out["reward_margin"].item() == 0.0
+    reference = [p.clone() for p in loss.reference.parameters()]
+    opt = torch.optim.Adam(loss.policy.parameters(), lr=1e-3)
+    for _ in range(15):
+        opt.zero_grad()
+        out = loss(td)
+        (out["loss_dpo"] + out["loss_fm"]).backward()
+        opt.step()
+    assert out["loss_dpo"].item() < math.log(2) - 0.05 and out["implicit_accuracy"].item() == 1.0
+    assert all(torch.equal(a, b) for a, b in zip(reference, loss.reference.parameters()))

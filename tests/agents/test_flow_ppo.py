@@ -326,3 +326,34 @@ def test_cuda_matches_cpu():
     out_cpu, out_gpu = cpu(td_cpu), gpu(td_gpu)
     for key in cpu.out_keys:
         torch.testing.assert_close(out_gpu[key].cpu(), out_cpu[key], rtol=1e-9, atol=1e-9)
+
+
+def test_with_the_anchor_flow_model():
+    """The real network (tiny config, dropout 0.2): the guard fires in training mode; in eval mode the chain's
+    log-probability matches the hand loop and the ratio is 1 before the first update."""
+    from agents.models import AnchorFlowModel, FlowModelConfig
+
+    cfg = FlowModelConfig(num_anchors=N, d_model=32, num_layers=3, num_heads=2, ffn_dim=64, dropout=0.2,
+                          feature_dim=16, num_robot_points=16, num_obstacle_points=16, sa1_centroids=16,
+                          sa1_radius=0.3, sa1_neighbours=8, sa1_mlp=(8, 8), sa2_centroids=8, sa2_radius=0.6,
+                          sa2_neighbours=8, sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
+    model = AnchorFlowModel(cfg, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():  # the zero-initialised output layer would predict x̂₁ = 0 whatever the input
+        for p in model.final.parameters():
+            p.copy_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(2)))
+    loss = FlowPPOLoss(model, sigma=(0.1, 0.05))
+    _, q_start, q_goal = problems(4)
+    points = 0.3 * torch.randn(4, 32, 4, generator=torch.Generator().manual_seed(1))
+    points[..., 3] = (torch.arange(32) >= 16).float()
+    with pytest.raises(ValueError, match="dropout"):
+        loss.sample(points, q_start, q_goal)
+    model.eval()
+    td = loss.sample(points, q_start, q_goal, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        means = hand_chain_means(model, model.encode(points), td["chain"])
+    torch.testing.assert_close(td["log_prob"], hand_log_prob(td["chain"], means, (0.1, 0.05)), rtol=1e-5, atol=1e-3)
+    td.update({"points": points, "reward": torch.tensor(REWARDS[:4]), "group": torch.zeros(4, dtype=torch.long)})
+    out = loss(td)
+    assert out["mean_ratio"].item() == pytest.approx(1.0, abs=1e-5) and out["clip_fraction"].item() == 0.0
+    out["loss_objective"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)

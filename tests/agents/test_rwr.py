@@ -196,3 +196,23 @@ def test_cuda_matches_cpu():
     out_cpu, out_gpu = cpu(td), gpu(td.to("cuda"))
     for key in cpu.out_keys:
         torch.testing.assert_close(out_gpu[key].cpu(), out_cpu[key], rtol=1e-9, atol=1e-12)
+
+
+def test_with_the_anchor_flow_model():
+    """The real network (tiny config): the loss equals the weighted hand loop and back-propagates."""
+    from agents.models import AnchorFlowModel, FlowModelConfig
+
+    cfg = FlowModelConfig(num_anchors=N, d_model=32, num_layers=3, num_heads=2, ffn_dim=64, dropout=0.0,
+                          feature_dim=16, num_robot_points=16, num_obstacle_points=16, sa1_centroids=16,
+                          sa1_radius=0.3, sa1_neighbours=8, sa1_mlp=(8, 8), sa2_centroids=8, sa2_radius=0.6,
+                          sa2_neighbours=8, sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
+    model = AnchorFlowModel(cfg, generator=torch.Generator().manual_seed(0))
+    td = sample_batch(REWARDS[:4], GROUPS[:4])
+    td["points"] = 0.3 * torch.randn(4, 32, 4, generator=torch.Generator().manual_seed(1))
+    td["points"][..., 3] = (torch.arange(32) >= 16).float()
+    loss = RWRLoss(model, beta=2.0, seed=3)
+    out = loss(td)
+    w = rwr_weights(td["reward"], td["group"], beta=2.0)
+    torch.testing.assert_close(out["loss_rwr"], (w * hand_losses(model, td, seed=3, num_mc=1)).mean())
+    out["loss_rwr"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())
