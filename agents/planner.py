@@ -85,6 +85,12 @@ class PlannerConfig:
     clearances above it are reported as it, which bounds the nearest-point search: flags and depths stay exact;
     None resolves every clearance, ~3-5× slower on CPU). ``early_exit`` / ``filter_chunk``: check candidates in
     path-length order, ``filter_chunk`` at a time, and stop at the first feasible one.
+
+    Default ``margin`` = 5 mm, measured on 1,200 perturbed IK-segment trajectories of 30 ``mini`` problems
+    (4096 observed obstacle points) against the true sphere-model verdict: margin 0 missed 2.3 % of the colliding
+    trajectories and rejected none of the free ones; 5 mm missed 1.2 % and rejected 1.5 %; 1 cm 0.6 % / 11 %;
+    2 cm 0.1 % / 24 %. The shortest-path rule favours near-contact candidates, where misses concentrate, hence
+    a small positive margin.
     """
 
     regime: str = "Kx5"
@@ -96,7 +102,7 @@ class PlannerConfig:
     ik_min_distance: float = 0.1
     ik_q7_samples: int = 32
     ik_scene_filter: bool = True
-    margin: float = 0.0
+    margin: float = 0.005
     densify: int = 1
     backend: str = "auto"
     max_clearance: float | None = 0.0

@@ -131,19 +131,22 @@ class PointCloudGeometry:
         bound is given (the kdtree search then prunes everything farther). dtype / device follow x."""
         x = _as_tensor(x, "x", 3)
         bound = _check_distance("max_distance", max_distance)
+        d = self._nearest(x, bound)
+        return d if bound is None else d.clamp(max=bound)
+
+    def _nearest(self, x: torch.Tensor, bound: float | None) -> torch.Tensor:
+        """(...,) nearest-point distance in x's dtype / device; +inf where it is ≥ ``bound`` (if given)."""
         flat = x.reshape(-1, 3)
         if flat.shape[0] == 0:
             return x.new_empty(x.shape[:-1])
         if self.backend == "kdtree":
             d, _ = self._tree.query(flat.detach().cpu().double().numpy(),
                                     distance_upper_bound=np.inf if bound is None else bound)
-            if bound is not None:
-                d = np.minimum(d, bound)
             out = torch.from_numpy(d).to(device=x.device, dtype=x.dtype)
         else:
             out = self._cdist(flat.to(self.device, self.points.dtype)).to(device=x.device, dtype=x.dtype)
-            if bound is not None:
-                out = out.clamp(max=bound)
+        if bound is not None:
+            out = torch.where(out < bound, out, torch.inf)
         return out.reshape(x.shape[:-1])
 
     def _cdist(self, q: torch.Tensor) -> torch.Tensor:
@@ -169,10 +172,15 @@ class PointCloudGeometry:
         except RuntimeError:
             raise ValueError(f"radii of shape {tuple(radii.shape)} do not broadcast to the centres' "
                              f"{tuple(centers.shape[:-1])}") from None
-        cap = _check_distance("max_clearance", max_clearance)
-        bound = None if cap is None else cap + self.margin + (float(radii.max()) if radii.numel() else 0.0)
-        out = self.distance(centers, bound) - radii - self.margin
-        return out if cap is None else out.clamp(max=cap)
+        return self._clearance(centers, radii, _check_distance("max_clearance", max_clearance))
+
+    def _clearance(self, centers: torch.Tensor, radii: torch.Tensor, cap: float | None) -> torch.Tensor:
+        """clearance() on checked inputs (radii already broadcast to the centres' shape)."""
+        if cap is None:
+            return self._nearest(centers, None) - radii - self.margin
+        bound = cap + self.margin + (float(radii.max()) if radii.numel() else 0.0)
+        # beyond the bound a sphere is free by more than cap: exactly cap (no rounding of bound − r − margin)
+        return (self._nearest(centers, bound) - radii - self.margin).clamp(max=cap)
 
 
 class TrajectoryCollision(NamedTuple):
@@ -206,7 +214,8 @@ def configuration_clearance(geometry: PointCloudGeometry, q: torch.Tensor, spher
     check_q(q)
     model = load_collision_spheres() if spheres is None else spheres
     centers = model.centers(q, include_base=False)                            # (..., S, 3)
-    return geometry.clearance(centers, model.radii_like(q, include_base=False), max_clearance).amin(-1)
+    radii = model.radii_like(q, include_base=False).expand(centers.shape[:-1])
+    return geometry._clearance(centers, radii, _check_distance("max_clearance", max_clearance)).amin(-1)
 
 
 def trajectory_collision(geometry: PointCloudGeometry, trajectories: torch.Tensor,

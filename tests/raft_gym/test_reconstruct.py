@@ -44,6 +44,19 @@ def test_distance_is_the_brute_force_nearest_point(backend, dtype):
     np.testing.assert_allclose(c.double().numpy(), np.minimum(ref - radii.double().numpy() - 0.02, 0.05), atol=1e-6)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_capped_clearance_of_far_spheres_is_exactly_the_cap(backend):
+    """Far spheres report max_clearance itself (no rounding of bound − r − margin below it: a far sphere with
+    cap 0 must not read as touching)."""
+    pts = np.random.default_rng(4).uniform(-1, 1, (50, 3))
+    far = torch.tensor([[3.0, 3.0, 3.0], [-4.0, 2.0, 1.0]])
+    for margin in (0.0, 0.005, 0.01, 0.02, 0.0371):
+        geo = PointCloudGeometry(pts, margin=margin, backend=backend)
+        for cap in (0.0, 0.013):
+            c = geo.clearance(far, torch.tensor([0.0784, 0.02042]), max_clearance=cap)
+            assert (c == torch.tensor(cap, dtype=c.dtype)).all()
+
+
 def test_clearance_against_primitive_sdf_within_point_spacing():
     """Dense surface samples: distance ≥ the true surface distance and ≤ it plus the samples' covering radius."""
     geo = PointCloudGeometry(dense_cloud(SCENE, 6000))

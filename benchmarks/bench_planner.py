@@ -1,0 +1,148 @@
+"""Plan latency of the NeurRAFT planner per problem, split into its stages (IK / encoder / flow / spline / filter).
+
+    .venv/bin/python benchmarks/bench_planner.py [--preset paper|cpu_small|both] [--regime Kx5] [--threads 1]
+                                                 [--num-problems 3] [--repeats 2] [--device cpu] [--json out.json]
+
+What is measured:
+
+* problems: ``--num-problems`` problems from :func:`raft_gym.problems.sample_problem` (scene families and
+  problem types in turn, seeds from ``--seed``) and their env observation (:func:`raft_gym.envs.common.observe`:
+  2048 robot + 4096 obstacle points);
+* model: :class:`agents.models.anchor_flow.AnchorFlowModel` of the preset with random weights (latency does not
+  depend on training). A fresh DiT init has zero output / adaLN layers (x̂₁ ≡ 0, every candidate identical), so
+  every weight is redrawn N(0, 0.02²) to give candidates the spread of a real model;
+* one problem per ``plan`` call (batch 1: its latency), ``--repeats`` calls per problem after one warm-up call;
+  each stage is the median over problems × repeats of ``PlanResult.timings`` (wall clock);
+* "filter (all)" reruns the plan with ``early_exit=False`` (every candidate checked: the cost when no candidate
+  is feasible, and what a random-weight model mostly gives); the default filter stops at the first feasible
+  candidate in path-length order, so a trained model's typical filter cost lies between "checked = 1 chunk"
+  and "filter (all)".
+
+Timings depend on the machine's load (the header records platform, torch threads and device); on a shared CPU use
+``--threads 1`` and compare rows of one run only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: idle OpenMP workers must not spin
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from agents.models.anchor_flow import AnchorFlowModel, FlowModelConfig  # noqa: E402
+from agents.planner import STAGES, NeurRAFTPlanner, PlannerConfig  # noqa: E402
+from raft_gym.envs.common import EnvConfig, observe  # noqa: E402
+from raft_gym.problems import PROBLEM_TYPES, sample_problem  # noqa: E402
+from raft_gym.scene.scenes import SCENE_TYPES  # noqa: E402
+
+PRESETS = ("paper", "cpu_small")
+GOAL_MS = {"paper": 150.0}  # the issue's CPU goal at paper size
+
+
+def make_problems(num: int, seed: int) -> list:
+    """``num`` sampled problems cycling through scene families and problem types."""
+    return [sample_problem(SCENE_TYPES[i % len(SCENE_TYPES)], PROBLEM_TYPES[i % len(PROBLEM_TYPES)], seed + i)
+            for i in range(num)]
+
+
+def observations(problems: list, seed: int) -> list[dict]:
+    """One batched (B = 1) env observation per problem."""
+    cfg = EnvConfig()
+    points = np.zeros((len(problems), cfg.num_points, 4), np.float32)
+    observe(problems, np.random.default_rng(seed), cfg, points, range(len(problems)))
+    return [{"points": points[i:i + 1], "q_start": p.q_start[None].astype(np.float32),
+             "goal_pose": p.goal_pose7[None].astype(np.float32)} for i, p in enumerate(problems)]
+
+
+def random_model(preset: str, seed: int, device: str) -> AnchorFlowModel:
+    model = AnchorFlowModel(getattr(FlowModelConfig, preset)())
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.copy_(0.02 * torch.randn(p.shape, generator=g))
+    return model.to(device).eval()
+
+
+def time_preset(preset: str, obs: list[dict], regime: str, repeats: int, device: str, seed: int) -> dict:
+    """Median stage times (ms) of the preset over problems × repeats, with and without early exit."""
+    model = random_model(preset, seed, device)
+    out = {"preset": preset, "num_anchors": model.cfg.num_anchors}
+    for label, early in (("default", True), ("all", False)):
+        planner = NeurRAFTPlanner(model, PlannerConfig(regime=regime, early_exit=early), device, seed)
+        planner.plan(obs[0])                                                  # warm-up
+        stages, totals, candidates, checked = {s: [] for s in STAGES}, [], [], []
+        for o in obs:
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                r = planner.plan(o)[0]
+                totals.append(time.perf_counter() - t0)
+                for s in STAGES:
+                    stages[s].append(r.timings[s])
+                candidates.append(len(r.candidates))
+                checked.append(int(r.checked.sum()))
+        if label == "default":
+            out.update({f"{s}_ms": 1e3 * statistics.median(v) for s, v in stages.items()})
+            out["total_ms"] = 1e3 * statistics.median(totals)
+            out["candidates"] = statistics.mean(candidates)
+            out["checked"] = statistics.mean(checked)
+        else:
+            out["filter_all_ms"] = 1e3 * statistics.median(stages["filter"])
+            out["total_all_ms"] = 1e3 * statistics.median(totals)
+    return out
+
+
+def table(rows: list[dict], header: str) -> str:
+    cols = ["preset", "ik", "encoder", "flow", "spline", "filter", "total", "filter (all)", "total (all)",
+            "M", "checked", "goal"]
+    lines = [header, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        goal = GOAL_MS.get(r["preset"])
+        verdict = "-" if goal is None else f"≤ {goal:.0f} ms: {'met' if r['total_ms'] <= goal else 'missed'}"
+        cells = [r["preset"], *(f"{r[f'{s}_ms']:.1f}" for s in STAGES), f"{r['total_ms']:.0f}",
+                 f"{r['filter_all_ms']:.1f}", f"{r['total_all_ms']:.0f}", f"{r['candidates']:.1f}",
+                 f"{r['checked']:.1f}", verdict]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--preset", choices=(*PRESETS, "both"), default="both")
+    ap.add_argument("--regime", choices=("1x1", "1x5", "Kx1", "Kx5"), default="Kx5")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (restored afterwards)")
+    ap.add_argument("--num-problems", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, help="write the rows and the header as JSON here")
+    args = ap.parse_args(argv)
+    if args.threads < 1 or args.num_problems < 1 or args.repeats < 1:
+        ap.error("--threads, --num-problems and --repeats must be >= 1")
+    previous = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    try:
+        obs = observations(make_problems(args.num_problems, args.seed), args.seed)
+        presets = PRESETS if args.preset == "both" else (args.preset,)
+        rows = [time_preset(p, obs, args.regime, args.repeats, args.device, args.seed) for p in presets]
+    finally:
+        torch.set_num_threads(previous)
+    header = (f"NeurRAFT plan latency per problem, regime {args.regime}, ms (median of {args.num_problems} problems "
+              f"× {args.repeats}); {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+              f"torch {torch.__version__}, {args.threads} thread(s), device {args.device}")
+    print(table(rows, header))
+    result = {"header": header, "regime": args.regime, "threads": args.threads, "device": args.device, "rows": rows}
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()
