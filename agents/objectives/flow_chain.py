@@ -10,10 +10,11 @@ In normalised joint space (agents.flow), with t_k = k/K, Δ = 1/K and the interi
 
 log N(x_0; 0, I) does not depend on θ and is left out. A step with σ_k = 0 is deterministic (a Dirac, no density):
 it adds nothing to log π, so e.g. σ = (0.1, 0) injects noise only at step 0 and outputs â_θ(x_{1/2}) itself
-(reference rl-finetuning §1.5). σ = 0 everywhere reproduces agents.flow.sample_anchors. Noise is plain i.i.d.
-Gaussian (no truncation), so log π is the exact density of the stored chain; the action is clipped to the real joint
-limits afterwards, and log π is that of the pre-clip chain (reference §4.3). Bounded noise: every σ_k ∈ [0, 1]
-(normalised units; the reference recommends 0.05–0.2, ReinFlow reports collapse above 0.5).
+(reference rl-finetuning §1.5). σ = 0 everywhere reproduces agents.flow.sample_anchors' chain exactly (the action
+then differs only by the clip). Noise is plain i.i.d. Gaussian (no truncation), so log π is the exact density of the
+stored chain; the action is clipped to the real joint limits afterwards, and log π is that of the pre-clip chain
+(reference §4.3). Bounded noise: every σ_k ∈ [0, 1] (normalised units; the reference recommends 0.05–0.2, ReinFlow
+reports collapse above 0.5).
 """
 from __future__ import annotations
 
