@@ -1,4 +1,12 @@
-"""Training objectives as TorchRL ``LossModule``s."""
-from agents.objectives.flow_matching import FlowMatchingLoss
+"""Training objectives as TorchRL ``LossModule``s: flow-matching pretraining and the three fine-tuning methods.
 
-__all__ = ["FlowMatchingLoss"]
+Each returns named ``loss_*`` terms (the trainer sums them) and detached diagnostics, with remappable keys.
+"""
+from agents.objectives.dpo import DPOLoss
+from agents.objectives.flow_chain import chain_log_prob, sample_noisy_chain
+from agents.objectives.flow_matching import FlowMatchingLoss
+from agents.objectives.flow_ppo import FlowPPOLoss
+from agents.objectives.rwr import RWRLoss, group_advantages, rwr_weights
+
+__all__ = ["FlowMatchingLoss", "DPOLoss", "RWRLoss", "FlowPPOLoss", "group_advantages", "rwr_weights",
+           "sample_noisy_chain", "chain_log_prob"]
