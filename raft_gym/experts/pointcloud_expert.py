@@ -25,8 +25,9 @@ and the self gap of the two-sided self-collision spheres, q is free iff
 e ∈ {q_start, q_goal}, a_e = clip(threshold − c(e), 0, endpoint_tolerance) (+ 0.1 mm). Why:
 
 * ``threshold`` (5 mm): the cloud only samples the surfaces (median spacing 1.2–1.9 cm), so c overestimates the
-  true sphere clearance between samples; measured on 12 mini-split problems (seed 0, pybullet-verified by the env):
-  threshold 0 → 7 solved, one of them in collision; 5 mm → 9 solved, none in collision; 1 cm → 8 solved.
+  true sphere clearance between samples; measured on 12 mini-split problems (3 per family, seed 0, scored by the
+  env with pybullet; the 1 s budget makes counts vary by ±1 with the machine's load): threshold 0 → 10 plans, one
+  of them in collision; 5 mm → 9–10 plans, none in collision; 1 cm → 8 plans, none in collision.
 * the endpoint relaxation: the problems' collision-free starts and goals often sit inside the spheres'
   over-cover (a few mm to ~3 cm): on the mini split (4096 observed points) c(q_start) < 0 for 8 % of the problems
   (down to −1.5 cm) and c(q_goal) < 0 for 15 % (down to −1.7 cm), so a fixed threshold would reject them as OMPL
@@ -41,6 +42,11 @@ A motion is sampled at ``validity_resolution`` (0.05 rad max joint step) and, ar
 self check is skipped for motions already rejected by the cloud. Cost (shared 2-core CPU): ≈ 0.1–0.2 ms per
 configuration (kd-tree query of 51 sphere centres, sphere chains, self gap), so the 1 s budget allows ≈ 100–250
 motion checks; under load fewer.
+
+Measured on the whole bundled mini split (60 problems, seed 0, ``raft-gym evaluate --references pointcloud_ompl``,
+pybullet scoring, shared 2-core CPU): 47 plans found, 41 successes (68 %: tabletop 18/20, cubby 8/10, merged cubby
+9/10, dresser 6/20), 6 found plans in collision with the true scene (the cloud's blind spots between samples),
+0.48 s mean per found plan, 0.60 s over all problems (the global expert on the true scene, 2 s budget: 53 / 53).
 """
 from __future__ import annotations
 
