@@ -405,7 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--split", default="mini", help="bundled split name or problems file")
     parser.add_argument("--regimes", default=",".join(REGIMES), help="planner regimes (goals x samples)")
     parser.add_argument("--references", default=",".join(REFERENCES), help="reference planners, or 'none'")
-    parser.add_argument("--num-problems", type=int, help="evaluate the split's first N problems (None: all; bundled splits are ordered by family)")
+    parser.add_argument("--num-problems", type=int,
+                        help="evaluate the split's first N problems (None: all; bundled splits are ordered by family)")
     parser.add_argument("--json", help="write the metrics and per-problem records as JSON")
     parser.add_argument("--markdown", help="write the Markdown report (it is printed either way)")
     parser.add_argument("--save", help="write per-problem scenes, plans and metrics as HDF5 (FILE.h5)")
