@@ -12,7 +12,8 @@ What is measured:
   depend on training). A fresh DiT init has zero output / adaLN layers (x̂₁ ≡ 0, every candidate identical), so
   every weight is redrawn N(0, 0.02²) to give candidates the spread of a real model;
 * one problem per ``plan`` call (batch 1: its latency), ``--repeats`` calls per problem after one warm-up call;
-  each stage is the median over problems × repeats of ``PlanResult.timings`` (wall clock);
+  each stage is the median over problems × repeats of ``PlanResult.timings`` (wall clock); "total CPU" is the
+  process CPU time of a plan call (≈ wall time on an idle machine with one thread; less affected by other load);
 * "filter (all)" reruns the plan with ``early_exit=False`` (every candidate checked: the cost when no candidate
   is feasible, and what a random-weight model mostly gives); the default filter stops at the first feasible
   candidate in path-length order, so a trained model's typical filter cost lies between "checked = 1 chunk"
@@ -77,12 +78,13 @@ def time_preset(preset: str, obs: list[dict], regime: str, repeats: int, device:
     for label, early in (("default", True), ("all", False)):
         planner = NeurRAFTPlanner(model, PlannerConfig(regime=regime, early_exit=early), device, seed)
         planner.plan(obs[0])                                                  # warm-up
-        stages, totals, candidates, checked = {s: [] for s in STAGES}, [], [], []
+        stages, totals, cpu, candidates, checked = {s: [] for s in STAGES}, [], [], [], []
         for o in obs:
             for _ in range(repeats):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 r = planner.plan(o)[0]
                 totals.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
                 for s in STAGES:
                     stages[s].append(r.timings[s])
                 candidates.append(len(r.candidates))
@@ -90,6 +92,7 @@ def time_preset(preset: str, obs: list[dict], regime: str, repeats: int, device:
         if label == "default":
             out.update({f"{s}_ms": 1e3 * statistics.median(v) for s, v in stages.items()})
             out["total_ms"] = 1e3 * statistics.median(totals)
+            out["cpu_ms"] = 1e3 * statistics.median(cpu)
             out["candidates"] = statistics.mean(candidates)
             out["checked"] = statistics.mean(checked)
         else:
@@ -99,14 +102,14 @@ def time_preset(preset: str, obs: list[dict], regime: str, repeats: int, device:
 
 
 def table(rows: list[dict], header: str) -> str:
-    cols = ["preset", "ik", "encoder", "flow", "spline", "filter", "total", "filter (all)", "total (all)",
-            "M", "checked", "goal"]
+    cols = ["preset", "ik", "encoder", "flow", "spline", "filter", "total", "total CPU", "filter (all)",
+            "total (all)", "M", "checked", "goal"]
     lines = [header, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         goal = GOAL_MS.get(r["preset"])
         verdict = "-" if goal is None else f"≤ {goal:.0f} ms: {'met' if r['total_ms'] <= goal else 'missed'}"
         cells = [r["preset"], *(f"{r[f'{s}_ms']:.1f}" for s in STAGES), f"{r['total_ms']:.0f}",
-                 f"{r['filter_all_ms']:.1f}", f"{r['total_all_ms']:.0f}", f"{r['candidates']:.1f}",
+                 f"{r['cpu_ms']:.0f}", f"{r['filter_all_ms']:.1f}", f"{r['total_all_ms']:.0f}", f"{r['candidates']:.1f}",
                  f"{r['checked']:.1f}", verdict]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -27,16 +27,21 @@ Measured on the bundled ``mini`` split (4096 obstacle points): nearest-neighbour
 
 **Backends** (exact nearest-neighbour distance, both):
 
-* ``"kdtree"`` — scipy ``cKDTree`` on the CPU (built once per cloud, < 2 ms for 4096 points), queried with a
-  distance upper bound when the caller only needs clearances up to ``max_clearance`` (the search prunes
-  everything farther; 3-5× faster than unbounded queries on the planner's 100k sphere centres);
+* ``"kdtree"`` — scipy ``cKDTree`` on the CPU (built once per cloud, < 2 ms for 4096 points; queries use
+  ``torch.get_num_threads()`` workers), queried with a distance upper bound when the caller only needs
+  clearances up to ``max_clearance``: the search then prunes everything farther. Measured on the 102k sphere
+  centres of 40 candidate trajectories (50 waypoints × 51 spheres) of mini-split problems, one thread:
+  15-37 ms CPU with the bound r_max + margin (≈ 0.2-0.4 µs per far query, 0.5-0.75 µs per near one),
+  3-10× that without a bound;
 * ``"cdist"`` — chunked ``torch.cdist`` against all points on the points' device (the choice on CUDA), followed by
   an exact recomputation of the distance to the arg-min point (the matmul form loses precision near zero).
+  On this CPU it is 40-100× slower than the bounded kd-tree (400M distances for the workload above).
 
-``"auto"`` picks kdtree on CPU and cdist on CUDA. Measured alternatives that lost on this 2-core CPU for the
-planner's workload (100k sphere centres, 4096 points): a voxel distance grid (scipy ``distance_transform_edt`` at
-2 cm over the swept region, 30-120 ms to build, and approximate by the voxel size) and an exact truncated grid
-splatted in torch (0.4 s to build); brute-force cdist on CPU (400M distances) is slower still.
+``"auto"`` picks kdtree on CPU and cdist on CUDA. Measured alternatives that lost on this 2-core CPU: a voxel
+distance grid (scipy ``distance_transform_edt`` at 2 cm over the swept region: 30-120 ms to build, and only
+voxel-accurate), an exact truncated grid splatted in torch (0.4 s to build) and a two-level sphere hierarchy
+(link bounding spheres first: ~10 % faster, not worth the code). A dilated-occupancy pre-cull was not built:
+from the per-query costs above, its build and lookup would cost about what skipping the cheap far queries saves.
 """
 from __future__ import annotations
 
@@ -140,7 +145,7 @@ class PointCloudGeometry:
         if flat.shape[0] == 0:
             return x.new_empty(x.shape[:-1])
         if self.backend == "kdtree":
-            d, _ = self._tree.query(flat.detach().cpu().double().numpy(),
+            d, _ = self._tree.query(flat.detach().cpu().double().numpy(), workers=torch.get_num_threads(),
                                     distance_upper_bound=np.inf if bound is None else bound)
             out = torch.from_numpy(d).to(device=x.device, dtype=x.dtype)
         else:
