@@ -228,3 +228,16 @@ def test_bad_config_and_obs(obs):
         planner.plan({**obs, "q_start": np.full_like(obs["q_start"], np.nan)})
     with pytest.raises(ValueError, match="batch sizes"):
         planner.plan({**obs, "points": obs["points"][:1]})
+
+
+def test_target_points_are_ignored(obs):
+    """Label-2 (target gripper) rows change neither the encoder input nor the cloud geometry."""
+    model = random_model(4)
+    o = one(obs)
+    extra = np.concatenate([o["points"], np.c_[np.random.default_rng(0).uniform(-1, 1, (128, 3)),
+                                               np.full(128, 2.0)][None].astype(np.float32)], 1)
+    a = NeurRAFTPlanner(model, seed=1).plan(o)[0]
+    b = NeurRAFTPlanner(model, seed=1).plan({**o, "points": extra})[0]
+    np.testing.assert_array_equal(a.candidates, b.candidates)
+    np.testing.assert_array_equal(a.collision, b.collision)
+    assert a.chosen == b.chosen
