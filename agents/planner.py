@@ -5,9 +5,9 @@ Per problem of a batched env observation (paper §"Anchor-Level Flow Matching", 
 
 1. **IK** of the observed goal pose (xyz + wxyz): up to ``num_ik`` distinct solutions
    (:func:`raft_gym.robot.ik.solve_ik`, reference q_start, so sorted by joint distance to it) free of self
-   collision (the robot's self-collision spheres, as :class:`agents.baselines.StraightLineIKAgent`; tested after
-   solving ``ik_oversample``·num_ik solutions, which is 4× cheaper than inside solve_ik); with ``ik_scene_filter`` the
-   goals whose configuration touches the cloud geometry are dropped too (the paper's "feasible" goals; if that
+   collision (the robot's self-collision spheres, as :class:`agents.baselines.StraightLineIKAgent`; tested
+   after solving ``ik_oversample``·num_ik solutions, 4× cheaper than inside solve_ik); with ``ik_scene_filter``
+   the goals whose configuration touches the cloud geometry are dropped too (the paper's "feasible" goals; if that
    leaves none, the self-collision-free ones are kept and ``PlanResult.ik_scene_free`` is False). The regime's
    goals: "1x…" the feasible solution nearest q_start, "K×…" all of them. No solution at all: the goal is q_start
    (a no-motion plan) and ``ik_found`` is False.
@@ -282,21 +282,22 @@ class NeurRAFTPlanner:
             raise ValueError(f"obs batch sizes differ: points {len(points)}, q_start {B}, goal_pose {len(goal_pose)}")
         gen = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
         clock = {s: 0.0 for s in STAGES}
+        now = self._now
 
-        t0 = time.perf_counter()
+        t0 = now()
         geometries = [PointCloudGeometry.from_observation(p, cfg.margin, cfg.backend, dev) for p in points]
-        clock["filter"] += time.perf_counter() - t0
+        clock["filter"] += now() - t0
 
-        t0 = time.perf_counter()
+        t0 = now()
         start = torch.as_tensor(q_start, device=dev)
         goals, ik_found, scene_free = self._goals(start, goal_matrices(goal_pose).to(dev), geometries, gen)
-        clock["ik"] += time.perf_counter() - t0
+        clock["ik"] += now() - t0
 
-        t0 = time.perf_counter()
+        t0 = now()
         feature = self.model.encode(self._encoder_points(points, gen))
-        clock["encoder"] += time.perf_counter() - t0
+        clock["encoder"] += now() - t0
 
-        t0 = time.perf_counter()
+        t0 = now()
         S = cfg.samples
         owner = torch.cat([torch.full((len(g) * S,), b, dtype=torch.long) for b, g in enumerate(goals)]).to(dev)
         q_goal = torch.cat([g.repeat_interleave(S, 0) for g in goals])
@@ -305,13 +306,13 @@ class NeurRAFTPlanner:
                                  eps=cfg.eps)
         lim = JOINT_LIMITS.to(dev)
         anchors[:, 1:-1] = torch.minimum(torch.maximum(anchors[:, 1:-1], lim[:, 0]), lim[:, 1])
-        clock["flow"] += time.perf_counter() - t0
+        clock["flow"] += now() - t0
 
-        t0 = time.perf_counter()
+        t0 = now()
         traj = interpolate(anchors, cfg.num_waypoints)                       # (ΣM, H, 7) float64
-        clock["spline"] += time.perf_counter() - t0
+        clock["spline"] += now() - t0
 
-        t0 = time.perf_counter()
+        t0 = now()
         ee = ee_path_length(traj)
         limits_bad = ~within_limits(traj).all(-1)
         results, offset = [], 0
@@ -321,10 +322,16 @@ class NeurRAFTPlanner:
             results.append(self._filter(geometries[b], traj[rows], anchors[rows], g, ee[rows], limits_bad[rows],
                                         ik_found[b], scene_free[b]))
             offset += m
-        clock["filter"] += time.perf_counter() - t0
+        clock["filter"] += now() - t0
         for r in results:
             r.timings = {s: clock[s] / B for s in STAGES}
         return results
+
+    def _now(self) -> float:
+        """perf_counter after the device's queued work (CUDA is asynchronous)."""
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
 
     def _goals(self, start: torch.Tensor, target: torch.Tensor, geometries: list[PointCloudGeometry],
                gen: torch.Generator) -> tuple[list[torch.Tensor], list[bool], list[bool]]:

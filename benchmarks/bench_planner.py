@@ -109,8 +109,8 @@ def table(rows: list[dict], header: str) -> str:
         goal = GOAL_MS.get(r["preset"])
         verdict = "-" if goal is None else f"≤ {goal:.0f} ms: {'met' if r['total_ms'] <= goal else 'missed'}"
         cells = [r["preset"], *(f"{r[f'{s}_ms']:.1f}" for s in STAGES), f"{r['total_ms']:.0f}",
-                 f"{r['cpu_ms']:.0f}", f"{r['filter_all_ms']:.1f}", f"{r['total_all_ms']:.0f}", f"{r['candidates']:.1f}",
-                 f"{r['checked']:.1f}", verdict]
+                 f"{r['cpu_ms']:.0f}", f"{r['filter_all_ms']:.1f}", f"{r['total_all_ms']:.0f}",
+                 f"{r['candidates']:.1f}", f"{r['checked']:.1f}", verdict]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
