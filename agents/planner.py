@@ -33,7 +33,7 @@ Per problem of a batched env observation (paper §"Anchor-Level Flow Matching", 
 Randomness (IK q7 samples, point subsets, flow noise) comes from one generator per :meth:`NeurRAFTPlanner.plan`
 call seeded from the planner's stream: same seed and same observation batch ⇒ same plans.
 ``PlanResult.timings`` holds each stage's wall time for the whole batch divided by the batch size (for one
-problem: its latency). Everything runs on ``device``; the cloud's kd-tree (CPU backend) on the host.
+problem: its latency); ``cpu_timings`` the same in process CPU time (steadier on a shared machine). Everything runs on ``device``; the cloud's kd-tree (CPU backend) on the host.
 """
 from __future__ import annotations
 
@@ -157,7 +157,8 @@ class PlanResult:
     :func:`~raft_gym.geometry.reconstruct.trajectory_collision` (NaN where unchecked; min_clearance capped at
     ``max_clearance``); ``self_checked`` / ``self_collision`` (M,); ``joint_limit_violation`` (M,) (every
     candidate); ``feasible`` (M,); ``ee_path_length`` (M,) m; ``chosen`` index; ``ik_found`` (some IK solution
-    exists), ``ik_scene_free`` (the goals are free of the cloud); ``timings`` stage → seconds (module doc).
+    exists), ``ik_scene_free`` (the goals are free of the cloud); ``timings`` stage → wall seconds and
+    ``cpu_timings`` stage → process CPU seconds (module doc).
     """
 
     anchors: np.ndarray
@@ -177,6 +178,7 @@ class PlanResult:
     ik_found: bool
     ik_scene_free: bool
     timings: dict
+    cpu_timings: dict
 
 
 def select_candidate(feasible, depth, ee_length, violation=None) -> int:
@@ -281,23 +283,26 @@ class NeurRAFTPlanner:
         if len(points) != B or len(goal_pose) != B:
             raise ValueError(f"obs batch sizes differ: points {len(points)}, q_start {B}, goal_pose {len(goal_pose)}")
         gen = torch.Generator().manual_seed(int(self.rng.integers(2**62)))
-        clock = {s: 0.0 for s in STAGES}
+        clock, cpu = {s: 0.0 for s in STAGES}, {s: 0.0 for s in STAGES}
         now = self._now
 
-        t0 = now()
+        t0, c0 = now(), time.process_time()
         geometries = [PointCloudGeometry.from_observation(p, cfg.margin, cfg.backend, dev) for p in points]
         clock["filter"] += now() - t0
+        cpu["filter"] += time.process_time() - c0
 
-        t0 = now()
+        t0, c0 = now(), time.process_time()
         start = torch.as_tensor(q_start, device=dev)
         goals, ik_found, scene_free = self._goals(start, goal_matrices(goal_pose).to(dev), geometries, gen)
         clock["ik"] += now() - t0
+        cpu["ik"] += time.process_time() - c0
 
-        t0 = now()
+        t0, c0 = now(), time.process_time()
         feature = self.model.encode(self._encoder_points(points, gen))
         clock["encoder"] += now() - t0
+        cpu["encoder"] += time.process_time() - c0
 
-        t0 = now()
+        t0, c0 = now(), time.process_time()
         S = cfg.samples
         owner = torch.cat([torch.full((len(g) * S,), b, dtype=torch.long) for b, g in enumerate(goals)]).to(dev)
         q_goal = torch.cat([g.repeat_interleave(S, 0) for g in goals])
@@ -307,12 +312,14 @@ class NeurRAFTPlanner:
         lim = JOINT_LIMITS.to(dev)
         anchors[:, 1:-1] = torch.minimum(torch.maximum(anchors[:, 1:-1], lim[:, 0]), lim[:, 1])
         clock["flow"] += now() - t0
+        cpu["flow"] += time.process_time() - c0
 
-        t0 = now()
+        t0, c0 = now(), time.process_time()
         traj = interpolate(anchors, cfg.num_waypoints)                       # (ΣM, H, 7) float64
         clock["spline"] += now() - t0
+        cpu["spline"] += time.process_time() - c0
 
-        t0 = now()
+        t0, c0 = now(), time.process_time()
         ee = ee_path_length(traj)
         limits_bad = ~within_limits(traj).all(-1)
         results, offset = [], 0
@@ -323,8 +330,10 @@ class NeurRAFTPlanner:
                                         ik_found[b], scene_free[b]))
             offset += m
         clock["filter"] += now() - t0
+        cpu["filter"] += time.process_time() - c0
         for r in results:
             r.timings = {s: clock[s] / B for s in STAGES}
+            r.cpu_timings = {s: cpu[s] / B for s in STAGES}
         return results
 
     def _now(self) -> float:
@@ -417,4 +426,4 @@ class NeurRAFTPlanner:
             goal_index=np.repeat(np.arange(len(goals)), per_goal), checked=checked, collision=collision,
             depth=depth, min_clearance=clearance, self_checked=self_checked, self_collision=self_hit,
             joint_limit_violation=limits, feasible=feasible, ee_path_length=ee_np, chosen=chosen,
-            ik_found=bool(ik_found), ik_scene_free=bool(scene_free), timings={})
+            ik_found=bool(ik_found), ik_scene_free=bool(scene_free), timings={}, cpu_timings={})

@@ -12,8 +12,9 @@ What is measured:
   depend on training). A fresh DiT init has zero output / adaLN layers (x̂₁ ≡ 0, every candidate identical), so
   every weight is redrawn N(0, 0.02²) to give candidates the spread of a real model;
 * one problem per ``plan`` call (batch 1: its latency), ``--repeats`` calls per problem after one warm-up call;
-  each stage is the median over problems × repeats of ``PlanResult.timings`` (wall clock); "total CPU" is the
-  process CPU time of a plan call (≈ wall time on an idle machine with one thread; less affected by other load);
+  each stage is the median over problems × repeats of ``PlanResult.timings`` (row "wall") and
+  ``PlanResult.cpu_timings`` (row "cpu": process CPU time, ≈ wall time on an idle machine with one thread and far
+  less affected by other load); "total" is the whole ``plan`` call;
 * "filter (all)" reruns the plan with ``early_exit=False`` (every candidate checked: the cost when no candidate
   is feasible, and what a random-weight model mostly gives); the default filter stops at the first feasible
   candidate in path-length order, so a trained model's typical filter cost lies between "checked = 1 chunk"
@@ -71,46 +72,46 @@ def random_model(preset: str, seed: int, device: str) -> AnchorFlowModel:
     return model.to(device).eval()
 
 
-def time_preset(preset: str, obs: list[dict], regime: str, repeats: int, device: str, seed: int) -> dict:
-    """Median stage times (ms) of the preset over problems × repeats, with and without early exit."""
+def time_preset(preset: str, obs: list[dict], regime: str, repeats: int, device: str, seed: int) -> list[dict]:
+    """Two rows (wall clock, process CPU) of median stage times (ms) over problems × repeats, with and without
+    early exit."""
     model = random_model(preset, seed, device)
-    out = {"preset": preset, "num_anchors": model.cfg.num_anchors}
-    for label, early in (("default", True), ("all", False)):
+    rows = {clock: {"preset": preset, "clock": clock} for clock in ("wall", "cpu")}
+    for early in (True, False):
         planner = NeurRAFTPlanner(model, PlannerConfig(regime=regime, early_exit=early), device, seed)
         planner.plan(obs[0])                                                  # warm-up
-        stages, totals, cpu, candidates, checked = {s: [] for s in STAGES}, [], [], [], []
+        got = {clock: {s: [] for s in (*STAGES, "total")} for clock in rows}
+        candidates, checked = [], []
         for o in obs:
             for _ in range(repeats):
                 t0, c0 = time.perf_counter(), time.process_time()
                 r = planner.plan(o)[0]
-                totals.append(time.perf_counter() - t0)
-                cpu.append(time.process_time() - c0)
+                got["wall"]["total"].append(time.perf_counter() - t0)
+                got["cpu"]["total"].append(time.process_time() - c0)
                 for s in STAGES:
-                    stages[s].append(r.timings[s])
+                    got["wall"][s].append(r.timings[s])
+                    got["cpu"][s].append(r.cpu_timings[s])
                 candidates.append(len(r.candidates))
                 checked.append(int(r.checked.sum()))
-        if label == "default":
-            out.update({f"{s}_ms": 1e3 * statistics.median(v) for s, v in stages.items()})
-            out["total_ms"] = 1e3 * statistics.median(totals)
-            out["cpu_ms"] = 1e3 * statistics.median(cpu)
-            out["candidates"] = statistics.mean(candidates)
-            out["checked"] = statistics.mean(checked)
-        else:
-            out["filter_all_ms"] = 1e3 * statistics.median(stages["filter"])
-            out["total_all_ms"] = 1e3 * statistics.median(totals)
-    return out
+        for clock, row in rows.items():
+            med = {k: 1e3 * statistics.median(v) for k, v in got[clock].items()}
+            if early:
+                row.update({f"{k}_ms": v for k, v in med.items()})
+                row["candidates"], row["checked"] = statistics.mean(candidates), statistics.mean(checked)
+            else:
+                row["filter_all_ms"], row["total_all_ms"] = med["filter"], med["total"]
+    return list(rows.values())
 
 
 def table(rows: list[dict], header: str) -> str:
-    cols = ["preset", "ik", "encoder", "flow", "spline", "filter", "total", "total CPU", "filter (all)",
-            "total (all)", "M", "checked", "goal"]
+    cols = ["preset", "clock", *STAGES, "total", "filter (all)", "total (all)", "M", "checked", "goal"]
     lines = [header, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         goal = GOAL_MS.get(r["preset"])
         verdict = "-" if goal is None else f"≤ {goal:.0f} ms: {'met' if r['total_ms'] <= goal else 'missed'}"
-        cells = [r["preset"], *(f"{r[f'{s}_ms']:.1f}" for s in STAGES), f"{r['total_ms']:.0f}",
-                 f"{r['cpu_ms']:.0f}", f"{r['filter_all_ms']:.1f}", f"{r['total_all_ms']:.0f}",
-                 f"{r['candidates']:.1f}", f"{r['checked']:.1f}", verdict]
+        cells = [r["preset"], r["clock"], *(f"{r[f'{s}_ms']:.1f}" for s in STAGES), f"{r['total_ms']:.0f}",
+                 f"{r['filter_all_ms']:.1f}", f"{r['total_all_ms']:.0f}", f"{r['candidates']:.1f}",
+                 f"{r['checked']:.1f}", verdict]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -133,7 +134,8 @@ def main(argv=None) -> dict:
     try:
         obs = observations(make_problems(args.num_problems, args.seed), args.seed)
         presets = PRESETS if args.preset == "both" else (args.preset,)
-        rows = [time_preset(p, obs, args.regime, args.repeats, args.device, args.seed) for p in presets]
+        rows = [row for p in presets for row in time_preset(p, obs, args.regime, args.repeats, args.device,
+                                                                   args.seed)]
     finally:
         torch.set_num_threads(previous)
     header = (f"NeurRAFT plan latency per problem, regime {args.regime}, ms (median of {args.num_problems} problems "
