@@ -241,3 +241,15 @@ def test_target_points_are_ignored(obs):
     np.testing.assert_array_equal(a.candidates, b.candidates)
     np.testing.assert_array_equal(a.collision, b.collision)
     assert a.chosen == b.chosen
+
+
+def test_unreachable_goal_falls_back_to_no_motion(obs):
+    o = one(obs)
+    far = o["goal_pose"].copy()
+    far[0, :3] = [2.0, 0.0, 0.5]                                             # beyond the Panda's reach
+    r = NeurRAFTPlanner(random_model(), PlannerConfig(regime="Kx5", samples_per_goal=2), seed=0).plan(
+        {**o, "goal_pose": far})[0]
+    q_start = o["q_start"][0].astype(np.float64)
+    assert not r.ik_found and not r.ik_scene_free
+    np.testing.assert_array_equal(r.goals, q_start[None])
+    assert len(r.candidates) == 2 and (r.candidates[:, [0, -1]] == q_start).all()
