@@ -8,7 +8,8 @@ Anchors are in normalised joint space (``raft_gym.robot.normalize_joints``); the
 
 Token i: hᵢ = W_in x_t,i + pᵢ (learned positional embedding pᵢ, N fixed by the config).
 Condition of token i: cᵢ = W_f·feature + TimeMLP(sinusoid(1000·tᵢ)), so each anchor is modulated by its own flow
-time (the pinned endpoints carry t = 1). Backbone and output layer: :mod:`agents.models.transformer`.
+time (the pinned endpoints carry t = 1); the modulations are computed once per distinct (sample, t).
+Backbone and output layer: :mod:`agents.models.transformer` (skips 1↔5 and 2↔4 for the paper's 5 layers).
 Initialisation (DiT): xavier-uniform linears, N(0, 0.02²) positional and time-MLP weights, zero adaLN and
 output layers (a fresh model predicts x̂₁ = 0); He-uniform encoder. ``generator`` makes it reproducible.
 
@@ -68,11 +69,12 @@ class FlowModelConfig:
         """Sized to pretrain on a 2-core CPU: 512 robot + 1024 obstacle points, d 128, feature 256.
 
         With 4× fewer points than the paper the first radius grows to 0.1 m so a ball still holds ~10 robot
-        points. Measured forward + backward at batch 64 on one thread: see benchmarks/bench_models.py."""
-        return cls(d_model=128, num_layers=5, num_heads=4, ffn_dim=256, dropout=0.1, feature_dim=256,
+        points. No dropout: a model this small trained for an hour underfits, and on a CPU the dropout masks
+        cost ~15 % of a step. Training step timings: benchmarks/bench_models.py."""
+        return cls(d_model=128, num_layers=5, num_heads=4, ffn_dim=256, dropout=0.0, feature_dim=256,
                    num_robot_points=512, num_obstacle_points=1024,
                    sa1_centroids=128, sa1_radius=0.1, sa1_neighbours=32, sa1_mlp=(16, 16, 32),
-                   sa2_centroids=32, sa2_radius=0.3, sa2_neighbours=32, sa2_mlp=(64, 64, 128),
+                   sa2_centroids=32, sa2_radius=0.3, sa2_neighbours=32, sa2_mlp=(32, 64),
                    global_mlp=(128, 256), head_mlp=())
 
     def __post_init__(self):
@@ -216,5 +218,16 @@ class AnchorFlowModel(nn.Module):
                     raise ValueError(f"{name} holds NaN or inf")
             raise ValueError(f"t must lie in [0, 1], got range [{t.min().item()}, {t.max().item()}]")
         h = self.input_proj(x_t) + self.pos_embed
-        c = self.feature_proj(feature).unsqueeze(1) + self.time_embed(t)
-        return self.final(self.backbone(h, c), c)
+        c, index = self.conditions(t, feature)
+        return self.final(self.backbone(h, c, index), c, index)
+
+    def conditions(self, t: Tensor, feature: Tensor) -> tuple[Tensor, Tensor]:
+        """The distinct conditions c (U, d) over the (sample, t) pairs and each token's row index (B, N).
+
+        Tokens of one sample with equal flow times (all interior anchors, and the two pinned endpoints) share
+        their condition, so the adaLN modulations run on ~2 rows per sample instead of N (exact: equal inputs)."""
+        B, N = t.shape
+        sample = torch.arange(B, device=t.device, dtype=torch.float64).repeat_interleave(N)
+        keys, index = torch.unique(torch.stack([sample, t.reshape(-1).double()], dim=1), dim=0, return_inverse=True)
+        c = self.feature_proj(feature).index_select(0, keys[:, 0].long()) + self.time_embed(keys[:, 1].to(t.dtype))
+        return c, index.view(B, N)

@@ -12,8 +12,8 @@ reference is silent or where this implementation differs:
   concatenates the absolute centroid coordinates with the features, as `GroupAll(use_xyz=True)` does.
 * Set-abstraction MLPs: Linear + ReLU per layer (the 1×1 convolutions of the reference without batch norm,
   as MπNets builds them), max-pooled over the neighbours; evaluated on the distinct neighbours only (ragged
-  pairs from :func:`ball_pairs`), which gives the reference's padded result exactly. The head is Linear → GroupNorm(16) → LeakyReLU per
-  hidden layer, then a Linear to the feature (MπNets' head).
+  pairs from :func:`ball_pairs`, max by ``segment_reduce``), which gives the reference's padded result exactly.
+  The head is Linear → GroupNorm(16) → LeakyReLU per hidden layer, then a Linear to the feature (MπNets').
 * FPS starts at point 0 (the reference's choice) unless a generator draws the start; ties go to the lowest
   index. The reference CUDA kernel also skips points of norm ≤ 1e-3; this one does not.
 * Ball query: the first ``k`` points in index order with ‖p − c‖² < r², padded with the first hit (the
@@ -99,7 +99,7 @@ def farthest_point_sample(xyz: Tensor, num_samples: int, generator: torch.Genera
 
     Greedy: s₀ = 0 (or uniform from ``generator``), sᵢ = argmaxₚ minⱼ<ᵢ ‖p − s_j‖²; ties take the lowest index.
     One loop over the M centroids, vectorised over batch and points, on (3, B, P) contiguous buffers written in
-    place (six kernels per step).
+    place (seven kernels per step).
     """
     _check_xyz(xyz, "xyz")
     return _fps(xyz, _count("num_samples", num_samples, 1, xyz.shape[1]), generator)[0]
@@ -167,7 +167,7 @@ def gather_points(values: Tensor, idx: Tensor) -> Tensor:
 def _mlp(widths: Sequence[int]) -> nn.Sequential:
     layers = []
     for a, b in zip(widths[:-1], widths[1:]):
-        layers += [nn.Linear(a, b), nn.ReLU()]
+        layers += [nn.Linear(a, b), nn.ReLU(inplace=True)]
     return nn.Sequential(*layers)
 
 
@@ -241,7 +241,7 @@ class PointNet2Encoder(nn.Module):
         self.global_sa = GlobalSetAbstraction(sa2[3][-1], global_mlp)
         layers, width = [], global_mlp[-1]
         for h in head:
-            layers += [nn.Linear(width, h), nn.GroupNorm(HEAD_GROUPS, h), nn.LeakyReLU()]
+            layers += [nn.Linear(width, h), nn.GroupNorm(HEAD_GROUPS, h), nn.LeakyReLU(inplace=True)]
             width = h
         self.head = nn.Sequential(*layers, nn.Linear(width, feature_dim))
         self.reset_parameters()

@@ -40,6 +40,11 @@ def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
     return x * (1 + scale) + shift
 
 
+def _per_token(values: Tensor, index: Tensor | None) -> Tensor:
+    """(B, N, k) as given, or rows (U, k) of distinct conditions spread to the tokens by index (B, N)."""
+    return values if index is None else values[index]
+
+
 def init_linear(layer: nn.Linear, kind: str, generator: torch.Generator | None = None) -> None:
     """DiT initialisation, bias zero: ``"xavier"`` (uniform), ``"normal"`` (std 0.02) or ``"zero"``."""
     if kind == "xavier":
@@ -96,8 +101,10 @@ class AdaLNBlock(nn.Module):
         out = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
         return self.proj(out.transpose(1, 2).reshape(B, N, D))
 
-    def forward(self, x: Tensor, c: Tensor) -> Tensor:
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(c).chunk(6, dim=-1)
+    def forward(self, x: Tensor, c: Tensor, index: Tensor | None = None) -> Tensor:
+        """x (B, N, d); c (B, N, d) per-token conditions, or (U, d) distinct conditions with ``index`` (B, N)
+        the row of each token (the modulation then runs once per distinct condition)."""
+        shift1, scale1, gate1, shift2, scale2, gate2 = _per_token(self.modulation(c), index).chunk(6, dim=-1)
         x = x + gate1 * self.drop(self.attention(modulate(self.norm1(x), shift1, scale1)))
         return x + gate2 * self.drop(self.ffn(modulate(self.norm2(x), shift2, scale2)))
 
@@ -126,15 +133,16 @@ class LongSkipTransformer(nn.Module):
         """The blocks in execution order (layer 1 … L)."""
         return [*self.shallow, *self.middle, *self.deep]
 
-    def forward(self, h: Tensor, c: Tensor) -> Tensor:
+    def forward(self, h: Tensor, c: Tensor, index: Tensor | None = None) -> Tensor:
+        """h (B, N, d); c and ``index`` as in :meth:`AdaLNBlock.forward`."""
         shallow_outputs = []
         for blk in self.shallow:
-            h = blk(h, c)
+            h = blk(h, c, index)
             shallow_outputs.append(h)
         for blk in self.middle:
-            h = blk(h, c)
+            h = blk(h, c, index)
         for blk, skip in zip(self.deep, self.skips):
-            h = blk(skip(torch.cat([h, shallow_outputs.pop()], dim=-1)), c)
+            h = blk(skip(torch.cat([h, shallow_outputs.pop()], dim=-1)), c, index)
         return h
 
 
@@ -153,6 +161,6 @@ class FinalLayer(nn.Module):
         init_linear(self.modulation[1], "zero")
         init_linear(self.linear, "zero")
 
-    def forward(self, h: Tensor, c: Tensor) -> Tensor:
-        shift, scale = self.modulation(c).chunk(2, dim=-1)
+    def forward(self, h: Tensor, c: Tensor, index: Tensor | None = None) -> Tensor:
+        shift, scale = _per_token(self.modulation(c), index).chunk(2, dim=-1)
         return self.linear(modulate(self.norm(h), shift, scale))

@@ -131,7 +131,8 @@ def test_encoder_invariant_to_order_with_first_point_kept():
     cfg = TINY.__class__(**{**TINY.to_dict(), "sa1_neighbours": 128, "sa2_neighbours": 24})
     model = AnchorFlowModel(cfg, generator=torch.Generator().manual_seed(1)).eval()
     points = cloud(2, 128, seed=7)
-    perm = torch.cat([torch.zeros(1, dtype=torch.long), 1 + torch.randperm(127, generator=torch.Generator().manual_seed(0))])
+    rest = 1 + torch.randperm(127, generator=torch.Generator().manual_seed(0))
+    perm = torch.cat([torch.zeros(1, dtype=torch.long), rest])
     with torch.no_grad():
         torch.testing.assert_close(model.encode(points[:, perm]), model.encode(points), rtol=1e-5, atol=1e-6)
         moved_start = model.encode(points[:, torch.roll(torch.arange(128), 1)])
@@ -173,6 +174,24 @@ def test_conditioning_is_per_anchor():
     t2 = t.clone()
     t2[0, 2] = 0.9
     assert not torch.allclose(model(x, t, f)[0, 2], model(x, t2, f)[0, 2])
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_shared_conditions_equal_per_token_conditions(shared):
+    """The model computes the modulations once per distinct (sample, t); per-token conditions give the same."""
+    model = AnchorFlowModel(TINY).double()                          # float64: no rounding noise to amplify
+    randomise(model)
+    model.eval()
+    x, f = torch.randn(3, 6, 7, dtype=torch.float64), torch.randn(3, TINY.feature_dim, dtype=torch.float64)
+    t = torch.rand(3, 6, dtype=torch.float64)
+    if shared:                                                        # the training / sampling pattern
+        t[:, 1:-1], t[:, [0, -1]] = torch.rand(3, 1), 1.0
+    c, index = model.conditions(t, f)
+    assert c.shape[0] == (3 * 2 if shared else 18) and index.shape == (3, 6)
+    per_token = model.feature_proj(f).unsqueeze(1) + model.time_embed(t)
+    h = model.input_proj(x) + model.pos_embed
+    reference = model.final(model.backbone(h, per_token), per_token)
+    torch.testing.assert_close(model(x, t, f), reference, rtol=1e-10, atol=1e-10)
 
 
 @pytest.mark.parametrize("layers,sizes", [(1, (0, 1, 0)), (2, (1, 0, 1)), (4, (2, 0, 2)), (5, (2, 1, 2))])
@@ -334,4 +353,5 @@ def test_cuda_matches_cpu():
     assert feature.device.type == "cuda"
     gpu = gpu_model(x.cuda(), t.cuda(), feature)
     torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-3, atol=1e-3)
-    assert torch.equal(farthest_point_sample(points[..., :3].cuda(), 20).cpu(), farthest_point_sample(points[..., :3], 20))
+    xyz = points[..., :3]
+    assert torch.equal(farthest_point_sample(xyz.cuda(), 20).cpu(), farthest_point_sample(xyz, 20))
