@@ -17,9 +17,11 @@ free (q_start is a collision-free observation), and a continuous motion into an 
 sphere onto its surface. Let ε be the covering radius of the samples (every surface point within ε of a sample;
 a few cm for the env's 4096 points, see below) and δ the largest displacement of a sphere centre between checked
 configurations. A centre crossing the surface is within δ/2 of the crossing point at the nearest checked
-configuration, hence within ε + δ/2 of a sample, and is flagged when ε + δ/2 < r + margin. Shallow contacts (the
-centre stays outside, penetration depth t) are flagged when t > ε − margin roughly. ``margin`` thus trades missed
-grazes for false alarms near surfaces, and ``densify`` (sub-steps per waypoint interval) bounds δ.
+configuration, hence within ε + δ/2 of a sample, and is flagged when ε + δ/2 < r + margin. A shallow contact
+(the centre stays outside, penetration depth t, locally flat surface) has a sample within √((r − t)² + ε²) of the
+centre, so it is flagged once t > r − √((r + margin)² − ε²) ≈ (ε² − 2 r·margin) / 2r (≈ 4 mm for ε = 2 cm,
+r = 5 cm, margin 0; every contact for margin ≥ ε² / 2r). ``margin`` thus trades missed grazes for false alarms
+near surfaces, and ``densify`` (sub-steps per waypoint interval) bounds δ.
 Thin obstacles are covered the same way: their two faces are sampled.
 
 Measured on the bundled ``mini`` split (4096 obstacle points): nearest-neighbour spacing of the samples has median
