@@ -75,18 +75,23 @@ def _parse_counts(text: str) -> dict[str, int]:
 
 
 def _cmd_make_split(args: argparse.Namespace) -> int:
-    from raft_gym.data.splits import DEFAULT_EXPERT, make_split, split_info
+    from raft_gym.data.splits import DEFAULT_EXPERT, DEFAULT_HYBRID_EXPERT, make_split, split_info
 
     expert = {**DEFAULT_EXPERT, **({"planner": args.planner} if args.planner else {}),
               **({"time_limit": args.time_limit} if args.time_limit else {})}
+    hybrid = {**DEFAULT_HYBRID_EXPERT, **({"planner": args.hybrid_planner} if args.hybrid_planner else {}),
+              **({"time_limit": args.hybrid_time_limit} if args.hybrid_time_limit else {})}
+    uses_hybrid = args.hybrid_planner or args.hybrid_time_limit
     path = make_split(args.name, args.counts, args.seed, expert, version=args.version, root=args.root,
-                      workers=args.workers, max_attempts=args.max_attempts, work_dir=args.work_dir,
-                      progress=not args.no_progress)
+                      definition=args.definition, hybrid_expert=hybrid if uses_hybrid else None,
+                      workers=args.workers, max_attempts=args.max_attempts, batch_size=args.batch_size,
+                      work_dir=args.work_dir, progress=not args.no_progress)
     info = split_info(args.name, args.root)
     build = info["build"]
-    print(f"wrote {path} ({info['num_problems']} problems, version {info['version']}, sha256 {info['sha256'][:16]}…, "
-          f"{path.stat().st_size / 1e6:.2f} MB); build {build['wall_s']:.0f} s wall on {build['workers']} worker(s), "
-          f"solved {100 * build['solved_fraction']:.0f}% of {build['attempts']} sampled problems")
+    print(f"wrote {path} ({info['num_problems']} problems, {info['definition']}, version {info['version']}, "
+          f"sha256 {info['sha256'][:16]}…, {path.stat().st_size / 1e6:.2f} MB); build {build['wall_s']:.0f} s wall "
+          f"on {build['workers']} worker(s), {100 * build['solved_fraction']:.0f}% of {build['attempts']} sampled "
+          f"problems met the definition")
     return 0
 
 
@@ -139,18 +144,36 @@ def build_parser() -> argparse.ArgumentParser:
     merge.add_argument("--out", required=True, help="merged .h5 file")
     merge.set_defaults(func=_cmd_merge)
 
+    from raft_gym.data.splits import DEFINITIONS, HYBRID_BATCH
+
     split = sub.add_parser("make-split", help="build, checksum and register a frozen benchmark split",
-                           description="Problems whose start and goal the global expert joins, stored as gzip JSON "
-                                       "and registered (version, sha256) in the splits index.")
-    split.add_argument("name", help="split name (global_solvable and mini have default counts)")
+                           description="Sampled problems that meet a definition (global: the global expert joins "
+                                       "start and goal; global_solvable / hybrid_solvable / both_solvable: the "
+                                       "paper's test splits, classified by both experts with hindsight goal "
+                                       "revision), stored as gzip JSON and registered (version, sha256) in the "
+                                       "splits index.")
+    split.add_argument("name", help="split name (the recipes, e.g. mini, global_solvable, hybrid_solvable, "
+                                    "both_solvable, <those>_mini, have default counts, definition and version)")
+    split.add_argument("--definition", default=None, choices=tuple(DEFINITIONS),
+                       help="default: the recipe's, else global")
     split.add_argument("--counts", type=_parse_counts, default=None, help="e.g. tabletop=600,cubby=300,...")
     split.add_argument("--seed", type=int, default=0)
-    split.add_argument("--version", type=int, default=1)
+    split.add_argument("--version", type=int, default=None,
+                       help="default: the recipe's, else 1 (a re-cut needs a higher version than the registered)")
     split.add_argument("--workers", type=int, default=1)
-    split.add_argument("--planner", default=None, choices=PLANNERS, help="default: rrtconnect")
-    split.add_argument("--time-limit", type=float, default=None, help="OMPL seconds per problem (default 10)")
-    split.add_argument("--max-attempts", type=int, default=20, help="problems tried per slot")
-    split.add_argument("--work-dir", default=None, help="log finished slots here so a killed build resumes")
+    split.add_argument("--planner", default=None, choices=PLANNERS, help="global expert (default: rrtconnect)")
+    split.add_argument("--time-limit", type=float, default=None, help="global expert OMPL seconds (default 10)")
+    split.add_argument("--hybrid-planner", default=None, choices=PLANNERS,
+                       help="hybrid expert's task-space planner (default: rrtconnect)")
+    split.add_argument("--hybrid-time-limit", type=float, default=None,
+                       help="hybrid expert's task-space OMPL seconds (default 5)")
+    split.add_argument("--max-attempts", type=int, default=None,
+                       help="problems tried per slot (default 20 for global, 200 for the paper classes)")
+    split.add_argument("--batch-size", type=int, default=HYBRID_BATCH,
+                       help="problems per batched hybrid-expert call (paper classes)")
+    split.add_argument("--work-dir", default=None,
+                       help="log finished slots / classified problems here so a killed build resumes (share it "
+                            "between the three paper splits: each problem is classified once)")
     split.add_argument("--root", default=None, help="splits directory (default: the bundled raft_gym/data/splits)")
     split.add_argument("--no-progress", action="store_true")
     split.set_defaults(func=_cmd_make_split)

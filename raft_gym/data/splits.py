@@ -1,4 +1,4 @@
-"""Frozen benchmark splits: problem sets the global expert solves, versioned, checksummed, loadable by name.
+"""Frozen benchmark splits: problem sets classified by the experts, versioned, checksummed, loadable by name.
 
 A split holds ``counts[scene type]`` problems per scene family, in SCENE_TYPES order, then problem-type order
 (task_oriented, neutral_start, neutral_goal), then slot order. Problem types per family of n problems
@@ -7,16 +7,38 @@ equal numbers of neutral starts and goals as upstream's neutral test files (benc
 
 Slot j of (family f, type t) draws problem seeds from ``numpy.random.default_rng([seed, f, t, j])`` (indices
 in SCENE_TYPES / PROBLEM_TYPES), one ``integers(2**62)`` per attempt, and keeps the first problem
-``sample_problem(scene, type, seed)`` whose start and goal the global expert joins
-(``GlobalExpert.plan(problem, seed=seed)``: an exact plan within its time limit, smoothed, timed and verified in
-pybullet); stored problems are exactly the sampled ones. A slot's problem does not depend on the counts, so
-with the same seed and expert a smaller split is a subset of a larger one (``mini`` ⊂ ``global_solvable``)
-up to plans that run into the time limit, whose outcome depends on the machine's speed.
+``sample_problem(scene, type, seed)`` that meets the split's **definition** (DEFINITIONS), both experts run
+with the problem seed as their seed:
+
+* ``global`` (the v1 rule of the bundled ``global_solvable`` v1 and ``mini``): the global expert joins start
+  and goal (``GlobalExpert.plan``: an exact plan within its time limit, smoothed, timed, verified in pybullet);
+* the paper's three test splits (NeurRAFT §V, MπNets' test sets, spec §4.2), from one classification of each
+  sampled problem (:func:`classify_problems`; the hybrid expert runs first, on the sampled problem):
+  ``global_solvable`` — the hybrid expert fails and the global expert solves the sampled problem;
+  ``hybrid_solvable`` — the hybrid expert succeeds, the goal is revised to the pose it reached (hindsight goal
+  revision, :func:`revise_goal`), and the global expert fails on the revised problem;
+  ``both_solvable`` — the hybrid expert succeeds and the global expert solves the revised problem.
+  Each sampled problem falls in at most one of the three (or in "neither"), so the three splits are
+  disjoint. A hybrid demo that ends outside a pocket / drawer target volume counts as a hybrid failure.
+
+Stored problems are the sampled ones (``global`` / ``global_solvable``) or their revisions. A slot's problem
+does not depend on the counts, so with the same seed, definition and experts a smaller split is a subset of
+a larger one (``mini`` ⊂ ``global_solvable`` v1, ``<definition>_mini`` ⊂ ``<definition>``) up to plans that
+run into a time limit, whose outcome depends on the machine's speed.
+
+Building (:func:`build_split`) is resumable through ``work_dir``: the ``global`` rule logs finished slots; the
+three classes log every classified problem, keyed by (family, type, problem seed) and the two experts'
+settings, so builds of the three splits with one work dir classify each problem once (and share their
+problems' seeds: slot j of every definition walks the same seed stream). Classification batches up to
+``batch_size`` problems through the hybrid expert's batched controller (≈ 3× less tracking time for 4 than
+one at a time, measured) and spreads batches over ``workers`` processes.
 
 Storage: ``<root>/<name>.json.gz`` (:func:`raft_gym.problems.save_problems`) and the registry
 ``<root>/index.json``: per name the file, ``version``, ``sha256`` of the canonical JSON (:func:`checksum`),
-counts, seed, expert settings and build statistics. :func:`load_split` recomputes the checksum and refuses a
-file that does not match. The bundled root is ``raft_gym/data/splits/``.
+counts, seed, definition, expert settings and build statistics. :func:`load_split` recomputes the checksum and
+refuses a file that does not match. The bundled root is ``raft_gym/data/splits/``. Names with a recipe
+(RECIPES) that are not built yet are listed by :func:`defined_splits`; loading one raises a ValueError that
+names the build command.
 """
 from __future__ import annotations
 
@@ -26,8 +48,11 @@ import hashlib
 import inspect
 import json
 import os
+import queue
 import time
+from collections import Counter
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -35,28 +60,55 @@ import numpy as np
 
 from raft_gym import __version__
 from raft_gym.data.generate import _init_worker, worker_pool, write_json_atomic
-from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, load_problems, sample_problem, save_problems
+from raft_gym.problems import (PROBLEM_TYPES, TARGET_CUBE, PlanningProblem, load_problems, matrix_to_quat,
+                               sample_problem, save_problems)
+from raft_gym.scene.primitives import Cuboid
 from raft_gym.scene.scenes import SCENE_TYPES
 
-__all__ = ["SPLITS_DIR", "INDEX_NAME", "FULL_COUNTS", "MINI_COUNTS", "RECIPES", "DEFAULT_EXPERT", "type_counts",
-           "checksum", "build_split", "write_split", "make_split", "available_splits", "split_info", "split_path",
-           "load_split", "BundledSplits"]
+__all__ = ["SPLITS_DIR", "INDEX_NAME", "FULL_COUNTS", "MINI_COUNTS", "DEFINITIONS", "CLASSES", "RECIPES",
+           "DEFAULT_EXPERT", "DEFAULT_HYBRID_EXPERT", "type_counts", "checksum", "revise_goal", "Classification",
+           "classify_problems", "build_split", "write_split", "make_split", "available_splits", "defined_splits",
+           "split_info", "split_path", "load_split", "BundledSplits"]
 
 SPLITS_DIR = Path(__file__).resolve().parent / "splits"
 INDEX_NAME = "index.json"
 INDEX_FORMAT = "raft_gym.splits"
 FULL_COUNTS = {"tabletop": 600, "cubby": 300, "merged_cubby": 300, "dresser": 600}
 MINI_COUNTS = {"tabletop": 20, "cubby": 10, "merged_cubby": 10, "dresser": 20}
-#: the named splits: counts and description (seed 0, DEFAULT_EXPERT)
+#: the rules a split's problems meet (module docstring)
+DEFINITIONS = {
+    "global": "the global expert joins start and goal",
+    "global_solvable": "the global expert solves it and the hybrid expert does not",
+    "hybrid_solvable": "the hybrid expert solves it (goal revised to the pose it reached) and the global expert "
+                       "fails on the revised problem",
+    "both_solvable": "the hybrid expert solves it (goal revised to the pose it reached) and the global expert "
+                     "solves the revised problem",
+}
+#: outcomes of :func:`classify_problems`: the three paper classes, "neither", and "unsampled" (no problem)
+CLASSES = ("global_solvable", "hybrid_solvable", "both_solvable", "neither", "unsampled")
+
+
+def _recipe(counts, definition, version, description):
+    return {"counts": counts, "definition": definition, "version": version, "description": description}
+
+
+#: the named splits: counts, definition, version of the next build, description (seed 0, default experts)
 RECIPES = {
-    "global_solvable": {"counts": FULL_COUNTS, "description":
-                        "1,800 problems (upstream's test-set sizes) whose start and goal the global expert joins"},
-    "mini": {"counts": MINI_COUNTS, "description":
-             "60 problems, a proportional subset of global_solvable (its first slots), for CI and the demo"},
+    "mini": _recipe(MINI_COUNTS, "global", 1, "60 problems, a proportional subset of global_solvable v1 (its "
+                                              "first slots), for CI and the demo"),
+    **{name: _recipe(FULL_COUNTS, name, 2 if name == "global_solvable" else 1,
+                     f"1,800 problems (upstream's test-set sizes): {DEFINITIONS[name]}")
+       for name in ("global_solvable", "hybrid_solvable", "both_solvable")},
+    **{f"{name}_mini": _recipe(MINI_COUNTS, name, 1, f"60 problems, the first slots of {name}: {DEFINITIONS[name]}")
+       for name in ("global_solvable", "hybrid_solvable", "both_solvable")},
 }
 #: GlobalExpert settings of the bundled splits (RRT-Connect within 10 s, as upstream's solvability check)
 DEFAULT_EXPERT = {"planner": "rrtconnect", "time_limit": 10.0}
-MAX_ATTEMPTS = 20
+#: HybridExpert settings of the paper splits (task-space RRT-Connect within 5 s, upstream's AIT* budget)
+DEFAULT_HYBRID_EXPERT = {"planner": "rrtconnect", "time_limit": 5.0}
+MAX_ATTEMPTS = 20  # problems tried per slot, rule "global"
+CLASS_MAX_ATTEMPTS = 200  # problems tried per slot, the three classes (some are rare: README.md)
+HYBRID_BATCH = 8  # problems per batched hybrid-expert call
 
 
 def type_counts(n: int) -> dict[str, int]:
@@ -113,19 +165,152 @@ def _expert_settings(expert) -> dict:
     return json.loads(json.dumps({n: getattr(expert, n) for n in names if hasattr(expert, n)}))
 
 
+def _hybrid_settings(hybrid) -> dict:
+    """The constructor settings of a HybridExpert (as :func:`_expert_settings`; ``bounds`` as lists, ``dtype``
+    by name, ``controller`` the FabricController's settings), or of the one a dict of settings makes."""
+    from raft_gym.experts.fabric_controller import FabricController
+    from raft_gym.experts.hybrid_expert import HybridExpert
+
+    if isinstance(hybrid, Mapping):
+        hybrid = _make_hybrid(dict(hybrid))
+    skip = ("self", "seed", "device", "controller", "dtype")
+    names = [n for n in inspect.signature(HybridExpert.__init__).parameters if n not in skip]
+    out = {n: np.asarray(getattr(hybrid, n)).tolist() if n == "bounds" else getattr(hybrid, n)
+           for n in names if hasattr(hybrid, n)}
+    if hasattr(hybrid, "dtype"):
+        out["dtype"] = str(hybrid.dtype).removeprefix("torch.")
+    controller = getattr(hybrid, "controller", None)
+    if isinstance(controller, FabricController):
+        cnames = [n for n in inspect.signature(FabricController.__init__).parameters if n not in ("self", "spheres")]
+        out["controller"] = {n: getattr(controller, n) for n in cnames}
+    return json.loads(json.dumps(out))
+
+
+def _make_hybrid(settings: dict):
+    """A HybridExpert from settings as :func:`_hybrid_settings` writes them (or HybridExpert keyword arguments)."""
+    import torch
+
+    from raft_gym.experts.fabric_controller import FabricController
+    from raft_gym.experts.hybrid_expert import HybridExpert
+
+    kwargs = dict(settings)
+    if isinstance(kwargs.get("controller"), Mapping):
+        kwargs["controller"] = FabricController(**kwargs["controller"])
+    if isinstance(kwargs.get("dtype"), str):
+        kwargs["dtype"] = getattr(torch, kwargs["dtype"])
+    return HybridExpert(**kwargs)
+
+
+# ---------------------------------------------------------------------------------------------- classes
+def revise_goal(problem: PlanningProblem, q_reached) -> PlanningProblem | None:
+    """Hindsight goal revision (spec §4.2): ``problem`` with goal_pose := FK(q_reached) (right_gripper) and
+    q_goal := q_reached; a 5 cm target cube centred on the old goal is recentred on the new one (its
+    orientation), a pocket / drawer target volume is kept and must contain the new goal position (None if it
+    does not: the demo missed the target region). Negative volumes are kept (the evaluator exempts a negative
+    volume that contains the target, so the region rule holds at the revised goal). ``info["hindsight"]``
+    records the goal's shift: ``position_shift`` (m) and ``orientation_shift_deg``."""
+    import torch
+
+    from raft_gym.robot import fk
+    from raft_gym.sim.verifier import orientation_error_deg
+
+    if not isinstance(problem, PlanningProblem):
+        raise ValueError(f"revise_goal needs a PlanningProblem, got {type(problem).__name__}")
+    q = np.asarray(q_reached, dtype=np.float64)
+    if q.shape != (7,) or not np.isfinite(q).all():
+        raise ValueError(f"q_reached must be a finite (7,) configuration, got shape {q.shape}")
+    pose = fk(torch.as_tensor(q)).numpy()
+    pose[3] = (0.0, 0.0, 0.0, 1.0)
+    old, volume = problem.goal_pose, problem.target_volume
+    if (isinstance(volume, Cuboid) and np.allclose(volume.dims, TARGET_CUBE, rtol=0, atol=1e-12)
+            and np.allclose(volume.center, old[:3, 3], rtol=0, atol=1e-9)):
+        volume = Cuboid(pose[:3, 3], [TARGET_CUBE] * 3, matrix_to_quat(pose[:3, :3]))
+    elif volume.sdf(pose[:3, 3]) > 0:
+        return None
+    shift = {"position_shift": float(np.linalg.norm(pose[:3, 3] - old[:3, 3])),
+             "orientation_shift_deg": float(orientation_error_deg(pose[:3, :3], old[:3, :3]))}
+    return PlanningProblem(scene_type=problem.scene_type, problem_type=problem.problem_type, seed=problem.seed,
+                           obstacles=problem.obstacles, q_start=problem.q_start, goal_pose=pose,
+                           target_volume=volume, negative_volumes=problem.negative_volumes, q_goal=q,
+                           scene=problem.scene, info={**problem.info, "hindsight": shift})
+
+
+@dataclass
+class Classification:
+    """Outcome of :func:`classify_problems` for one problem: ``split`` in CLASSES; ``problem`` the problem a
+    split of that class stores (the revised one for hybrid_solvable / both_solvable, else the given one);
+    ``q_reached`` the hybrid demo's last configuration (None when it failed); ``hybrid_reason`` /
+    ``global_reason`` why each expert failed (None: it succeeded; global: on ``problem``); ``seconds`` of CPU."""
+
+    split: str
+    problem: PlanningProblem | None
+    q_reached: np.ndarray | None
+    hybrid_reason: str | None
+    global_reason: str | None
+    seconds: float
+
+
+def classify_problems(problems: Sequence[PlanningProblem], global_expert=None, hybrid_expert=None,
+                      seeds: Sequence[int] | None = None) -> list[Classification]:
+    """Classify problems for the paper splits (module docstring): the hybrid expert on all problems in one
+    ``solve_batch`` call, then per problem the global expert on the revised problem (hybrid success) or on the
+    problem itself (hybrid failure). ``global_expert`` / ``hybrid_expert``: objects with GlobalExpert's
+    ``plan`` + ``last_result`` and HybridExpert's ``solve_batch``, dicts of their settings, or None (the
+    defaults DEFAULT_EXPERT / DEFAULT_HYBRID_EXPERT). ``seeds``: the experts' seeds (default: each
+    problem's seed)."""
+    problems = list(problems)
+    bad = [i for i, p in enumerate(problems) if not isinstance(p, PlanningProblem)]
+    if bad:
+        raise ValueError(f"classify_problems needs PlanningProblem items; items {bad[:5]} are not")
+    if not problems:
+        return []
+    seeds = [p.seed for p in problems] if seeds is None else [int(s) for s in seeds]
+    if len(seeds) != len(problems):
+        raise ValueError(f"got {len(seeds)} seeds for {len(problems)} problems")
+    glob, hyb = global_expert, hybrid_expert
+    if glob is None or isinstance(glob, Mapping):
+        glob = _make_expert(dict(DEFAULT_EXPERT if glob is None else glob))
+    if hyb is None or isinstance(hyb, Mapping):
+        hyb = _make_hybrid(dict(DEFAULT_HYBRID_EXPERT if hyb is None else hyb))
+    t = time.process_time()
+    results = hyb.solve_batch(problems, seeds)
+    share = (time.process_time() - t) / len(problems)
+    out = []
+    for problem, seed, h in zip(problems, seeds, results):
+        t = time.process_time()
+        revised, hybrid_reason = None, None
+        if not h.success:
+            hybrid_reason = h.reason or "failed"
+        else:
+            revised = revise_goal(problem, h.trajectory[-1])
+            if revised is None:
+                hybrid_reason = "the reached pose is outside the target volume"
+        target = problem if revised is None else revised
+        solved = glob.plan(target, seed=seed) is not None
+        global_reason = None if solved else (glob.last_result.reason or "failed")
+        if revised is None:
+            split = "global_solvable" if solved else "neither"
+        else:
+            split = "both_solvable" if solved else "hybrid_solvable"
+        out.append(Classification(split, target, None if revised is None else np.array(h.trajectory[-1]),
+                                  hybrid_reason, global_reason, share + time.process_time() - t))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- building
 _EXPERTS: dict = {}
 
 
-def _init_split_worker(settings: dict) -> None:
+def _init_split_worker(settings: dict, hybrid_settings: dict | None = None) -> None:
     _init_worker(None)
-    from raft_gym.experts.global_expert import GlobalExpert
-
-    _EXPERTS["expert"] = GlobalExpert(**settings)
+    _EXPERTS["expert"] = _make_expert(settings)
+    if hybrid_settings is not None:
+        _EXPERTS["hybrid"] = _make_hybrid(hybrid_settings)
 
 
 def _slot(args) -> dict:
-    """Fill one slot (module docstring) → {key, problem (dict or None), attempts, seconds, failures}."""
+    """Fill one slot of rule "global" (module docstring) → {key, problem (dict or None), attempts, seconds,
+    failures}."""
     expert = args.get("expert") or _EXPERTS["expert"]
     scene, kind, j, seed0, max_attempts = args["scene"], args["kind"], args["j"], args["seed"], args["max_attempts"]
     rng = np.random.default_rng([seed0, SCENE_TYPES.index(scene), PROBLEM_TYPES.index(kind), j])
@@ -146,43 +331,83 @@ def _slot(args) -> dict:
             "seconds": time.perf_counter() - t0, "failures": failures}
 
 
-def _slot_log(work_dir, seed: int, settings: dict) -> Path | None:
+def _classify_batch(args) -> list[dict]:
+    """Sample and classify the problems ``args["items"]`` ([scene, kind, problem seed] each) → class-log entries
+    {key, class, q_reached, hybrid, global, seconds, sha256} plus ``problem`` (the dict a split stores)."""
+    glob = args.get("expert") or _EXPERTS["expert"]
+    hyb = args.get("hybrid") or _EXPERTS["hybrid"]
+    entries, sampled = [], []
+    for scene, kind, seed in args["items"]:
+        t = time.process_time()
+        try:
+            sampled.append((len(entries), sample_problem(scene, kind, seed)))
+        except RuntimeError:
+            pass
+        entries.append({"key": [scene, kind, seed], "class": "unsampled", "q_reached": None, "hybrid": None,
+                        "global": None, "seconds": time.process_time() - t, "sha256": None, "problem": None})
+    if sampled:
+        for (i, _), c in zip(sampled, classify_problems([p for _, p in sampled], glob, hyb)):
+            d = c.problem.to_dict()
+            entries[i].update({"class": c.split, "hybrid": c.hybrid_reason, "global": c.global_reason,
+                               "q_reached": None if c.q_reached is None else c.q_reached.tolist(),
+                               "seconds": entries[i]["seconds"] + c.seconds, "sha256": checksum([d]), "problem": d})
+    return entries
+
+
+def _work_log(work_dir, kind: str, payload) -> Path | None:
     if work_dir is None:
         return None
-    tag = hashlib.sha256(json.dumps([seed, settings], sort_keys=True).encode()).hexdigest()[:12]
+    tag = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
     os.makedirs(work_dir, exist_ok=True)
-    return Path(work_dir) / f"split-slots-{tag}.jsonl"
+    return Path(work_dir) / f"split-{kind}-{tag}.jsonl"
+
+
+def _read_jsonl(path: Path | None) -> list:
+    """The lines of a log as JSON values; a line cut short by a kill is ignored."""
+    out = []
+    if path is not None and path.exists():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return out
 
 
 def _read_slot_log(path: Path | None, max_attempts: int) -> dict:
     """Slots of a slot log whose outcome holds for ``max_attempts`` (solved within it, or failed with at least
-    as many attempts); a line cut short by a kill is ignored."""
+    as many attempts)."""
     done = {}
-    if path is not None and path.exists():
-        for line in path.read_text(encoding="utf-8").splitlines():
-            try:
-                item = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            solved = item["problem"] is not None
-            if (solved and item["attempts"] <= max_attempts) or (not solved and item["max_attempts"] >= max_attempts):
-                done[tuple(item["key"])] = item
+    for item in _read_jsonl(path):
+        solved = item["problem"] is not None
+        if (solved and item["attempts"] <= max_attempts) or (not solved and item["max_attempts"] >= max_attempts):
+            done[tuple(item["key"])] = item
     return done
 
 
+def _check_int(label: str, value, lo: int) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < lo:
+        raise ValueError(f"{label} must be an int >= {lo}, got {value!r}")
+    return int(value)
+
+
 def build_split(name: str, counts: Mapping[str, int] | None = None, seed: int = 0, expert=None, *,
-                workers: int = 1, max_attempts: int = MAX_ATTEMPTS, work_dir: str | os.PathLike | None = None,
+                definition: str | None = None, hybrid_expert=None, workers: int = 1, max_attempts: int | None = None,
+                batch_size: int = HYBRID_BATCH, work_dir: str | os.PathLike | None = None,
                 progress: bool = True) -> tuple[list[PlanningProblem], dict]:
     """Build split ``name`` (module docstring) → (problems, registry record without file / version / sha256).
 
-    ``counts`` default: the recipe of ``name`` (RECIPES), else required. ``expert``: a GlobalExpert, a dict of
-    its settings, or None (DEFAULT_EXPERT); with ``workers`` > 1 each worker builds its own from the settings.
-    ``work_dir``: where finished slots are logged as they complete, so that a killed build resumes (the log is
-    keyed by seed and expert settings, so builds of other names or counts with those share it). A slot whose
-    ``max_attempts`` attempts all fail raises RuntimeError after all slots are done (logged ones are kept).
+    ``counts`` and ``definition`` default: the recipe of ``name`` (RECIPES); without a recipe ``counts`` is
+    required and ``definition`` is "global". ``expert``: a GlobalExpert, a dict of its settings, or None
+    (DEFAULT_EXPERT); ``hybrid_expert`` likewise (HybridExpert, DEFAULT_HYBRID_EXPERT; the three classes
+    only). With ``workers`` > 1 each worker builds its own experts from the settings. ``max_attempts``
+    problems per slot (default MAX_ATTEMPTS for "global", CLASS_MAX_ATTEMPTS otherwise); ``batch_size``
+    problems per batched hybrid call. ``work_dir``: where finished slots ("global") or classified problems
+    (the classes) are logged as they complete, so that a killed build resumes (the log is keyed by the
+    experts' settings, and for "global" the seed, so builds of other names or counts with those share it).
+    A slot whose ``max_attempts`` attempts all fail raises RuntimeError after all slots are done (logged
+    ones are kept).
     """
-    from tqdm import tqdm
-
     if not isinstance(name, str) or not name or not name.replace("_", "").replace("-", "").isalnum():
         raise ValueError(f"split name must be a non-empty identifier-like string, got {name!r}")
     if counts is None:
@@ -190,20 +415,84 @@ def build_split(name: str, counts: Mapping[str, int] | None = None, seed: int = 
             raise ValueError(f"split {name!r} has no recipe ({sorted(RECIPES)}); pass counts")
         counts = RECIPES[name]["counts"]
     counts = _check_counts(counts)
-    for label, value, lo in (("seed", seed, 0), ("workers", workers, 1), ("max_attempts", max_attempts, 1)):
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < lo:
-            raise ValueError(f"{label} must be an int >= {lo}, got {value!r}")
+    if definition is None:
+        definition = RECIPES[name]["definition"] if name in RECIPES else "global"
+    if definition not in DEFINITIONS:
+        raise ValueError(f"definition must be one of {list(DEFINITIONS)}, got {definition!r}")
+    if definition == "global" and hybrid_expert is not None:
+        raise ValueError("definition 'global' uses the global expert only; hybrid_expert must be None")
+    if max_attempts is None:
+        max_attempts = MAX_ATTEMPTS if definition == "global" else CLASS_MAX_ATTEMPTS
+    seed, workers = _check_int("seed", seed, 0), _check_int("workers", workers, 1)
+    max_attempts, batch_size = _check_int("max_attempts", max_attempts, 1), _check_int("batch_size", batch_size, 1)
     settings = _expert_settings(DEFAULT_EXPERT if expert is None else expert)
     if expert is None or isinstance(expert, Mapping):
         expert = None if workers > 1 else _make_expert(settings)
-    log_path = _slot_log(work_dir, int(seed), settings)
-    done = _read_slot_log(log_path, int(max_attempts))
+    hybrid = None
+    if definition != "global":
+        hybrid = _hybrid_settings(DEFAULT_HYBRID_EXPERT if hybrid_expert is None else hybrid_expert)
+        if hybrid_expert is None or isinstance(hybrid_expert, Mapping):
+            hybrid_expert = None if workers > 1 else _make_hybrid(hybrid)
     slots = [(scene, kind, j) for scene, n in counts.items() for kind, m in type_counts(n).items() for j in range(m)]
-    todo = [{"scene": s, "kind": k, "j": j, "seed": int(seed), "max_attempts": int(max_attempts)}
-            for s, k, j in slots if (s, k, j) not in done]
+    run = _SlotRun(name, slots, seed, max_attempts, workers, progress)
     t0 = time.perf_counter()
-    bar = tqdm(total=len(slots), initial=len(slots) - len(todo), unit="problem", desc=f"split {name}",
-               disable=not progress, dynamic_ncols=True)
+    if definition == "global":
+        items = _build_global(run, settings, expert, work_dir)
+    else:
+        items = _build_classified(run, definition, settings, hybrid, expert, hybrid_expert, batch_size, work_dir)
+    empty = [tuple(i["key"]) for i in items if i["problem"] is None]
+    if empty:
+        raise RuntimeError(f"split {name!r}: {len(empty)} slot(s) found no {definition} problem in {max_attempts} "
+                           f"attempts (first: {empty[:3]}); raise max_attempts or check the experts")
+    problems = [PlanningProblem.from_dict(i["problem"]) for i in items]
+    record = _record(name, counts, seed, settings, max_attempts, items, time.perf_counter() - t0, workers)
+    record["definition"] = definition
+    if hybrid is not None:
+        record.update(hybrid_expert=hybrid, batch_size=batch_size)
+    return problems, record
+
+
+@dataclass
+class _SlotRun:
+    name: str
+    slots: list
+    seed: int
+    max_attempts: int
+    workers: int
+    progress: bool
+
+    def bar(self, initial: int):
+        from tqdm import tqdm
+
+        return tqdm(total=len(self.slots), initial=initial, unit="problem", desc=f"split {self.name}",
+                    disable=not self.progress, dynamic_ncols=True)
+
+
+def _one_thread():
+    """Context: torch on one thread in this process (the workers of a pool start with one)."""
+    import contextlib
+
+    import torch
+
+    @contextlib.contextmanager
+    def scope():
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(threads)
+
+    return scope()
+
+
+def _build_global(run: _SlotRun, settings: dict, expert, work_dir) -> list[dict]:
+    """Slots of rule "global", one task per slot, logged per slot."""
+    log_path = _work_log(work_dir, "slots", [run.seed, settings])
+    done = _read_slot_log(log_path, run.max_attempts)
+    todo = [{"scene": s, "kind": k, "j": j, "seed": run.seed, "max_attempts": run.max_attempts}
+            for s, k, j in run.slots if (s, k, j) not in done]
+    bar = run.bar(len(run.slots) - len(todo))
     log = open(log_path, "a", encoding="utf-8") if log_path is not None else None
     try:
         def record(item: dict) -> None:
@@ -213,32 +502,163 @@ def build_split(name: str, counts: Mapping[str, int] | None = None, seed: int = 
                 log.flush()
             bar.update(1)
 
-        if workers == 1 or not todo:
-            import torch
-
-            threads = torch.get_num_threads()
-            torch.set_num_threads(1)
-            try:
+        if run.workers == 1 or not todo:
+            with _one_thread():
                 for args in todo:
                     record(_slot({**args, "expert": expert}))
-            finally:
-                torch.set_num_threads(threads)
         else:
-            with worker_pool(workers, _init_split_worker, (settings,)) as pool:
+            with worker_pool(run.workers, _init_split_worker, (settings,)) as pool:
                 for item in pool.imap_unordered(_slot, todo):
                     record(item)
     finally:
         bar.close()
         if log is not None:
             log.close()
-    items = [done[s] for s in slots]
-    empty = [tuple(i["key"]) for i in items if i["problem"] is None]
-    if empty:
-        raise RuntimeError(f"split {name!r}: {len(empty)} slot(s) found no solvable problem in {max_attempts} "
-                           f"attempts (first: {empty[:3]}); raise max_attempts or check the expert")
-    problems = [PlanningProblem.from_dict(i["problem"]) for i in items]
-    return problems, _record(name, counts, int(seed), settings, int(max_attempts), items,
-                             time.perf_counter() - t0, workers)
+    return [done[s] for s in run.slots]
+
+
+class _Streams:
+    """Per slot, the problem seeds of its attempts (module docstring) and how far they are classified."""
+
+    def __init__(self, run: _SlotRun, definition: str, classes: dict):
+        self.run, self.definition, self.classes = run, definition, classes
+        self.rngs = {s: np.random.default_rng([run.seed, SCENE_TYPES.index(s[0]), PROBLEM_TYPES.index(s[1]), s[2]])
+                     for s in run.slots}
+        self.seeds = {s: [] for s in run.slots}
+        self.checked = {s: 0 for s in run.slots}  # attempts classified in order without a match
+        self.submitted = {s: 0 for s in run.slots}  # attempts classified or in flight, from the first
+        self.inflight: dict = {}  # class-log key → slot
+        self.result: dict = {}  # slot → attempt index of its match, or None (no match in max_attempts)
+
+    def key(self, slot, i: int) -> tuple:
+        seeds = self.seeds[slot]
+        while len(seeds) <= i:
+            seeds.append(int(self.rngs[slot].integers(2**62)))
+        return slot[0], slot[1], seeds[i]
+
+    def advance(self, slot) -> bool:
+        """Move the slot's cursor over classified attempts; True when the slot has just been decided."""
+        while slot not in self.result:
+            i = self.checked[slot]
+            if i == self.run.max_attempts:
+                self.result[slot] = None
+                return True
+            entry = self.classes.get(self.key(slot, i))
+            if entry is None:
+                return False
+            if entry["class"] == self.definition:
+                self.result[slot] = i
+                return True
+            self.checked[slot] = i + 1
+        return False
+
+    def next_batch(self, size: int) -> list:
+        """Up to ``size`` unclassified attempts: one per open slot with nothing in flight, in slot order;
+        then (few slots left open) further attempts of the open slots, round robin."""
+        out = []
+        open_slots = [s for s in self.run.slots if s not in self.result]
+        for depth in range(self.run.max_attempts):
+            added, busy = False, Counter(self.inflight.values())
+            for slot in open_slots:
+                if len(out) == size:
+                    return out
+                if busy[slot] > depth:
+                    continue
+                self.submitted[slot] = max(self.submitted[slot], self.checked[slot])
+                while self.submitted[slot] < self.run.max_attempts:
+                    key = self.key(slot, self.submitted[slot])
+                    self.submitted[slot] += 1
+                    if key not in self.classes and key not in self.inflight:
+                        self.inflight[key] = slot
+                        out.append(list(key))
+                        added = True
+                        break
+            if not added or len(out) == size:
+                break
+        return out
+
+
+def _build_classified(run: _SlotRun, definition: str, settings: dict, hybrid: dict, expert, hybrid_expert,
+                      batch_size: int, work_dir) -> list[dict]:
+    """Slots of a paper class: problems classified in batches (one task each), logged per problem."""
+    log_path = _work_log(work_dir, "classes", [settings, hybrid])
+    classes = {tuple(e["key"]): e for e in _read_jsonl(log_path)}
+    streams = _Streams(run, definition, classes)
+    chosen: dict = {}  # class-log key → problem dict, for this run's problems of the wanted class
+    for slot in run.slots:
+        streams.advance(slot)
+    bar = run.bar(len(streams.result))
+    log = open(log_path, "a", encoding="utf-8") if log_path is not None else None
+
+    def handle(entries: list) -> None:
+        for e in entries:
+            key = tuple(e["key"])
+            if e["class"] == definition:
+                chosen[key] = e["problem"]
+            e = {k: v for k, v in e.items() if k != "problem"}
+            classes[key] = e
+            if log is not None:
+                log.write(json.dumps(e, allow_nan=False) + "\n")
+            if streams.advance(streams.inflight.pop(key)):
+                bar.update(1)
+        if log is not None:
+            log.flush()
+
+    try:
+        if run.workers == 1:
+            with _one_thread():
+                while batch := streams.next_batch(batch_size):
+                    handle(_classify_batch({"items": batch, "expert": expert, "hybrid": hybrid_expert}))
+        else:
+            with worker_pool(run.workers, _init_split_worker, (settings, hybrid)) as pool:
+                done: queue.Queue = queue.Queue()
+                pending = 0
+                while True:
+                    while pending < run.workers and (batch := streams.next_batch(batch_size)):
+                        pool.apply_async(_classify_batch, ({"items": batch},), callback=done.put,
+                                         error_callback=done.put)
+                        pending += 1
+                    if not pending:
+                        break
+                    out = done.get()
+                    pending -= 1
+                    if isinstance(out, BaseException):
+                        raise out
+                    handle(out)
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+    items = []
+    for slot in run.slots:
+        i = streams.result[slot]
+        attempts = [classes[streams.key(slot, a)] for a in range(run.max_attempts if i is None else i + 1)]
+        problem = None
+        if i is not None:
+            key = streams.key(slot, i)
+            problem = chosen[key] if key in chosen else _replay(classes[key])
+        failures, found = {}, {}
+        for e in attempts:
+            found[e["class"]] = found.get(e["class"], 0) + 1
+            for who in ("hybrid", "global"):
+                if e[who] is not None:
+                    failures[f"{who}: {e[who]}"] = failures.get(f"{who}: {e[who]}", 0) + 1
+        items.append({"key": list(slot), "problem": problem, "attempts": len(attempts),
+                      "seconds": sum(e["seconds"] for e in attempts), "failures": failures, "classes": found})
+    return items
+
+
+def _replay(entry: dict) -> dict:
+    """The problem dict of a logged class entry, re-sampled (and revised) and checked against its sha256."""
+    scene, kind, seed = entry["key"]
+    problem = sample_problem(scene, kind, seed)
+    if entry["q_reached"] is not None:
+        problem = revise_goal(problem, entry["q_reached"])
+    d = None if problem is None else problem.to_dict()
+    if d is None or checksum([d]) != entry["sha256"]:
+        raise RuntimeError(f"the class log's problem {entry['key']} does not replay to the logged problem (sha256 "
+                           f"{entry['sha256']}): the sampler changed since it was logged; use a fresh work_dir")
+    return d
 
 
 def _make_expert(settings: dict):
@@ -258,6 +678,8 @@ def _record(name, counts, seed, settings, max_attempts, items, wall_s, workers) 
         acc["seconds"] += i["seconds"]
         for reason, n in i["failures"].items():
             acc["failures"][reason] = acc["failures"].get(reason, 0) + n
+        for cls, n in i.get("classes", {}).items():
+            acc.setdefault("classes", {})[cls] = acc.get("classes", {}).get(cls, 0) + n
     attempts = sum(i["attempts"] for i in items)
     return {"description": RECIPES.get(name, {}).get("description", ""), "counts": counts,
             "type_counts": {s: type_counts(n) for s, n in counts.items()}, "num_problems": len(items),
@@ -287,18 +709,37 @@ def _index(root) -> dict:
     return index
 
 
+def _check_version(name: str, version, root, digest: str | None = None) -> int:
+    """``version`` as an int >= 1 that may replace the registered ``name``: not below its version, and above
+    it unless the problems are the same (``digest`` equal to its sha256; None: not known yet)."""
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ValueError(f"version must be an int >= 1, got {version!r}")
+    old = _index(root)["splits"].get(name)
+    if old is not None and (old["version"] > version or (old["version"] == version and digest is not None
+                                                         and digest != old["sha256"])):
+        raise ValueError(f"split {name!r} version {old['version']} is registered in {_root(root) / INDEX_NAME} "
+                         f"with other problems (sha256 {old['sha256'][:16]}…); a re-cut needs a higher version "
+                         f"than {old['version']} (--version)")
+    return version
+
+
 def write_split(name: str, problems: Sequence[PlanningProblem], record: dict, version: int = 1,
                 root: str | os.PathLike | None = None) -> Path:
     """Save ``problems`` as ``<root>/<name>.json.gz`` and register them (version, sha256, ``record``) in
-    ``<root>/index.json`` (both written via a temporary file and a rename); returns the split file's path."""
-    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
-        raise ValueError(f"version must be an int >= 1, got {version!r}")
+    ``<root>/index.json`` (both written via a temporary file and a rename); returns the split file's path.
+    Replacing a registered split with other problems needs a higher version (ValueError otherwise)."""
+    _check_version(name, version, root)
     root = _root(root)
     root.mkdir(parents=True, exist_ok=True)
     path = root / f"{name}.json.gz"
     tmp = root / f".{name}.tmp.json.gz"
     save_problems(tmp, problems)
     digest = checksum(_stored_dicts(tmp))
+    try:
+        _check_version(name, version, root, digest)
+    except ValueError:
+        tmp.unlink()
+        raise
     os.replace(tmp, path)
     index = _index(root)
     index["splits"][name] = {"file": path.name, "version": version, "sha256": digest, **record}
@@ -308,8 +749,11 @@ def write_split(name: str, problems: Sequence[PlanningProblem], record: dict, ve
 
 
 def make_split(name: str, counts: Mapping[str, int] | None = None, seed: int = 0, expert=None, *,
-               version: int = 1, root: str | os.PathLike | None = None, **build_kwargs) -> Path:
-    """:func:`build_split` then :func:`write_split`; returns the split file's path."""
+               version: int | None = None, root: str | os.PathLike | None = None, **build_kwargs) -> Path:
+    """:func:`build_split` then :func:`write_split`; returns the split file's path. ``version`` default: the
+    recipe's (RECIPES), else 1; a version that cannot replace the registered one fails before building."""
+    version = RECIPES.get(name, {}).get("version", 1) if version is None else version
+    _check_version(name, version, root)
     problems, record = build_split(name, counts, seed, expert, **build_kwargs)
     return write_split(name, problems, record, version=version, root=root)
 
@@ -320,12 +764,39 @@ def available_splits(root: str | os.PathLike | None = None) -> list[str]:
     return sorted(n for n, e in _index(root)["splits"].items() if (root / e["file"]).is_file())
 
 
+def defined_splits(root: str | os.PathLike | None = None) -> dict[str, dict]:
+    """Every name with a recipe or a registered file → {"built": file present, "version": the registered
+    version or None, "definition": the built file's definition (records before definitions existed: "global")
+    or else the recipe's, "recipe": {"definition", "version"} of the next build or None}."""
+    registered, built = _index(root)["splits"], set(available_splits(root))
+    out = {}
+    for name in sorted(set(RECIPES) | set(registered)):
+        entry, recipe = registered.get(name) if name in built else None, RECIPES.get(name)
+        out[name] = {"built": entry is not None, "version": None if entry is None else entry["version"],
+                     "definition": entry.get("definition", "global") if entry is not None else recipe["definition"],
+                     "recipe": None if recipe is None else {k: recipe[k] for k in ("definition", "version")}}
+    return out
+
+
+def _build_command(name: str) -> str:
+    return f"raft-gym make-split {name} --workers N --work-dir DIR (raft_gym/data/splits/README.md)"
+
+
 def split_info(name: str, root: str | os.PathLike | None = None) -> dict:
-    """The registry record of ``name``; ValueError listing the available names if there is none."""
+    """The registry record of ``name`` (``definition`` "global" filled in for records written before
+    definitions existed); ValueError naming the build command for a recipe that is not built, else listing
+    the available names."""
     entry = _index(root)["splits"].get(name)
     if entry is None or name not in available_splits(root):
-        raise ValueError(f"unknown split {name!r}; available splits: {available_splits(root)}")
-    return dict(entry)
+        where = "" if root is None else f" in {_root(root)}"
+        if name in RECIPES:
+            recipe = RECIPES[name]
+            raise ValueError(f"split {name!r} is defined ({recipe['definition']}: {DEFINITIONS[recipe['definition']]}) "
+                             f"but not built yet{where}; build it with {_build_command(name)}")
+        unbuilt = [n for n, d in defined_splits(root).items() if not d["built"]]
+        raise ValueError(f"unknown split {name!r}; available splits: {available_splits(root)}; defined but not "
+                         f"built: {unbuilt}")
+    return {"definition": "global", **entry}
 
 
 _VERIFIED: dict = {}
@@ -373,11 +844,15 @@ class BundledSplits(Mapping):
 
     def __getitem__(self, name: str) -> Path:
         if name not in available_splits(self.root):
+            if name in RECIPES:
+                split_info(name, self.root)  # raises: defined, not built yet, and how to build it
             raise KeyError(name)
         return split_path(name, self.root)
 
     def __contains__(self, name) -> bool:
-        return isinstance(name, str) and name in available_splits(self.root)
+        """Built names, and recipe names not built yet (looking one up raises the ValueError that says how to
+        build it); iteration lists the built ones only."""
+        return isinstance(name, str) and (name in available_splits(self.root) or name in RECIPES)
 
     def __iter__(self):
         return iter(available_splits(self.root))

@@ -1,4 +1,5 @@
-"""Frozen splits: the bundled mini split, checksums, building + resuming, the registry, env access by name."""
+"""Frozen splits: the bundled mini split, checksums, building + resuming, the registry, env access by name; the
+paper splits (definitions, disjointness, hindsight goal revision) with scripted and with the real experts."""
 import gzip
 import hashlib
 import json
@@ -9,13 +10,20 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+import torch
+from scipy.spatial.transform import Rotation
+
 import raft_gym  # noqa: F401  (registers the env)
-from raft_gym.data.splits import (DEFAULT_EXPERT, FULL_COUNTS, MINI_COUNTS, SPLITS_DIR, available_splits,
-                                  build_split, checksum, load_split, split_info, type_counts, write_split)
+import raft_gym.data.splits as splits_module
+from raft_gym.cli import main as cli_main
+from raft_gym.data.splits import (DEFAULT_EXPERT, FULL_COUNTS, MINI_COUNTS, RECIPES, SPLITS_DIR, available_splits,
+                                  build_split, checksum, defined_splits, load_split, make_split, revise_goal,
+                                  split_info, type_counts, write_split)
 from raft_gym.experts.global_expert import GlobalExpert
 from raft_gym.envs.common import BUNDLED_SPLITS, EnvConfig, resolve_split
-from raft_gym.problems import PROBLEM_TYPES, sample_problem
-from raft_gym.scene.scenes import SCENE_TYPES
+from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, sample_problem
+from raft_gym.robot import fk
+from raft_gym.scene.scenes import SCENE_TYPES, primitive_to_dict
 
 
 @pytest.fixture(scope="module")
@@ -166,3 +174,251 @@ def test_global_solvable_when_built(mini):
             small = [p for p in mini if (p.scene_type, p.problem_type) == (family, t)]
             large = [p for p in full if (p.scene_type, p.problem_type) == (family, t)]
             assert large[:len(small)] == small
+
+
+# ---------------------------------------------------------------------------------------------- paper splits
+def _outcome(seed: int) -> int:
+    """Scripted classification of a problem seed: 0 global only, 1 hybrid only, 2 both, 3 neither."""
+    return (seed >> 7) % 4
+
+
+def _unsampled(seed: int) -> bool:
+    return (seed >> 3) % 9 == 0
+
+
+SCRIPTED = {0: "global_solvable", 1: "hybrid_solvable", 2: "both_solvable"}
+SHIFT = np.array([0.01, -0.01, 0.01, 0.0, 0.01, 0.0, 0.01])
+
+
+class _Result:
+    def __init__(self, success, reason=None, trajectory=None):
+        self.success, self.reason, self.trajectory = success, reason, trajectory
+
+
+class _ScriptedGlobal:
+    """GlobalExpert's plan / last_result: solves a problem iff its seed's outcome is 0 or 2."""
+
+    def __init__(self):
+        self.calls, self.last_result = [], None
+
+    def plan(self, problem, seed=None):
+        assert seed == problem.seed
+        self.calls.append(problem)
+        self.last_result = _Result(_outcome(problem.seed) in (0, 2), None if _outcome(problem.seed) in (0, 2)
+                                   else "scripted failure")
+        return self.last_result if self.last_result.success else None
+
+
+class _ScriptedHybrid:
+    """HybridExpert's solve_batch: succeeds iff the outcome is 1 or 2, ending at q_goal + SHIFT."""
+
+    def __init__(self):
+        self.batches = []
+
+    def solve_batch(self, problems, seeds):
+        assert list(seeds) == [p.seed for p in problems]
+        self.batches.append([p.seed for p in problems])
+        return [_Result(True, None, np.stack([p.q_start, p.q_goal + SHIFT])) if _outcome(p.seed) in (1, 2)
+                else _Result(False, "scripted miss") for p in problems]
+
+
+class _Refuse(_ScriptedGlobal, _ScriptedHybrid):
+    def plan(self, *args, **kwargs):
+        raise AssertionError("a resumed build must not classify again")
+
+    solve_batch = plan
+
+
+@pytest.fixture()
+def fake_sampler(monkeypatch, mini):
+    """sample_problem stand-in: mini's first tabletop problem of the type, relabelled with the seed (instant);
+    some seeds fail to sample."""
+    by_kind = {t: next(p for p in mini if p.scene_type == "tabletop" and p.problem_type == t) for t in PROBLEM_TYPES}
+
+    def sample(scene, kind, seed):
+        if _unsampled(seed):
+            raise RuntimeError("no valid problem")
+        return PlanningProblem.from_dict({**by_kind[kind].to_dict(), "seed": seed})
+
+    monkeypatch.setattr(splits_module, "sample_problem", sample)
+    return by_kind
+
+
+def _same(a, b) -> bool:
+    """Primitives (or lists of them) equal in their serialised form."""
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return primitive_to_dict(a) == primitive_to_dict(b)
+
+
+def _stream(kind: str, j: int, n: int = 200) -> list[int]:
+    rng = np.random.default_rng([0, SCENE_TYPES.index("tabletop"), PROBLEM_TYPES.index(kind), j])
+    return [int(rng.integers(2**62)) for _ in range(n)]
+
+
+def test_paper_splits_follow_their_definitions_and_are_disjoint(fake_sampler, tmp_path):
+    """Scripted experts: each slot holds the first problem of its seed stream of its class (global_solvable:
+    the sampled problem; the hybrid classes: the goal revised to the hybrid demo's end, planned by the global
+    expert), the three splits share no problem, and with one work dir no problem is classified twice; a second
+    build replays everything from the class log."""
+    counts, built, hybrid_seeds = {"tabletop": 6}, {}, []
+    glob = _ScriptedGlobal()
+    for definition in ("hybrid_solvable", "global_solvable", "both_solvable"):
+        hyb = _ScriptedHybrid()
+        problems, record = build_split(definition, counts, 0, glob, hybrid_expert=hyb, max_attempts=60,
+                                       batch_size=4, work_dir=tmp_path, progress=False)
+        built[definition] = problems
+        hybrid_seeds += [s for b in hyb.batches for s in b]
+        assert record["definition"] == definition and record["num_problems"] == 6
+        outcome = {v: k for k, v in SCRIPTED.items()}[definition]
+        for p in problems:
+            kind = p.problem_type
+            j = [q for q in problems if q.problem_type == kind].index(p)
+            first = next(s for s in _stream(kind, j) if not _unsampled(s) and _outcome(s) == outcome)
+            assert p.seed == first
+            sampled = fake_sampler[kind]
+            if definition == "global_solvable":
+                np.testing.assert_array_equal(p.goal_pose, sampled.goal_pose)
+                assert _same(p.target_volume, sampled.target_volume) and "hindsight" not in p.info
+            else:
+                np.testing.assert_allclose(p.q_goal, sampled.q_goal + SHIFT, atol=0)
+                np.testing.assert_allclose(p.goal_pose, fk(torch.as_tensor(p.q_goal)).numpy(), atol=1e-12)
+                np.testing.assert_allclose(p.target_volume.center, p.goal_pose[:3, 3], atol=1e-12)
+        by_family = record["build"]["by_family"]["tabletop"]
+        assert sum(v["classes"].get(definition, 0) for v in by_family.values()) == 6
+    assert len(hybrid_seeds) == len(set(hybrid_seeds))  # each problem classified once across the three builds
+    # the global expert ran on the revised problem exactly when the hybrid expert succeeded
+    assert all(("hindsight" in p.info) == (_outcome(p.seed) in (1, 2)) for p in glob.calls)
+    keys = {d: {(p.scene_type, p.problem_type, p.seed) for p in ps} for d, ps in built.items()}
+    assert not keys["global_solvable"] & keys["hybrid_solvable"]
+    assert not keys["global_solvable"] & keys["both_solvable"]
+    assert not keys["hybrid_solvable"] & keys["both_solvable"]
+    for definition, problems in built.items():
+        again, _ = build_split(definition, counts, 0, _Refuse(), hybrid_expert=_Refuse(), max_attempts=60,
+                               work_dir=tmp_path, progress=False)
+        assert again == problems
+
+
+def test_paper_split_slot_without_a_match_raises(fake_sampler, tmp_path):
+    with pytest.raises(RuntimeError, match=r"split 'x': 3 slot\(s\) found no both_solvable problem in 1 attempts"):
+        build_split("x", {"tabletop": 3}, 0, _ScriptedGlobal(), definition="both_solvable",
+                    hybrid_expert=_NeverHybrid(), max_attempts=1, progress=False)
+
+
+class _NeverHybrid(_ScriptedHybrid):
+    def solve_batch(self, problems, seeds):
+        return [_Result(False, "scripted miss") for _ in problems]
+
+
+def test_revise_goal(mini):
+    """Tabletop: the 5 cm cube moves to FK(q) with its orientation; cubby: the pocket is kept while the new goal
+    lies in it (checked in the pocket's frame with scipy) and the demo is rejected once it leaves it."""
+    tab = next(p for p in mini if p.scene_type == "tabletop" and p.problem_type == "task_oriented")
+    q = tab.q_goal + SHIFT
+    revised = revise_goal(tab, q)
+    pose = fk(torch.as_tensor(q)).numpy()
+    np.testing.assert_allclose(revised.goal_pose, pose, atol=1e-12)
+    np.testing.assert_array_equal(revised.q_goal, q)
+    cube = revised.target_volume
+    np.testing.assert_allclose(cube.center, pose[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(cube.dims, [0.05] * 3)
+    np.testing.assert_allclose(Rotation.from_quat(np.roll(cube.quat, -1)).as_matrix(), pose[:3, :3], atol=1e-9)
+    assert revised.info["hindsight"]["position_shift"] == pytest.approx(
+        np.linalg.norm(pose[:3, 3] - tab.goal_pose[:3, 3]), abs=1e-12)
+    assert revised.info["hindsight"]["orientation_shift_deg"] > 0
+    for field in ("scene_type", "problem_type", "seed", "scene"):
+        assert getattr(revised, field) == getattr(tab, field)
+    assert _same(revised.obstacles, tab.obstacles) and _same(revised.negative_volumes, tab.negative_volumes)
+    np.testing.assert_array_equal(revised.q_start, tab.q_start)
+
+    cub = next(p for p in mini if p.scene_type == "cubby" and p.problem_type == "task_oriented")
+    pocket = cub.target_volume
+
+    def inside(q):
+        p = fk(torch.as_tensor(q)).numpy()[:3, 3]
+        local = Rotation.from_quat(np.roll(pocket.quat, -1)).inv().apply(p - pocket.center)
+        return bool((np.abs(local) <= pocket.dims / 2).all())
+
+    near, far = cub.q_goal + 0.01, cub.q_goal + np.array([0.6, -0.4, 0.0, 0.5, 0.0, 0.0, 0.0])
+    assert inside(near) and not inside(far)
+    kept = revise_goal(cub, near)
+    assert _same(kept.target_volume, pocket) and _same(kept.negative_volumes, cub.negative_volumes)
+    assert revise_goal(cub, far) is None
+    with pytest.raises(ValueError, match="q_reached must be a finite"):
+        revise_goal(cub, [0.0] * 6)
+
+
+def test_unbuilt_recipes_name_their_build_command(tmp_path):
+    """Recipe names without a file are defined but not built: loading them (directly or through the env)
+    raises a ValueError naming make-split; the bundled global_solvable is v1 of rule "global", re-cut by v2."""
+    root = _copy_registry(tmp_path)
+    info = defined_splits(root)
+    assert set(RECIPES) <= set(info)
+    assert info["mini"] == {"built": True, "version": 1, "definition": "global",
+                            "recipe": {"definition": "global", "version": 1}}
+    for name in ("global_solvable", "hybrid_solvable", "both_solvable", "hybrid_solvable_mini"):
+        assert not info[name]["built"] and info[name]["recipe"]["definition"] == name.removesuffix("_mini")
+        with pytest.raises(ValueError, match=rf"split '{name}' is defined \({name.removesuffix('_mini')}: .*\) "
+                                             rf"but not built yet in .*; build it with raft-gym make-split {name} "):
+            load_split(name, root=root)
+    with pytest.raises(ValueError, match=r"unknown split 'nope'; .*; defined but not built: \[.*'hybrid_solvable'"):
+        split_info("nope", root=root)
+    bundled = defined_splits()
+    assert bundled["global_solvable"]["built"] and bundled["global_solvable"]["version"] == 1
+    assert bundled["global_solvable"]["definition"] == "global"
+    assert bundled["global_solvable"]["recipe"] == {"definition": "global_solvable", "version": 2}
+    unbuilt = [n for n, d in bundled.items() if not d["built"]]
+    if not unbuilt:
+        pytest.skip("every recipe is built")
+    assert unbuilt[0] in BUNDLED_SPLITS and unbuilt[0] not in list(BUNDLED_SPLITS)
+    with pytest.raises(ValueError, match=rf"split '{unbuilt[0]}' is defined .* make-split {unbuilt[0]}"):
+        gym.make("RaftGym/FrankaPlanning-v0", split=unbuilt[0])
+
+
+def test_versions_only_go_up(mini, tmp_path):
+    write_split("s", mini[:2], {"num_problems": 2}, version=1, root=tmp_path)
+    write_split("s", mini[:2], {"num_problems": 2}, version=1, root=tmp_path)  # same problems: allowed
+    with pytest.raises(ValueError, match=r"split 's' version 1 is registered .* needs a higher version than 1"):
+        write_split("s", mini[2:4], {"num_problems": 2}, version=1, root=tmp_path)
+    assert load_split("s", root=tmp_path) == mini[:2]
+    write_split("s", mini[2:4], {"num_problems": 2}, version=2, root=tmp_path)
+    with pytest.raises(ValueError, match="needs a higher version"):  # before any planning
+        make_split("s", {"tabletop": 1}, 0, _Refuse(), version=1, root=tmp_path)
+
+
+def test_cli_make_split_passes_the_definition(monkeypatch):
+    seen = {}
+
+    def fake(*args, **kwargs):
+        seen.update(args=args, **kwargs)
+        raise SystemExit(7)
+
+    monkeypatch.setattr(splits_module, "make_split", fake)
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["make-split", "both_solvable_mini", "--definition", "both_solvable", "--hybrid-time-limit", "2",
+                  "--batch-size", "4", "--no-progress"])
+    assert exc.value.code == 7
+    assert seen["definition"] == "both_solvable" and seen["hybrid_expert"] == {"planner": "rrtconnect",
+                                                                               "time_limit": 2.0}
+    assert seen["batch_size"] == 4 and seen["version"] is None and seen["max_attempts"] is None
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["make-split", "x", "--definition", "nope"])
+    assert exc.value.code == 2
+
+
+def test_real_experts_both_solvable_slot(tmp_path):
+    """The real experts on one tabletop slot: the stored problem is the slot's first sampled problem, its goal
+    revised to the end of a hybrid demo that the global expert (planning to that configuration) solves."""
+    problems, record = build_split("t", {"tabletop": 1}, 0, definition="both_solvable", batch_size=1,
+                                   max_attempts=3, work_dir=tmp_path, progress=False)
+    (p,) = problems
+    seeds = _stream("task_oriented", 0, record["build"]["attempts"])
+    assert p.seed == seeds[-1]
+    sampled = sample_problem("tabletop", "task_oriented", p.seed)
+    np.testing.assert_array_equal(p.q_start, sampled.q_start)
+    np.testing.assert_allclose(p.goal_pose, fk(torch.as_tensor(p.q_goal)).numpy(), atol=1e-12)
+    assert p.info["hindsight"]["position_shift"] < 0.05  # the hybrid expert's miss bound
+    result = GlobalExpert(**DEFAULT_EXPERT).plan(p, seed=p.seed)
+    assert result is not None
+    np.testing.assert_allclose(result.trajectory[-1], p.q_goal, atol=1e-9)
+    assert record["hybrid_expert"]["time_limit"] == 5.0 and record["hybrid_expert"]["controller"]["dt"] == 0.005
