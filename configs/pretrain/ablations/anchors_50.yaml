@@ -1,0 +1,6 @@
+# Ablation "number of anchors" (paper Fig. waypoint): N = 50, everything else as paper.yaml, trained from scratch.
+#   raft-gym pretrain --config configs/pretrain/ablations/anchors_50.yaml
+extends: ../paper.yaml
+run_dir: runs/pretrain/ablations/anchors_50
+model:
+  num_anchors: 50
