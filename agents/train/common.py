@@ -1,0 +1,186 @@
+"""Pieces the training entry points share (pretraining, preference data, fine-tuning): YAML configs with
+``extends`` and ``--set`` overrides, config-key validators, the device, AdamW parameter groups, atomic text files
+and file hashes.
+
+Config files. :func:`read_yaml` loads a mapping; a file may name ``extends: <path>`` (relative to itself), whose
+dict it deep-merges over (:func:`merge`: mappings merge key by key, anything else replaces), recursively, with
+cycles rejected. :func:`apply_overrides` applies ``key=value`` / ``a.b=value`` strings (values parsed as YAML)
+last. Validators (:func:`check_int`, :func:`check_float`, :func:`check_choice`, :func:`check_bool`) raise
+ValueError naming the config key.
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import math
+import os
+from pathlib import Path
+from typing import Sequence
+
+import torch
+import yaml
+
+__all__ = ["fail", "check_int", "check_float", "check_choice", "check_bool", "check_mapping", "read_yaml", "merge",
+           "apply_overrides", "learning_rate", "resolve_device", "param_groups", "write_text_atomic", "file_sha256"]
+
+
+# ---------------------------------------------------------------------------------------------- validators
+def fail(key: str, msg: str):
+    raise ValueError(f"config key {key!r}: {msg}")
+
+
+def check_int(key: str, v, lo: int, none: bool = False):
+    """``v`` as an int >= ``lo`` (None allowed with ``none``)."""
+    if v is None and none:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        fail(key, f"must be an int >= {lo}{' or null' if none else ''}, got {v!r}")
+    return v
+
+
+def check_float(key: str, v, lo: float | None = None, hi: float | None = None, none: bool = False):
+    """``v`` as a finite float in [lo, hi] (None allowed with ``none``); strings like "1e-4" (which PyYAML reads
+    as strings when they lack a dot) are parsed."""
+    if v is None and none:
+        return None
+    if isinstance(v, str):
+        try:
+            v = float(v)
+        except ValueError:
+            pass
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+            or (lo is not None and v < lo) or (hi is not None and v > hi):
+        fail(key, f"must be a finite number in [{lo}, {hi}]{' or null' if none else ''}, got {v!r}")
+    return float(v)
+
+
+def check_choice(key: str, v, options):
+    if v not in options:
+        fail(key, f"must be one of {list(options)}, got {v!r}")
+    return v
+
+
+def check_bool(key: str, v):
+    if not isinstance(v, bool):
+        fail(key, f"must be true or false, got {v!r}")
+    return v
+
+
+def check_mapping(key: str, v, defaults: dict) -> dict:
+    """``defaults`` updated with the mapping ``v`` (None: the defaults); ValueError naming unknown sub-keys."""
+    if v is None:
+        return copy.deepcopy(defaults)
+    if not isinstance(v, dict):
+        fail(key, f"must be a mapping, got {v!r}")
+    unknown = sorted(set(v) - set(defaults))
+    if unknown:
+        fail(key, f"unknown keys {unknown}; known: {sorted(defaults)}")
+    return {**copy.deepcopy(defaults), **copy.deepcopy(v)}
+
+
+# ---------------------------------------------------------------------------------------------- YAML
+def read_yaml(path: str | os.PathLike, chain: tuple = ()) -> dict:
+    """The mapping in ``path`` with its ``extends`` chain merged in (module docstring)."""
+    path = Path(path).resolve()
+    if path in chain:
+        raise ValueError(f"{path}: 'extends' cycle through {[str(p) for p in chain]}")
+    if not path.is_file():
+        raise ValueError(f"{path}: no such config file" + (f" (extended by {chain[-1]})" if chain else ""))
+    try:
+        d = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ValueError(f"{path}: invalid YAML: {e}") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: a config must be a mapping, got {type(d).__name__}")
+    base = d.pop("extends", None)
+    if base is None:
+        return d
+    if not isinstance(base, str):
+        raise ValueError(f"{path}: 'extends' must be a path string, got {base!r}")
+    return merge(read_yaml(path.parent / base, chain + (path,)), d)
+
+
+def merge(base: dict, top: dict) -> dict:
+    """``top`` deep-merged over ``base`` (new dict; mappings merge key by key, anything else replaces)."""
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def apply_overrides(d: dict, overrides: Sequence[str]) -> dict:
+    """``key=value`` / ``a.b=value`` strings (value parsed as YAML) applied to a copy of ``d``."""
+    out = copy.deepcopy(d)
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep or not key or any(not part for part in key.split(".")):
+            raise ValueError(f"override {item!r} must look like key=value or a.b=value")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise ValueError(f"override {item!r}: value is not valid YAML ({e})") from None
+        *parents, leaf = key.split(".")
+        node = out
+        for p in parents:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"override {item!r}: {p!r} is not a mapping")
+        node[leaf] = value
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- runtime
+def learning_rate(cfg, step: int, total_steps: int) -> float:
+    """The learning rate of (0-based) step ``step`` from a config with ``lr``, ``warmup_steps``, ``schedule``
+    ("constant" | "cosine") and ``min_lr``: linear warm-up lr·(s + 1)/W for s < W, then lr, or
+    min_lr + (lr − min_lr)(1 + cos(π p))/2 with p = (s − W)/(S − W) (a pure function of the step: nothing to
+    checkpoint)."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    if cfg.schedule == "constant":
+        return cfg.lr
+    p = min(1.0, (step - cfg.warmup_steps) / max(1, total_steps - cfg.warmup_steps))
+    return cfg.min_lr + (cfg.lr - cfg.min_lr) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+def resolve_device(name: str, local_rank: int = 0, distributed: bool = False) -> torch.device:
+    """"auto" → cuda when available else cpu; a CUDA device is made current (``local_rank``'s under DDP)."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"device {name!r} is not a torch device name") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {name!r} requested but CUDA is not available")
+        dev = torch.device("cuda", local_rank if distributed else (dev.index or 0))
+        torch.cuda.set_device(dev)
+    return dev
+
+
+def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+    """AdamW groups: weight decay on parameters with ndim ≥ 2 only (biases, norms, 1-d embeddings undecayed)."""
+    decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
+    rest = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through ``<path>.tmp`` + fsync + ``os.replace`` (never a partial file)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes (identifies e.g. the base checkpoint of a fine-tuning run)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
