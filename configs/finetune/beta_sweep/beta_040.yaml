@@ -1,0 +1,7 @@
+# DPO preference-strength sweep (paper Ablation Studies): dpo.yaml with beta = 40, on the same pairs (one
+# `raft-gym prefs --config configs/finetune/dpo.yaml` pass serves every beta). beta 0 leaves only L_FM.
+#   raft-gym finetune --config configs/finetune/beta_sweep/beta_040.yaml
+extends: ../dpo.yaml
+run_dir: runs/finetune/beta_sweep/beta_040
+dpo:
+  beta: 40.0

@@ -1,0 +1,192 @@
+"""agents.train.finetune on a tiny random checkpoint and 4 mini problems: each method trains under one equal budget and
+stops at the same counts with the fixed TensorBoard tags, the output loads as a model with its finetune section,
+resume reproduces the uninterrupted run exactly (in-process for every method, and after SIGKILL of a CLI run), and
+configs (the shipped YAML files included) are validated."""
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from agents.models.anchor_flow import AnchorFlowModel, FlowModelConfig
+from agents.train.checkpoint import load_checkpoint, load_model, save_checkpoint
+from agents.train.common import file_sha256
+from agents.train.finetune import LOSS_TERMS, METHODS, TAGS, FinetuneConfig, finetune, load_config, main
+from agents.train.prefs import PrefsConfig, build_preferences
+from raft_gym.data import DemoRecord, write_shard
+from raft_gym.envs.common import resolve_split
+from raft_gym.problems import load_problems
+
+REPO = Path(__file__).resolve().parents[2]
+N = 6
+TINY = FlowModelConfig(num_anchors=N, d_model=16, num_layers=3, num_heads=2, ffn_dim=32, dropout=0.0, feature_dim=16,
+                       num_robot_points=24, num_obstacle_points=40, sa1_centroids=12, sa1_radius=0.1,
+                       sa1_neighbours=6, sa1_mlp=(8,), sa2_centroids=6, sa2_radius=0.3, sa2_neighbours=6,
+                       sa2_mlp=(16,), global_mlp=(16,), head_mlp=())
+R, S = 12, 4   # the equal budget: 4 contexts × 3 candidates = 2 iterations × 2 problems × 3 samples; 4 steps
+
+
+def write_base(path, seed=0):
+    """A tiny checkpoint with perturbed weights (a fresh DiT init predicts x̂₁ ≡ 0: every sample would coincide)."""
+    model = AnchorFlowModel(TINY, generator=torch.Generator().manual_seed(seed))
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn(p.shape, generator=g))
+    save_checkpoint(path, {"kind": "pretrain", "model_config": TINY.to_dict(), "model": model.state_dict(), "step": 0})
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    d = tmp_path_factory.mktemp("finetune")
+    write_base(d / "base.pt")
+    problems = load_problems(resolve_split("mini"))[:4]
+    (d / "demos").mkdir()
+    write_shard(d / "demos" / "shard_00000.h5", [
+        DemoRecord.from_problem(p, p.q_start + np.linspace(0, 1, 50)[:, None] * (p.q_goal - p.q_start),
+                                expert="synthetic", planning_time=0.0) for p in problems])
+    world = {"dir": d}
+    build_preferences(PrefsConfig.from_finetune(config(world, "dpo", "unused")))
+    return world
+
+
+def config(world, method, run, **kw) -> FinetuneConfig:
+    d = world["dir"]
+    base = dict(method=method, base=str(d / "base.pt"), data=[str(d / "demos")], run_dir=str(d / run),
+                prefs={"dir": str(d / "prefs"), "source": "demo_goal", "samples": 3, "margin": 0.0, "chunk": 3},
+                batch_size=2, group_size=3, updates_per_iteration=2, budget={"reward_evals": R, "grad_steps": S},
+                lr=1e-3, monitor={"every": 2, "problems": 2, "samples": 2}, log_every=1, checkpoint_every=1,
+                device="cpu", ppo={"sigma": 0.1, "clip_epsilon": 0.2, "kl_coef": 0.1}, rwr={"beta": 2.0})
+    return FinetuneConfig(**{**base, **kw})
+
+
+def scalars(run_dir) -> dict:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def same_state(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.fixture(scope="module")
+def runs(world):
+    return {m: finetune(config(world, m, f"whole_{m}")) for m in METHODS}
+
+
+def test_equal_budget_counts_and_fixed_tags(world, runs):
+    base_sha = file_sha256(world["dir"] / "base.pt")
+    base = load_checkpoint(world["dir"] / "base.pt")["model"]
+    monitor0 = set()
+    for method, summary in runs.items():
+        assert (summary["grad_steps"], summary["env_reward_evals"]) == (S, R), method
+        logs = scalars(summary["run_dir"])
+        expected = set(TAGS) | {f"losses/{t}" for t in LOSS_TERMS[method]}
+        assert expected <= set(logs), (method, expected - set(logs))
+        assert [s for s, _ in logs["losses/total"]] == [1, 2, 3, 4]
+        assert [s for s, _ in logs["charts/reward_mean"]] == [0, 2, 4]
+        assert logs["charts/grad_steps"][-1] == (4, 4.0) and logs["charts/env_reward_evals"][-1] == (4, float(R))
+        assert logs["charts/monitor_reward_evals"][-1] == (4, 3 * 2 * 2.0)    # 3 monitor passes × 2 × 2 samples
+        assert any(t.startswith("losses/diag/") for t in logs)
+        monitor0.add(logs["charts/reward_mean"][0][1])
+        model, ckpt = load_model(summary["checkpoint"])
+        assert ckpt["kind"] == "finetune" and ckpt["step"] == S
+        ft = ckpt["finetune"]
+        assert ft["method"] == method and ft["base_sha256"] == base_sha and ft["budget"] == {"reward_evals": R,
+                                                                                               "grad_steps": S}
+        assert ft["beta"] == {"dpo": 100.0, "rwr": 2.0, "ppo": None}[method]
+        assert not same_state(model.state_dict(), base)
+    assert len(monitor0) == 1                    # every method's step-0 monitor sees the same base model and inputs
+    online = {m: scalars(runs[m]["run_dir"])["charts/env_reward_evals"] for m in ("rwr", "ppo")}
+    assert online["rwr"] == online["ppo"] and [v for _, v in online["rwr"]] == [0, 6, 6, 12, 12]
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_resume_reproduces_the_uninterrupted_run(world, runs, method):
+    first = finetune(config(world, method, f"split_{method}"), max_steps=2)
+    assert first["grad_steps"] == 2
+    rest = finetune(config(world, method, f"split_{method}"))
+    assert rest["resumed_from"] == 2 and rest["grad_steps"] == S and rest["env_reward_evals"] == R
+    a, b = (load_checkpoint(Path(r["checkpoint"])) for r in (runs[method], rest))
+    assert same_state(a["model"], b["model"])          # the objective's reference stayed the base model too
+    assert all(same_state(a["optimizer"]["state"][k], b["optimizer"]["state"][k]) for k in a["optimizer"]["state"])
+    logs = scalars(rest["run_dir"])
+    assert [s for s, _ in logs["losses/total"]] == [1, 2, 3, 4]
+    assert logs["losses/total"] == scalars(runs[method]["run_dir"])["losses/total"]
+    with pytest.raises(ValueError, match="cannot resume"):
+        finetune(config(world, method, f"split_{method}", lr=2e-3))
+
+
+def test_sigkill_then_resume(world, tmp_path):
+    """A CLI PPO run killed with SIGKILL after a checkpoint resumes to the weights of a run never killed."""
+    cfg = config(world, "ppo", "killed", budget=None, iterations=6, updates_per_iteration=1,
+                 monitor={"every": 100, "problems": 1, "samples": 2}).to_dict()
+    cfg["run_dir"] = str(tmp_path / "killed")
+    path = tmp_path / "ppo.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    # the child slows its reward evaluations down (0.3 s each) so the kill lands mid-run
+    child = textwrap.dedent(f"""
+        import sys, time
+        import torch
+        torch.set_num_threads(1)
+        import agents.train.prefs as prefs
+        score = prefs.RewardScorer.score
+        prefs.RewardScorer.score = lambda self, *a, **k: (time.sleep(0.3), score(self, *a, **k))[1]
+        from agents.train.finetune import main
+        sys.exit(main(["--config", {str(path)!r}, "--no-progress"]))
+    """)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_WAIT_POLICY": "PASSIVE"}
+    proc = subprocess.Popen([sys.executable, "-c", child], env=env, cwd=REPO, stderr=subprocess.PIPE)
+    last = tmp_path / "killed" / "last.pt"
+    deadline = time.time() + 60
+    while not last.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.4)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+    killed_at = load_checkpoint(last)["counters"]["iteration"]
+    assert 1 <= killed_at < 6
+    assert main(["--config", str(path), "--no-progress"]) == 0
+    never = finetune(FinetuneConfig(**{**cfg, "run_dir": str(tmp_path / "never")}))
+    a, b = load_checkpoint(last), load_checkpoint(never["checkpoint"])
+    assert a["counters"] == b["counters"] and a["counters"]["grad_steps"] == 6
+    assert same_state(a["model"], b["model"])
+    steps = [s for s, _ in scalars(tmp_path / "killed")["losses/total"]]
+    assert steps == [1, 2, 3, 4, 5, 6]
+
+
+def test_config_validation_and_refusals(world, tmp_path):
+    with pytest.raises(ValueError, match="unknown config keys"):
+        FinetuneConfig.from_dict({"method": "dpo", "gamma": 1})
+    with pytest.raises(ValueError, match="'epochs'"):
+        FinetuneConfig(method="dpo", epochs=None, max_steps=None)
+    with pytest.raises(ValueError, match="'iterations'"):
+        FinetuneConfig(method="rwr")
+    with pytest.raises(ValueError, match="dpo"):
+        FinetuneConfig(dpo={"beta": 1.0, "temperature": 2})
+    with pytest.raises(ValueError, match="minibatch_problems"):
+        FinetuneConfig(batch_size=4, minibatch_problems=3)
+    with pytest.raises(ValueError, match="budget.reward_evals"):       # below one online iteration (2 × 3)
+        finetune(config(world, "rwr", "small", budget={"reward_evals": 5, "grad_steps": 2}))
+    with pytest.raises(ValueError, match="more than the budget"):       # the pairs cost 12 evaluations
+        finetune(config(world, "dpo", "small", budget={"reward_evals": 11, "grad_steps": 2}))
+    write_base(tmp_path / "other.pt", seed=1)
+    with pytest.raises(ValueError, match="another checkpoint"):
+        finetune(config(world, "dpo", "other", base=str(tmp_path / "other.pt")))
+    shipped = sorted((REPO / "configs" / "finetune").rglob("*.yaml"))
+    assert len(shipped) >= 13
+    for path in shipped:
+        cfg = load_config(path)
+        assert cfg.method in METHODS, path
+    assert main(["--config", str(shipped[0]), "--set", "lr=-1"]) == 2
