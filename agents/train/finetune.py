@@ -17,10 +17,11 @@ the reference where one is used):
 
 Length. Without ``budget``: dpo runs ``epochs`` × ⌊pairs / batch_size⌋ or ``max_steps`` steps; rwr / ppo run
 ``iterations`` iterations of ``updates_per_iteration`` steps. **Equal-budget mode** ``budget: {reward_evals: R,
-grad_steps: S}`` replaces those keys for every method: S gradient steps exactly; dpo's reward evaluations are
-those its pairs cost (the manifest's count, which must be ≤ R), rwr / ppo run I = ⌊R / (batch_size · G)⌋
-iterations (R evaluations exactly when divisible) and spread the S steps over them (after iteration i,
-⌊S (i + 1) / I⌋ steps are done). ``charts/env_reward_evals`` is the cumulative count of reward evaluations that
+grad_steps: S}`` replaces those keys for every method, and every method stops at exactly R evaluations and S
+gradient steps: dpo's evaluations are those its pairs cost (the manifest's count, which must equal R: with
+``prefs.source: demo_goal`` a pass costs contexts × ``prefs.samples``), rwr / ppo run I = R / (batch_size · G)
+iterations (R must be a multiple) and spread the S steps over them (after iteration i, ⌊S (i + 1) / I⌋ steps
+are done). ``charts/env_reward_evals`` is the cumulative count of reward evaluations that
 fed the learner (dpo: constant, the pairs' cost).
 
 Choices where the paper is silent: the policy stays in eval mode (dropout off) during fine-tuning for all three
@@ -258,11 +259,10 @@ def online_schedule(cfg: FinetuneConfig) -> tuple[int, int]:
     per_iteration = cfg.batch_size * cfg.group_size
     if cfg.budget is None:
         return cfg.iterations, cfg.iterations * cfg.updates_per_iteration
-    iterations = cfg.budget["reward_evals"] // per_iteration
-    if iterations < 1:
-        fail("budget.reward_evals", f"{cfg.budget['reward_evals']} is below one iteration's batch_size × "
-                                    f"group_size = {per_iteration} evaluations")
-    return iterations, cfg.budget["grad_steps"]
+    if cfg.budget["reward_evals"] % per_iteration:
+        fail("budget.reward_evals", f"{cfg.budget['reward_evals']} is not a multiple of one iteration's "
+                                    f"batch_size × group_size = {per_iteration} evaluations")
+    return cfg.budget["reward_evals"] // per_iteration, cfg.budget["grad_steps"]
 
 
 def _steps_after(iteration: int, iterations: int, steps: int) -> int:
@@ -295,9 +295,10 @@ class _Run:
         if cfg.method == "dpo":
             self.pairs = PreferencePairs(cfg.prefs["dir"])
             self.pairs.check_compatible(self.dataset, self.base_sha256)
-            if cfg.budget is not None and self.pairs.reward_evals > cfg.budget["reward_evals"]:
+            if cfg.budget is not None and self.pairs.reward_evals != cfg.budget["reward_evals"]:
                 fail("budget.reward_evals", f"the pairs in {cfg.prefs['dir']} cost {self.pairs.reward_evals} reward "
-                                            f"evaluations, more than the budget {cfg.budget['reward_evals']}")
+                                            f"evaluations, not the budget's {cfg.budget['reward_evals']} (with "
+                                            f"prefs.source demo_goal a pass costs contexts × prefs.samples)")
             self.loss = DPOLoss(self.policy, cfg.dpo["beta"], cfg.dpo["num_mc"], use_kin=cfg.use_kin,
                                 kin_weight=cfg.kin_weight, seed=cfg.seed, **fm_kw)
             self.schedule = BatchSchedule(len(self.pairs), cfg.batch_size, cfg.seed)

@@ -177,10 +177,10 @@ def test_config_validation_and_refusals(world, tmp_path):
         FinetuneConfig(dpo={"beta": 1.0, "temperature": 2})
     with pytest.raises(ValueError, match="minibatch_problems"):
         FinetuneConfig(batch_size=4, minibatch_problems=3)
-    with pytest.raises(ValueError, match="budget.reward_evals"):       # below one online iteration (2 × 3)
-        finetune(config(world, "rwr", "small", budget={"reward_evals": 5, "grad_steps": 2}))
-    with pytest.raises(ValueError, match="more than the budget"):       # the pairs cost 12 evaluations
-        finetune(config(world, "dpo", "small", budget={"reward_evals": 11, "grad_steps": 2}))
+    with pytest.raises(ValueError, match="budget.reward_evals"):       # not whole online iterations (2 × 3)
+        finetune(config(world, "rwr", "small", budget={"reward_evals": 8, "grad_steps": 2}))
+    with pytest.raises(ValueError, match="not the budget's 18"):        # the pairs cost 12 evaluations
+        finetune(config(world, "dpo", "small", budget={"reward_evals": 18, "grad_steps": 2}))
     write_base(tmp_path / "other.pt", seed=1)
     with pytest.raises(ValueError, match="another checkpoint"):
         finetune(config(world, "dpo", "other", base=str(tmp_path / "other.pt")))
@@ -190,3 +190,12 @@ def test_config_validation_and_refusals(world, tmp_path):
         cfg = load_config(path)
         assert cfg.method in METHODS, path
     assert main(["--config", str(shipped[0]), "--set", "lr=-1"]) == 2
+    trio = [load_config(REPO / "configs" / "finetune" / "equal_budget" / f"{m}.yaml") for m in METHODS]
+    assert [c.method for c in trio] == list(METHODS)
+    for key in ("budget", "problems", "batch_size", "group_size", "prefs", "lr", "num_steps", "expert_fm", "monitor"):
+        assert all(getattr(c, key) == getattr(trio[0], key) for c in trio), key
+    c = trio[0]
+    assert c.problems["limit"] * c.prefs["samples"] == c.budget["reward_evals"] and c.prefs["source"] == "demo_goal"
+    assert c.prefs["samples"] == c.group_size and c.budget["reward_evals"] % (c.batch_size * c.group_size) == 0
+    betas = sorted(load_config(p).dpo["beta"] for p in shipped if p.parent.name == "beta_sweep")
+    assert betas == [0, 1, 20, 40, 60, 80, 100]
