@@ -488,7 +488,8 @@ def finetune(cfg: FinetuneConfig, resume: bool = True, max_steps: int | None = N
     stop = run.total if max_steps is None else min(run.total, max_steps)
     run.run_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(run.run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False))
-    writer = SummaryWriter(str(run.run_dir), purge_step=start + 1 if start else 0)
+    # a resumed run drops what the killed one logged after its checkpoint; a fresh one drops any earlier record
+    writer = SummaryWriter(str(run.run_dir), purge_step=start + 1 if resumed_from is not None else 0)
     window: dict[str, list[float]] = {}
     last_ckpt = [start]
 
@@ -524,7 +525,7 @@ def finetune(cfg: FinetuneConfig, resume: bool = True, max_steps: int | None = N
     t0 = time.perf_counter()
     bar = tqdm(total=stop, initial=min(start, stop), desc=f"finetune {cfg.method}", unit="step", disable=not progress)
     try:
-        if start == 0 and resumed_from is None:
+        if resumed_from is None:
             write({**run.monitor(), "charts/env_reward_evals": float(run.counters["env_reward_evals"]),
                    "charts/grad_steps": 0.0}, 0)
         if cfg.method == "dpo":
