@@ -86,13 +86,20 @@ DEFINITIONS = {
 }
 #: outcomes of :func:`classify_problems`: the three paper classes, "neither", and "unsampled" (no problem)
 CLASSES = ("global_solvable", "hybrid_solvable", "both_solvable", "neither", "unsampled")
+MAX_ATTEMPTS = 20  # problems tried per slot, rule "global"
+CLASS_MAX_ATTEMPTS = 200  # problems tried per slot, global_solvable / both_solvable (measured ≥ 25 % per family)
+RARE_MAX_ATTEMPTS = 3000  # problems tried per slot, hybrid_solvable (estimated 0.4–9 % per family: README.md)
 
 
 def _recipe(counts, definition, version, description):
-    return {"counts": counts, "definition": definition, "version": version, "description": description}
+    out = {"counts": counts, "definition": definition, "version": version, "description": description}
+    if definition == "hybrid_solvable":
+        out["max_attempts"] = RARE_MAX_ATTEMPTS
+    return out
 
 
-#: the named splits: counts, definition, version of the next build, description (seed 0, default experts)
+#: the named splits: counts, definition, version of the next build, description, problems tried per slot
+#: (seed 0, default experts)
 RECIPES = {
     "mini": _recipe(MINI_COUNTS, "global", 1, "60 problems, a proportional subset of global_solvable v1 (its "
                                               "first slots), for CI and the demo"),
@@ -106,8 +113,6 @@ RECIPES = {
 DEFAULT_EXPERT = {"planner": "rrtconnect", "time_limit": 10.0}
 #: HybridExpert settings of the paper splits (task-space RRT-Connect within 5 s, upstream's AIT* budget)
 DEFAULT_HYBRID_EXPERT = {"planner": "rrtconnect", "time_limit": 5.0}
-MAX_ATTEMPTS = 20  # problems tried per slot, rule "global"
-CLASS_MAX_ATTEMPTS = 200  # problems tried per slot, the three classes (some are rare: README.md)
 HYBRID_BATCH = 8  # problems per batched hybrid-expert call
 
 
@@ -401,12 +406,15 @@ def build_split(name: str, counts: Mapping[str, int] | None = None, seed: int = 
     required and ``definition`` is "global". ``expert``: a GlobalExpert, a dict of its settings, or None
     (DEFAULT_EXPERT); ``hybrid_expert`` likewise (HybridExpert, DEFAULT_HYBRID_EXPERT; the three classes
     only). With ``workers`` > 1 each worker builds its own experts from the settings. ``max_attempts``
-    problems per slot (default MAX_ATTEMPTS for "global", CLASS_MAX_ATTEMPTS otherwise); ``batch_size``
+    problems per slot (default: the recipe's, else MAX_ATTEMPTS for "global", CLASS_MAX_ATTEMPTS for the
+    classes); ``batch_size``
     problems per batched hybrid call. ``work_dir``: where finished slots ("global") or classified problems
     (the classes) are logged as they complete, so that a killed build resumes (the log is keyed by the
     experts' settings, and for "global" the seed, so builds of other names or counts with those share it).
-    A slot whose ``max_attempts`` attempts all fail raises RuntimeError after all slots are done (logged
-    ones are kept).
+    A slot whose ``max_attempts`` attempts all fail raises RuntimeError: for "global" after all slots are
+    done; for the classes at once (the split cannot be completed; the message gives the class's observed
+    fraction per family and type), slots being filled family by family, slot index then type within one.
+    Logged slots / classifications are kept for a rerun with a higher ``max_attempts``.
     """
     if not isinstance(name, str) or not name or not name.replace("_", "").replace("-", "").isalnum():
         raise ValueError(f"split name must be a non-empty identifier-like string, got {name!r}")
@@ -422,7 +430,9 @@ def build_split(name: str, counts: Mapping[str, int] | None = None, seed: int = 
     if definition == "global" and hybrid_expert is not None:
         raise ValueError("definition 'global' uses the global expert only; hybrid_expert must be None")
     if max_attempts is None:
-        max_attempts = MAX_ATTEMPTS if definition == "global" else CLASS_MAX_ATTEMPTS
+        max_attempts = RECIPES.get(name, {}).get("max_attempts") if definition == RECIPES.get(name, {}).get(
+            "definition") else None
+        max_attempts = max_attempts or (MAX_ATTEMPTS if definition == "global" else CLASS_MAX_ATTEMPTS)
     seed, workers = _check_int("seed", seed, 0), _check_int("workers", workers, 1)
     max_attempts, batch_size = _check_int("max_attempts", max_attempts, 1), _check_int("batch_size", batch_size, 1)
     settings = _expert_settings(DEFAULT_EXPERT if expert is None else expert)
@@ -529,6 +539,7 @@ class _Streams:
         self.submitted = {s: 0 for s in run.slots}  # attempts classified or in flight, from the first
         self.inflight: dict = {}  # class-log key → slot
         self.result: dict = {}  # slot → attempt index of its match, or None (no match in max_attempts)
+        self.order = sorted(run.slots, key=lambda s: (SCENE_TYPES.index(s[0]), s[2], PROBLEM_TYPES.index(s[1])))
 
     def key(self, slot, i: int) -> tuple:
         seeds = self.seeds[slot]
@@ -552,11 +563,17 @@ class _Streams:
             self.checked[slot] = i + 1
         return False
 
+    @property
+    def exhausted(self) -> list:
+        return [s for s, i in self.result.items() if i is None]
+
     def next_batch(self, size: int) -> list:
-        """Up to ``size`` unclassified attempts: one per open slot with nothing in flight, in slot order;
-        then (few slots left open) further attempts of the open slots, round robin."""
+        """Up to ``size`` unclassified attempts: one per open slot with nothing in flight, in ``order``; then
+        (few slots left open) further attempts of the open slots, round robin. None once a slot is exhausted."""
         out = []
-        open_slots = [s for s in self.run.slots if s not in self.result]
+        if self.exhausted:
+            return out
+        open_slots = [s for s in self.order if s not in self.result]
         for depth in range(self.run.max_attempts):
             added, busy = False, Counter(self.inflight.values())
             for slot in open_slots:
@@ -629,6 +646,18 @@ def _build_classified(run: _SlotRun, definition: str, settings: dict, hybrid: di
         bar.close()
         if log is not None:
             log.close()
+    if streams.exhausted:
+        groups, rates = {s[:2] for s in run.slots}, {}
+        for key, e in classes.items():
+            if key[:2] in groups and e["class"] != "unsampled":
+                n = rates.setdefault("/".join(key[:2]), [0, 0])
+                n[0] += e["class"] == definition
+                n[1] += 1
+        raise RuntimeError(f"split {run.name!r}: slot {streams.exhausted[0]} found no {definition} problem in "
+                           f"{run.max_attempts} attempts, build stopped ({len(streams.result)} of {len(run.slots)} "
+                           f"slots decided; the {len(classes)} classified problems are kept in the work dir for a "
+                           f"rerun with a higher max_attempts); {definition} among the classified problems: "
+                           + ", ".join(f"{k} {a}/{b}" for k, (a, b) in sorted(rates.items())))
     items = []
     for slot in run.slots:
         i = streams.result[slot]

@@ -299,14 +299,23 @@ def test_paper_splits_follow_their_definitions_and_are_disjoint(fake_sampler, tm
         assert again == problems
 
 
-def test_paper_split_slot_without_a_match_raises(fake_sampler, tmp_path):
-    with pytest.raises(RuntimeError, match=r"split 'x': 3 slot\(s\) found no both_solvable problem in 1 attempts"):
-        build_split("x", {"tabletop": 3}, 0, _ScriptedGlobal(), definition="both_solvable",
-                    hybrid_expert=_NeverHybrid(), max_attempts=1, progress=False)
+def test_paper_split_stops_at_the_first_exhausted_slot(fake_sampler, tmp_path):
+    """A slot without a match in max_attempts stops the build at once (one batch here), reporting the class's
+    observed fraction; the classified problems stay in the log."""
+    hyb = _NeverHybrid()
+    with pytest.raises(RuntimeError, match=r"split 'x': slot \('tabletop', 'task_oriented', 0\) found no "
+                                           r"both_solvable problem in 2 attempts, build stopped \(1 of 30 slots.*"
+                                           r"both_solvable among the classified problems: tabletop/task_oriented 0/1$"):
+        build_split("x", {"tabletop": 30}, 0, _ScriptedGlobal(), definition="both_solvable", hybrid_expert=hyb,
+                    max_attempts=2, batch_size=1, work_dir=tmp_path, progress=False)
+    first, second = _stream("task_oriented", 0, 2)
+    assert _unsampled(second) and hyb.batches == [[first]]  # the unsampled second attempt exhausts the slot
+    assert sum(1 for _ in open(next(tmp_path.glob("split-classes-*.jsonl")))) == 2
 
 
 class _NeverHybrid(_ScriptedHybrid):
     def solve_batch(self, problems, seeds):
+        self.batches.append([p.seed for p in problems])
         return [_Result(False, "scripted miss") for _ in problems]
 
 
