@@ -4,6 +4,8 @@
 
     raft-gym pretrain   flow-matching pretraining of the anchor model from a YAML config (resumable)
     raft-gym evaluate   a checkpoint's planner regimes and the reference planners on a split → Markdown / JSON
+    raft-gym prefs      preference pairs for DPO: planner candidates ranked by their true signed clearance
+    raft-gym finetune   DPO, reward-weighted regression or noisy-chain PPO from one config family
 
 Each learning subcommand owns its arguments (``raft-gym pretrain --help``); this module only dispatches to the
 ``main(argv)`` of the module that implements it, imported on first use so ``raft-gym --help`` stays fast.
@@ -20,6 +22,8 @@ from raft_gym.cli import build_parser as build_world_parser
 LEARNING_COMMANDS = {
     "pretrain": ("agents.train.pretrain", "flow-matching pretraining of the anchor model from a YAML config"),
     "evaluate": ("agents.evaluate", "planner regimes + reference planners on a split → Markdown / JSON / HDF5"),
+    "prefs": ("agents.train.prefs", "preference pairs (winner / loser by true signed clearance) from a checkpoint"),
+    "finetune": ("agents.train.finetune", "fine-tune a checkpoint with --method dpo | rwr | ppo (same tags, budgets)"),
 }
 
 
