@@ -2,6 +2,7 @@
 
 ``raft_gym`` never imports ``agents``, so the learning subcommands are added here, on top of the world's parser:
 
+    raft-gym demo       the bundled checkpoint plans the bundled mini split (what ``make demo`` runs)
     raft-gym pretrain   flow-matching pretraining of the anchor model from a YAML config (resumable)
     raft-gym evaluate   a checkpoint's planner regimes and the reference planners on a split → Markdown / JSON
     raft-gym prefs      preference pairs for DPO: planner candidates ranked by their true signed clearance
@@ -20,6 +21,7 @@ from raft_gym.cli import build_parser as build_world_parser
 
 #: subcommand → (module with ``main(argv) -> int``, one-line help)
 LEARNING_COMMANDS = {
+    "demo": ("agents.demo", "the bundled NeurRAFT checkpoint planning the mini split: table, PNG, TensorBoard"),
     "pretrain": ("agents.train.pretrain", "flow-matching pretraining of the anchor model from a YAML config"),
     "evaluate": ("agents.evaluate", "planner regimes + reference planners on a split → Markdown / JSON / HDF5"),
     "prefs": ("agents.train.prefs", "preference pairs (winner / loser by true signed clearance) from a checkpoint"),

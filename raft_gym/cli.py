@@ -1,12 +1,13 @@
 """The ``raft-gym`` command line. Each subcommand is a thin wrapper around a library function.
 
-    raft-gym demo     FK, multi-solution IK, spline and clearance of a sample problem, as a table
+    raft-gym world-demo  FK, multi-solution IK, spline and clearance of a sample problem, as a table
     raft-gym bench    speed of the geometry kernels (FK, Jacobian, signed distance, pybullet, IK)
     raft-gym generate expert demonstrations (global / hybrid / both) in resumable HDF5 shards (multi-process)
     raft-gym merge    concatenate the shards of a generate run into one HDF5 file
     raft-gym make-split  build, checksum and register a frozen benchmark split
 
-Later subcommands (generate, pretrain, finetune, evaluate) are added by the modules that implement them.
+The learning subcommands (demo, pretrain, evaluate, prefs, finetune) are added on top of this parser by
+:mod:`agents.cli`, the console script, since ``raft_gym`` never imports ``agents``.
 """
 from __future__ import annotations
 
@@ -99,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="raft-gym", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    demo = sub.add_parser("demo", help="FK + IK + spline + clearance of a sample problem, printed as a table")
+    demo = sub.add_parser("world-demo", help="FK + IK + spline + clearance of a sample problem, printed as a table")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--device", default="cpu")
     demo.set_defaults(func=_cmd_demo)

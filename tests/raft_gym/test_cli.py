@@ -15,7 +15,7 @@ def test_help_lists_subcommands(capsys):
 
 
 def test_demo_prints_tables(capsys):
-    assert main(["demo", "--seed", "1"]) == 0
+    assert main(["world-demo", "--seed", "1"]) == 0
     out = capsys.readouterr().out
     assert "distinct collision-free solutions" in out
     assert "| start → IK #0" in out and "MπNets success" in out

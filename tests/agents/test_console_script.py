@@ -9,7 +9,7 @@ def test_help_lists_world_and_learning_subcommands(capsys):
         build_parser().parse_args(["--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    for name in ("demo", "bench", "generate", "merge", "make-split", *LEARNING_COMMANDS):
+    for name in ("world-demo", "bench", "generate", "merge", "make-split", *LEARNING_COMMANDS):
         assert name in out, name
 
 

@@ -1,0 +1,47 @@
+"""``raft-gym demo``: a checkpoint plans split problems; table, JSON, PNG and TensorBoard scalars are written."""
+import json
+
+import torch
+from PIL import Image
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from agents.cli import main as cli_main
+from agents.demo import BUNDLED_CHECKPOINT
+from agents.models.anchor_flow import AnchorFlowModel, FlowModelConfig
+from agents.train.checkpoint import load_model, save_checkpoint
+
+TINY = FlowModelConfig(num_anchors=6, d_model=16, num_layers=2, num_heads=2, ffn_dim=32, dropout=0.0, feature_dim=16,
+                       num_robot_points=64, num_obstacle_points=128, sa1_centroids=32, sa1_radius=0.1,
+                       sa1_neighbours=8, sa1_mlp=(8,), sa2_centroids=8, sa2_radius=0.3, sa2_neighbours=8,
+                       sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
+
+
+def test_demo_writes_table_json_png_and_tensorboard(tmp_path, capsys):
+    model = AnchorFlowModel(TINY, generator=torch.Generator().manual_seed(0))
+    ckpt = save_checkpoint(tmp_path / "tiny.pt", {"model_config": TINY.to_dict(), "model": model.state_dict(),
+                                                   "step": 0})
+    out = tmp_path / "demo"
+    assert cli_main(["demo", "--checkpoint", str(ckpt), "--num-problems", "2", "--regimes", "1x1,Kx1",
+                     "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "| neurraft_1x1 | 2 |" in printed and "| neurraft_Kx1 | 2 |" in printed
+    assert (out / "results.md").read_text().startswith("# NeurRAFT demo")
+    doc = json.loads((out / "metrics.json").read_text())
+    assert list(doc["agents"]) == ["neurraft_1x1", "neurraft_Kx1"]
+    assert all(len(a["records"]) == 2 for a in doc["agents"].values())
+    width, height = Image.open(out / "trajectory.png").size
+    assert width > 100 and height > 100
+    for agent, entry in doc["agents"].items():
+        events = EventAccumulator(str(out / "tensorboard" / agent))
+        events.Reload()
+        success = events.Scalars("charts/success_rate")[0].value
+        assert abs(success - entry["table"]["groups"]["overall"]["success_pct"] / 100) < 1e-6
+        assert {"charts/feasible_fraction", "charts/plan_time_s"} <= set(events.Tags()["scalars"])
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
+    try:
+        cli_main(["demo", "--checkpoint", str(tmp_path / "nope.pt")])
+    except SystemExit as e:
+        assert e.code == 2
+    assert "nope.pt not found" in capsys.readouterr().err
