@@ -169,7 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     split.add_argument("--hybrid-time-limit", type=float, default=None,
                        help="hybrid expert's task-space OMPL seconds (default 5)")
     split.add_argument("--max-attempts", type=int, default=None,
-                       help="problems tried per slot (default 20 for global, 200 for the paper classes)")
+                       help="problems tried per slot (default: the recipe's, else 20 for global, 1000 for the paper "
+                            "classes; hybrid_solvable recipes 3000); a paper-class build stops at the first slot "
+                            "that runs out")
     split.add_argument("--batch-size", type=int, default=HYBRID_BATCH,
                        help="problems per batched hybrid-expert call (paper classes)")
     split.add_argument("--work-dir", default=None,

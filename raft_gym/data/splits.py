@@ -87,8 +87,10 @@ DEFINITIONS = {
 #: outcomes of :func:`classify_problems`: the three paper classes, "neither", and "unsampled" (no problem)
 CLASSES = ("global_solvable", "hybrid_solvable", "both_solvable", "neither", "unsampled")
 MAX_ATTEMPTS = 20  # problems tried per slot, rule "global"
-CLASS_MAX_ATTEMPTS = 200  # problems tried per slot, global_solvable / both_solvable (measured ≥ 25 % per family)
-RARE_MAX_ATTEMPTS = 3000  # problems tried per slot, hybrid_solvable (estimated 0.4–9 % per family: README.md)
+CLASS_MAX_ATTEMPTS = 1000  # problems tried per slot, global_solvable / both_solvable (≥ 12 % per family and type
+#                            measured, except global_solvable tabletop neutral_start: 0 of 8; README.md)
+RARE_MAX_ATTEMPTS = 3000  # problems tried per slot, hybrid_solvable (estimated 0.5–17 % per family and type,
+#                           tabletop neutral types unknown and possibly far rarer: README.md)
 
 
 def _recipe(counts, definition, version, description):

@@ -160,18 +160,26 @@ def test_build_validation():
         build_split("x", {"cubby": -1})
 
 
-def test_global_solvable_when_built(mini):
-    if "global_solvable" not in available_splits():
-        pytest.skip("global_solvable is not built (raft-gym make-split global_solvable)")
-    full = load_split("global_solvable")
+@pytest.mark.parametrize("name", ["global_solvable", "hybrid_solvable", "both_solvable"])
+def test_full_split_when_built(name, mini):
+    """A built full split has upstream's counts and thirds of types; its mini version (rule "global": mini;
+    the paper classes: <name>_mini, when built) holds its first slots of each (family, type)."""
+    if name not in available_splits():
+        pytest.skip(f"{name} is not built (raft-gym make-split {name})")
+    full, info = load_split(name), split_info(name)
+    definition = info["definition"]
+    assert definition == name or (name, definition, info["version"]) == ("global_solvable", "global", 1)
     assert Counter(p.scene_type for p in full) == Counter(FULL_COUNTS)
     kinds = Counter((p.scene_type, p.problem_type) for p in full)
     for family, n in FULL_COUNTS.items():
         assert {t: kinds[family, t] for t in PROBLEM_TYPES} == type_counts(n)
-    # mini holds the first slots of each (family, type) of the full split
+    small_name = "mini" if definition == "global" else f"{name}_mini"
+    if small_name not in available_splits():
+        pytest.skip(f"{small_name} is not built")
+    small_split = load_split(small_name)
     for family in MINI_COUNTS:
         for t in PROBLEM_TYPES:
-            small = [p for p in mini if (p.scene_type, p.problem_type) == (family, t)]
+            small = [p for p in small_split if (p.scene_type, p.problem_type) == (family, t)]
             large = [p for p in full if (p.scene_type, p.problem_type) == (family, t)]
             assert large[:len(small)] == small
 
