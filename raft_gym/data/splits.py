@@ -250,7 +250,7 @@ class Classification:
     ``global_reason`` why each expert failed (None: it succeeded; global: on ``problem``); ``seconds`` of CPU."""
 
     split: str
-    problem: PlanningProblem | None
+    problem: PlanningProblem
     q_reached: np.ndarray | None
     hybrid_reason: str | None
     global_reason: str | None
