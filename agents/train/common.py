@@ -1,16 +1,20 @@
 """Pieces the training entry points share (pretraining, preference data, fine-tuning): YAML configs with
-``extends`` and ``--set`` overrides, config-key validators, the device, AdamW parameter groups, atomic text files
-and file hashes.
+``extends`` and ``--set`` overrides, config-key validators and the config dataclass mixin, the shared CLI options,
+the device, AdamW parameter groups, the learning-rate schedule, atomic text files and file hashes.
 
 Config files. :func:`read_yaml` loads a mapping; a file may name ``extends: <path>`` (relative to itself), whose
 dict it deep-merges over (:func:`merge`: mappings merge key by key, anything else replaces), recursively, with
 cycles rejected. :func:`apply_overrides` applies ``key=value`` / ``a.b=value`` strings (values parsed as YAML)
-last. Validators (:func:`check_int`, :func:`check_float`, :func:`check_choice`, :func:`check_bool`) raise
-ValueError naming the config key.
+last. Validators (:func:`check_int`, :func:`check_float`, :func:`check_choice`, :func:`check_bool`,
+:func:`check_mapping`, :func:`check_paths`, :func:`check_device_name`, :func:`check_optimization`) raise ValueError
+naming the config key; :class:`DictConfig` gives a config dataclass ``from_dict`` (unknown keys rejected) and
+``to_dict``.
 """
 from __future__ import annotations
 
+import argparse
 import copy
+import dataclasses
 import hashlib
 import math
 import os
@@ -20,8 +24,12 @@ from typing import Sequence
 import torch
 import yaml
 
-__all__ = ["fail", "check_int", "check_float", "check_choice", "check_bool", "check_mapping", "read_yaml", "merge",
-           "apply_overrides", "learning_rate", "resolve_device", "param_groups", "write_text_atomic", "file_sha256"]
+__all__ = ["fail", "check_int", "check_float", "check_choice", "check_bool", "check_mapping", "check_paths",
+           "check_device_name", "check_optimization", "DictConfig", "SCHEDULES", "read_yaml", "merge",
+           "apply_overrides", "add_run_arguments", "learning_rate", "resolve_device", "param_groups",
+           "write_text_atomic", "file_sha256"]
+
+SCHEDULES = ("constant", "cosine")
 
 
 # ---------------------------------------------------------------------------------------------- validators
@@ -78,6 +86,71 @@ def check_mapping(key: str, v, defaults: dict) -> dict:
     return {**copy.deepcopy(defaults), **copy.deepcopy(v)}
 
 
+def check_paths(key: str, v) -> list:
+    """``v`` (a path or a non-empty list of paths) as a list."""
+    paths = [v] if isinstance(v, str) else v
+    if not isinstance(paths, list) or not paths or not all(isinstance(p, str) and p for p in paths):
+        fail(key, f"must be a path or a non-empty list of paths, got {v!r}")
+    return list(paths)
+
+
+def check_device_name(key: str, v) -> str:
+    """``v`` as a device setting: auto, cpu, cuda or cuda:<i> (:func:`resolve_device` makes it a device)."""
+    if not isinstance(v, str) or not (v == "auto" or v.split(":")[0] in ("cpu", "cuda")):
+        fail(key, f"must be auto, cpu, cuda or cuda:<i>, got {v!r}")
+    return v
+
+
+def check_optimization(cfg) -> None:
+    """Validate the optimiser and flow-matching keys that the pretraining and fine-tuning configs share, on ``cfg``
+    (numbers made floats in place): lr > 0, weight_decay ≥ 0, betas a pair in [0, 1), schedule in
+    :data:`SCHEDULES`, warmup_steps ≥ 0, min_lr in [0, lr], grad_clip > 0 or null (off), use_kin, kin_weight ≥ 0,
+    eps in (0, 1), time_distribution in :data:`agents.flow.TIME_DISTRIBUTIONS`."""
+    from agents.flow import TIME_DISTRIBUTIONS
+
+    cfg.lr = check_float("lr", cfg.lr, 0.0)
+    if cfg.lr <= 0:
+        fail("lr", "must be > 0")
+    cfg.weight_decay = check_float("weight_decay", cfg.weight_decay, 0.0)
+    if not isinstance(cfg.betas, (list, tuple)) or len(cfg.betas) != 2:
+        fail("betas", f"must be a pair [beta1, beta2], got {cfg.betas!r}")
+    cfg.betas = [check_float("betas", b, 0.0, 1.0) for b in cfg.betas]
+    if max(cfg.betas) >= 1:
+        fail("betas", f"must lie in [0, 1), got {cfg.betas!r}")
+    check_choice("schedule", cfg.schedule, SCHEDULES)
+    check_int("warmup_steps", cfg.warmup_steps, 0)
+    cfg.min_lr = check_float("min_lr", cfg.min_lr, 0.0, cfg.lr)
+    cfg.grad_clip = check_float("grad_clip", cfg.grad_clip, 0.0, none=True)
+    if cfg.grad_clip is not None and cfg.grad_clip <= 0:
+        fail("grad_clip", "must be > 0 or null (off)")
+    check_bool("use_kin", cfg.use_kin)
+    cfg.kin_weight = check_float("kin_weight", cfg.kin_weight, 0.0)
+    cfg.eps = check_float("eps", cfg.eps, 0.0, 1.0)
+    if not 0 < cfg.eps < 1:
+        fail("eps", f"must be in (0, 1), got {cfg.eps}")
+    check_choice("time_distribution", cfg.time_distribution, TIME_DISTRIBUTIONS)
+
+
+class DictConfig:
+    """Mixin for the config dataclasses: ``from_dict`` (ValueError on a non-mapping or unknown keys) and
+    ``to_dict`` (a deep copy); ``KIND`` names the config in the errors."""
+
+    KIND = "training"
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        if not isinstance(d, dict):
+            raise ValueError(f"a {cls.KIND} config must be a mapping, got {type(d).__name__}")
+        known = sorted(f.name for f in dataclasses.fields(cls))
+        unknown = sorted(set(d) - set(known))
+        if unknown:
+            raise ValueError(f"unknown config keys {unknown}; known: {known}")
+        return cls(**copy.deepcopy(d))
+
+    def to_dict(self) -> dict:
+        return copy.deepcopy(dataclasses.asdict(self))
+
+
 # ---------------------------------------------------------------------------------------------- YAML
 def read_yaml(path: str | os.PathLike, chain: tuple = ()) -> dict:
     """The mapping in ``path`` with its ``extends`` chain merged in (module docstring)."""
@@ -127,6 +200,23 @@ def apply_overrides(d: dict, overrides: Sequence[str]) -> dict:
                 raise ValueError(f"override {item!r}: {p!r} is not a mapping")
         node[leaf] = value
     return out
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def add_run_arguments(p: argparse.ArgumentParser, set_example: str, steps: str | None = None) -> None:
+    """The options the training CLIs share after ``--config``: ``--set`` (help example ``set_example``), then, for a
+    resumable loop (``steps`` names what ``--max-steps`` counts), ``--resume``, and ``--device``, ``--max-steps``,
+    ``--progress``."""
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"override a config key (dotted for nested, e.g. {set_example}); repeatable")
+    if steps is not None:
+        p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
+                       help="continue from RUN_DIR/last.pt when it exists (default: yes)")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:<i> or auto (overrides the config's device)")
+    if steps is not None:
+        p.add_argument("--max-steps", type=int, default=None,
+                       help=f"stop after this many {steps} in total (the learning-rate schedule stays the config's)")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm progress bar")
 
 
 # ---------------------------------------------------------------------------------------------- runtime

@@ -55,7 +55,7 @@ import copy
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -65,9 +65,10 @@ import yaml
 
 from agents.data import BatchSchedule, DemoDataset, derive_seed
 from agents.train.checkpoint import load_checkpoint, load_model, save_checkpoint
-from agents.train.common import (apply_overrides, check_bool, check_choice, check_float, check_int, check_mapping,
-                                 fail, file_sha256, learning_rate, param_groups, read_yaml, resolve_device,
-                                 write_text_atomic)
+from agents.train.common import (DictConfig, add_run_arguments, apply_overrides, check_bool, check_choice,
+                                 check_device_name, check_float, check_int, check_mapping, check_optimization,
+                                 check_paths, fail, file_sha256, learning_rate, param_groups, read_yaml,
+                                 resolve_device, write_text_atomic)
 from agents.train.prefs import (SOURCES, DatasetProblems, PreferencePairs, RewardScorer, context_indices,
                                 demo_goal_samples, feasible)
 
@@ -76,7 +77,6 @@ __all__ = ["METHODS", "TAGS", "LOSS_TERMS", "FinetuneConfig", "load_config", "fi
 
 METHODS = ("dpo", "rwr", "ppo")
 CHECKPOINT_NAME = "last.pt"
-SCHEDULES = ("constant", "cosine")
 #: tags every method writes (plus losses/<term> of LOSS_TERMS and losses/diag/<name>)
 TAGS = ("losses/total", "charts/reward_mean", "charts/success_rate", "charts/feasible_fraction",
         "charts/env_reward_evals", "charts/grad_steps", "charts/learning_rate", "charts/monitor_reward_evals")
@@ -101,8 +101,10 @@ def _default(d: dict):
 
 
 @dataclass
-class FinetuneConfig:
+class FinetuneConfig(DictConfig):
     """Fine-tuning settings (module docstring; configs/README.md lists them); validated on construction."""
+
+    KIND = "fine-tuning"
 
     method: str = "dpo"
     base: str = "runs/pretrain/paper/last.pt"
@@ -144,15 +146,11 @@ class FinetuneConfig:
     checkpoint_every: int = 100
 
     def __post_init__(self):
-        from agents.flow import TIME_DISTRIBUTIONS
         from agents.objectives.flow_ppo import LOG_PROB_REDUCTIONS
         from raft_gym.envs.common import VERIFY_MODES
 
         check_choice("method", self.method, METHODS)
-        data = [self.data] if isinstance(self.data, str) else self.data
-        if not isinstance(data, list) or not data or not all(isinstance(p, str) and p for p in data):
-            fail("data", f"must be a path or a non-empty list of paths, got {self.data!r}")
-        self.data = list(data)
+        self.data = check_paths("data", self.data)
         for key in ("base", "run_dir"):
             if not isinstance(getattr(self, key), str) or not getattr(self, key):
                 fail(key, f"must be a non-empty path, got {getattr(self, key)!r}")
@@ -169,7 +167,7 @@ class FinetuneConfig:
             check_int(f"prefs.{key}", self.prefs[key], 1)
         self.prefs["margin"] = check_float("prefs.margin", self.prefs["margin"], 0.0)
         for key, lo in (("batch_size", 1), ("group_size", 2), ("updates_per_iteration", 1), ("num_steps", 1),
-                        ("warmup_steps", 0), ("seed", 0), ("log_every", 1), ("checkpoint_every", 1)):
+                        ("seed", 0), ("log_every", 1), ("checkpoint_every", 1)):
             check_int(key, getattr(self, key), lo)
         for key in ("epochs", "max_steps", "iterations", "minibatch_problems", "num_threads"):
             check_int(key, getattr(self, key), 1, none=True)
@@ -184,27 +182,8 @@ class FinetuneConfig:
                            f"{self.max_steps!r}")
         elif self.method != "dpo" and self.iterations is None:
             fail("iterations", f"{self.method} needs iterations (or a budget)")
-        self.lr = check_float("lr", self.lr, 0.0)
-        if self.lr <= 0:
-            fail("lr", "must be > 0")
-        self.weight_decay = check_float("weight_decay", self.weight_decay, 0.0)
-        if not isinstance(self.betas, (list, tuple)) or len(self.betas) != 2:
-            fail("betas", f"must be a pair [beta1, beta2], got {self.betas!r}")
-        self.betas = [check_float("betas", b, 0.0, 1.0) for b in self.betas]
-        if max(self.betas) >= 1:
-            fail("betas", f"must lie in [0, 1), got {self.betas!r}")
-        check_choice("schedule", self.schedule, SCHEDULES)
-        self.min_lr = check_float("min_lr", self.min_lr, 0.0, self.lr)
-        self.grad_clip = check_float("grad_clip", self.grad_clip, 0.0, none=True)
-        if self.grad_clip is not None and self.grad_clip <= 0:
-            fail("grad_clip", "must be > 0 or null (off)")
-        for key in ("expert_fm", "use_kin"):
-            check_bool(key, getattr(self, key))
-        self.kin_weight = check_float("kin_weight", self.kin_weight, 0.0)
-        self.eps = check_float("eps", self.eps, 0.0, 1.0)
-        if not 0 < self.eps < 1:
-            fail("eps", f"must be in (0, 1), got {self.eps}")
-        check_choice("time_distribution", self.time_distribution, TIME_DISTRIBUTIONS)
+        check_optimization(self)
+        check_bool("expert_fm", self.expert_fm)
         self.dpo = check_mapping("dpo", self.dpo, DPO)
         self.dpo["beta"] = check_float("dpo.beta", self.dpo["beta"], 0.0)
         check_int("dpo.num_mc", self.dpo["num_mc"], 1)
@@ -227,21 +206,7 @@ class FinetuneConfig:
         self.monitor = check_mapping("monitor", self.monitor, MONITOR)
         for key in MONITOR:
             check_int(f"monitor.{key}", self.monitor[key], 1)
-        if not isinstance(self.device, str) or not (self.device == "auto" or self.device.split(":")[0] in
-                                                    ("cpu", "cuda")):
-            fail("device", f"must be auto, cpu, cuda or cuda:<i>, got {self.device!r}")
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FinetuneConfig":
-        if not isinstance(d, dict):
-            raise ValueError(f"a fine-tuning config must be a mapping, got {type(d).__name__}")
-        unknown = sorted(set(d) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown config keys {unknown}; known: {sorted(f.name for f in fields(cls))}")
-        return cls(**copy.deepcopy(d))
-
-    def to_dict(self) -> dict:
-        return copy.deepcopy(asdict(self))
+        check_device_name("device", self.device)
 
     @property
     def beta(self) -> float | None:
@@ -559,14 +524,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=METHODS, default=None,
                    help="objective (overrides the config's method; default config configs/finetune/<method>.yaml)")
     p.add_argument("--config", default=None, help="YAML config (may 'extends:' another)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key (dotted for nested, e.g. dpo.beta=20); repeatable")
-    p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
-                   help="continue from RUN_DIR/last.pt when it exists (default: yes)")
-    p.add_argument("--device", default=None, help="cpu, cuda, cuda:<i> or auto (overrides the config's device)")
-    p.add_argument("--max-steps", type=int, default=None,
-                   help="stop after this many gradient steps in total (the schedule stays the config's)")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm progress bar")
+    add_run_arguments(p, "dpo.beta=20", steps="gradient steps")
     return p
 
 

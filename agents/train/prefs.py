@@ -49,7 +49,8 @@ import torch
 
 from agents.data import DemoDataset, derive_seed
 from agents.flow import sample_anchors
-from agents.train.common import check_choice, check_float, check_int, file_sha256, write_text_atomic
+from agents.train.common import (add_run_arguments, check_choice, check_float, check_int, file_sha256,
+                                 write_text_atomic)
 from raft_gym.data.hdf5 import DatasetReader
 from raft_gym.envs import common as env_common
 from raft_gym.problems import PlanningProblem, matrix_to_quat
@@ -434,10 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Build clearance preference pairs for DPO from a fine-tuning config (configs/finetune/): its base "
         "checkpoint, data, problems subset and prefs section. Resumes an interrupted pass."))
     p.add_argument("--config", required=True, help="fine-tuning YAML (may 'extends:' another)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key (dotted for nested, e.g. prefs.samples=8); repeatable")
-    p.add_argument("--device", default=None, help="cpu, cuda, cuda:<i> or auto (overrides the config's device)")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm progress bar")
+    add_run_arguments(p, "prefs.samples=8")
     return p
 
 

@@ -40,12 +40,11 @@ of every global batch, and only rank 0 writes checkpoints, config and logs.
 from __future__ import annotations
 
 import argparse
-import copy
 import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -54,61 +53,29 @@ import yaml
 
 from agents.data import BatchSchedule, DemoDataset, derive_seed
 from agents.train.checkpoint import load_checkpoint, save_checkpoint
+from agents.train.common import (DictConfig, add_run_arguments, apply_overrides, check_bool, check_choice,
+                                  check_device_name, check_int, check_optimization, check_paths, fail, learning_rate,
+                                  param_groups, read_yaml, resolve_device, write_text_atomic)
 
 __all__ = ["PretrainConfig", "load_config", "apply_overrides", "learning_rate", "pretrain", "main",
            "CHECKPOINT_NAME", "TAGS"]
 
 CHECKPOINT_NAME = "last.pt"
 MODEL_PRESETS = ("paper", "cpu_small")
-SCHEDULES = ("constant", "cosine")
 TAGS = ("losses/total", "losses/fm", "losses/kin", "charts/learning_rate", "charts/samples_per_s", "charts/epoch",
         "charts/grad_norm", "charts/t_mean", "charts/data_time_fraction")
 #: keys that may differ between a checkpoint's run and its resumption (they do not change the trajectory)
 RUNTIME_KEYS = ("max_steps", "epochs", "device", "num_threads", "log_every", "checkpoint_every", "keep_every")
+#: the old private name of common.param_groups (tests/agents/test_pretrain.py imports it from here)
+_param_groups = param_groups
 
 
 # ---------------------------------------------------------------------------------------------- config
-def _fail(key: str, msg: str):
-    raise ValueError(f"config key {key!r}: {msg}")
-
-
-def _int(key, v, lo, none=False):
-    if v is None and none:
-        return None
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        _fail(key, f"must be an int >= {lo}{' or null' if none else ''}, got {v!r}")
-    return v
-
-
-def _float(key, v, lo=None, hi=None, none=False):
-    if v is None and none:
-        return None
-    if isinstance(v, str):  # PyYAML reads 1e-4 (no dot) as a string
-        try:
-            v = float(v)
-        except ValueError:
-            pass
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-            or (lo is not None and v < lo) or (hi is not None and v > hi):
-        _fail(key, f"must be a finite number in [{lo}, {hi}]{' or null' if none else ''}, got {v!r}")
-    return float(v)
-
-
-def _choice(key, v, options):
-    if v not in options:
-        _fail(key, f"must be one of {list(options)}, got {v!r}")
-    return v
-
-
-def _bool(key, v):
-    if not isinstance(v, bool):
-        _fail(key, f"must be true or false, got {v!r}")
-    return v
-
-
 @dataclass
-class PretrainConfig:
+class PretrainConfig(DictConfig):
     """Pretraining settings (module docstring); validated on construction."""
+
+    KIND = "pretrain"
 
     data: list = field(default_factory=lambda: ["data/demos"])
     run_dir: str = "runs/pretrain/default"
@@ -137,65 +104,26 @@ class PretrainConfig:
     keep_every: int = 0
 
     def __post_init__(self):
-        from agents.flow import TIME_DISTRIBUTIONS
-
-        data = [self.data] if isinstance(self.data, str) else self.data
-        if not isinstance(data, list) or not data or not all(isinstance(p, str) and p for p in data):
-            _fail("data", f"must be a path or a non-empty list of paths, got {self.data!r}")
-        self.data = list(data)
+        self.data = check_paths("data", self.data)
         if not isinstance(self.run_dir, str) or not self.run_dir:
-            _fail("run_dir", f"must be a non-empty path, got {self.run_dir!r}")
-        _choice("expert", self.expert, ("global", "hybrid"))
+            fail("run_dir", f"must be a non-empty path, got {self.run_dir!r}")
+        check_choice("expert", self.expert, ("global", "hybrid"))
         if not isinstance(self.model, dict) or self.model.get("preset") not in MODEL_PRESETS:
-            _fail("model", f"must be a mapping with preset in {list(MODEL_PRESETS)}, got {self.model!r}")
-        _bool("target_points", self.target_points)
-        _int("batch_size", self.batch_size, 1)
-        _int("epochs", self.epochs, 1, none=True)
-        _int("max_steps", self.max_steps, 1, none=True)
+            fail("model", f"must be a mapping with preset in {list(MODEL_PRESETS)}, got {self.model!r}")
+        check_bool("target_points", self.target_points)
+        check_int("batch_size", self.batch_size, 1)
+        check_int("epochs", self.epochs, 1, none=True)
+        check_int("max_steps", self.max_steps, 1, none=True)
         if (self.epochs is None) == (self.max_steps is None):
-            _fail("epochs", f"set exactly one of epochs / max_steps, got {self.epochs!r} / {self.max_steps!r}")
-        self.lr = _float("lr", self.lr, 0.0)
-        if self.lr <= 0:
-            _fail("lr", "must be > 0")
-        self.weight_decay = _float("weight_decay", self.weight_decay, 0.0)
-        if not isinstance(self.betas, (list, tuple)) or len(self.betas) != 2:
-            _fail("betas", f"must be a pair [beta1, beta2], got {self.betas!r}")
-        self.betas = [_float("betas", b, 0.0, 1.0) for b in self.betas]
-        if max(self.betas) >= 1:
-            _fail("betas", f"must lie in [0, 1), got {self.betas!r}")
-        _choice("schedule", self.schedule, SCHEDULES)
-        _int("warmup_steps", self.warmup_steps, 0)
-        self.min_lr = _float("min_lr", self.min_lr, 0.0, self.lr)
-        self.grad_clip = _float("grad_clip", self.grad_clip, 0.0, none=True)
-        if self.grad_clip is not None and self.grad_clip <= 0:
-            _fail("grad_clip", "must be > 0 or null (off)")
-        _bool("use_kin", self.use_kin)
-        self.kin_weight = _float("kin_weight", self.kin_weight, 0.0)
-        self.eps = _float("eps", self.eps, 0.0, 1.0)
-        if not 0 < self.eps < 1:
-            _fail("eps", f"must be in (0, 1), got {self.eps}")
-        _choice("time_distribution", self.time_distribution, TIME_DISTRIBUTIONS)
-        _int("seed", self.seed, 0)
-        if not isinstance(self.device, str) or not (self.device == "auto" or self.device.split(":")[0] in
-                                                    ("cpu", "cuda")):
-            _fail("device", f"must be auto, cpu, cuda or cuda:<i>, got {self.device!r}")
-        _int("num_threads", self.num_threads, 1, none=True)
-        _int("log_every", self.log_every, 1)
-        _int("checkpoint_every", self.checkpoint_every, 1)
-        _int("keep_every", self.keep_every, 0)
+            fail("epochs", f"set exactly one of epochs / max_steps, got {self.epochs!r} / {self.max_steps!r}")
+        check_optimization(self)
+        check_int("seed", self.seed, 0)
+        check_device_name("device", self.device)
+        check_int("num_threads", self.num_threads, 1, none=True)
+        check_int("log_every", self.log_every, 1)
+        check_int("checkpoint_every", self.checkpoint_every, 1)
+        check_int("keep_every", self.keep_every, 0)
         self.model_config()  # validates the model keys
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PretrainConfig":
-        if not isinstance(d, dict):
-            raise ValueError(f"a pretrain config must be a mapping, got {type(d).__name__}")
-        unknown = sorted(set(d) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown config keys {unknown}; known: {sorted(f.name for f in fields(cls))}")
-        return cls(**copy.deepcopy(d))
-
-    def to_dict(self) -> dict:
-        return copy.deepcopy(asdict(self))
 
     def model_config(self):
         """The FlowModelConfig: the preset with the other ``model`` entries as overrides."""
@@ -205,74 +133,16 @@ class PretrainConfig:
         base = getattr(FlowModelConfig, self.model["preset"])().to_dict()
         unknown = sorted(set(overrides) - set(base))
         if unknown:
-            _fail("model", f"unknown FlowModelConfig fields {unknown}")
+            fail("model", f"unknown FlowModelConfig fields {unknown}")
         try:
             return FlowModelConfig.from_dict({**base, **overrides})
         except (TypeError, ValueError) as e:
-            _fail("model", str(e))
-
-
-def _read_yaml(path: Path, chain: tuple = ()) -> dict:
-    path = path.resolve()
-    if path in chain:
-        raise ValueError(f"{path}: 'extends' cycle through {[str(p) for p in chain]}")
-    if not path.is_file():
-        raise ValueError(f"{path}: no such config file" + (f" (extended by {chain[-1]})" if chain else ""))
-    try:
-        d = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ValueError(f"{path}: invalid YAML: {e}") from None
-    if not isinstance(d, dict):
-        raise ValueError(f"{path}: a config must be a mapping, got {type(d).__name__}")
-    base = d.pop("extends", None)
-    if base is None:
-        return d
-    if not isinstance(base, str):
-        raise ValueError(f"{path}: 'extends' must be a path string, got {base!r}")
-    return _merge(_read_yaml(path.parent / base, chain + (path,)), d)
-
-
-def _merge(base: dict, top: dict) -> dict:
-    out = dict(base)
-    for k, v in top.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
-def apply_overrides(d: dict, overrides: Sequence[str]) -> dict:
-    """``key=value`` / ``a.b=value`` strings (value parsed as YAML) applied to a copy of ``d``."""
-    out = copy.deepcopy(d)
-    for item in overrides:
-        key, sep, text = item.partition("=")
-        if not sep or not key or any(not part for part in key.split(".")):
-            raise ValueError(f"override {item!r} must look like key=value or a.b=value")
-        try:
-            value = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            raise ValueError(f"override {item!r}: value is not valid YAML ({e})") from None
-        *parents, leaf = key.split(".")
-        node = out
-        for p in parents:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ValueError(f"override {item!r}: {p!r} is not a mapping")
-        node[leaf] = value
-    return out
+            fail("model", str(e))
 
 
 def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> PretrainConfig:
     """PretrainConfig from a YAML file (with ``extends``) and ``key=value`` overrides."""
-    return PretrainConfig.from_dict(apply_overrides(_read_yaml(Path(path)), overrides))
-
-
-def learning_rate(cfg: PretrainConfig, step: int, total_steps: int) -> float:
-    """The learning rate of (0-based) step ``step`` (module docstring)."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    if cfg.schedule == "constant":
-        return cfg.lr
-    p = min(1.0, (step - cfg.warmup_steps) / max(1, total_steps - cfg.warmup_steps))
-    return cfg.min_lr + (cfg.lr - cfg.min_lr) * 0.5 * (1 + math.cos(math.pi * p))
+    return PretrainConfig.from_dict(apply_overrides(read_yaml(path), overrides))
 
 
 # ---------------------------------------------------------------------------------------------- the loop
@@ -280,31 +150,6 @@ def _dist_env() -> tuple[int, int, int]:
     """(world size, rank, local rank) from torchrun's environment (1, 0, 0 without it)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     return world, int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
-
-
-def _device(name: str, local_rank: int, distributed: bool) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(name)
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"device {name!r} requested but CUDA is not available")
-        dev = torch.device("cuda", local_rank if distributed else (dev.index or 0))
-        torch.cuda.set_device(dev)
-    return dev
-
-
-def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
-    """AdamW groups: weight decay on parameters with ndim ≥ 2 only."""
-    decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
-    rest = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _check_resumable(ckpt: dict, cfg: PretrainConfig, data_info: dict, path: Path) -> None:
@@ -346,7 +191,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, max_steps: int | None = N
     if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0):
         raise ValueError(f"max_steps must be an int >= 0 or None, got {max_steps!r}")
     world, rank, local_rank = _dist_env()
-    device = _device(cfg.device, local_rank, world > 1)
+    device = resolve_device(cfg.device, local_rank, world > 1)
     own_group = world > 1 and not torch.distributed.is_initialized()
     if own_group:
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
@@ -366,7 +211,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, max_steps: int | None = N
     model = AnchorFlowModel(mcfg, generator=init).to(device)
     loss_module = FlowMatchingLoss(model, use_kin=cfg.use_kin, kin_weight=cfg.kin_weight, eps=cfg.eps,
                                    time_distribution=cfg.time_distribution, seed=cfg.seed).to(device)
-    optimizer = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas))
+    optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=tuple(cfg.betas))
     ckpt_path, start, resumed_from, metrics = run_dir / CHECKPOINT_NAME, 0, None, {}
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path, map_location="cpu")
@@ -384,7 +229,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = True, max_steps: int | None = N
     writer = None
     if rank == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
-        _write_text_atomic(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+        write_text_atomic(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False))
         writer = SummaryWriter(str(run_dir), purge_step=start + 1)
 
     def checkpoint(step: int, path: Path) -> None:
@@ -473,14 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
         "Flow-matching pretraining of the anchor model from a YAML config (configs/pretrain/). Resumes from "
         "RUN_DIR/last.pt by default. DDP: torchrun --standalone --nproc_per_node=K -m agents.train.pretrain ..."))
     p.add_argument("--config", required=True, help="YAML config (may 'extends:' another)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config key (dotted for nested, e.g. model.num_anchors=16); repeatable")
-    p.add_argument("--resume", action=argparse.BooleanOptionalAction, default=True,
-                   help="continue from RUN_DIR/last.pt when it exists (default: yes)")
-    p.add_argument("--device", default=None, help="cpu, cuda, cuda:<i> or auto (overrides the config's device)")
-    p.add_argument("--max-steps", type=int, default=None,
-                   help="stop after this many updates in total (the learning-rate schedule stays the config's)")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="tqdm progress bar")
+    add_run_arguments(p, "model.num_anchors=16", steps="updates")
     return p
 
 
