@@ -37,6 +37,7 @@ not depend on timing — but whether that solution comes before ``time_limit`` d
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -65,9 +66,25 @@ def _interpolate(a: np.ndarray, b: np.ndarray, resolution: float, include_start:
     return a + t * (b - a)
 
 
+def check_configs(q) -> np.ndarray:
+    """Configurations q as a contiguous float64 (N ≥ 1, 7) array; ValueError unless finite of that shape."""
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    if q.ndim != 2 or q.shape[0] < 1 or q.shape[1] != 7 or not np.isfinite(q).all():
+        raise ValueError(f"configurations must be a finite (N >= 1, 7) array, got shape {q.shape}")
+    return q
+
+
 def _densify(path: np.ndarray, resolution: float) -> np.ndarray:
     """path (K, 7) with every segment interpolated at ``resolution`` (all K points kept)."""
     return np.concatenate([path[:1]] + [_interpolate(a, b, resolution) for a, b in zip(path[:-1], path[1:])])
+
+
+def _segments_around(flagged: np.ndarray, first: int, count: int) -> np.ndarray:
+    """Indices k (1 ≤ k < count) of the segments full[k − 1] → full[k] of a densified path of ``count``
+    samples that touch a flagged sample (``flagged[i]`` is about sample first + i)."""
+    around = np.flatnonzero(flagged) + first
+    ends = np.unique(np.concatenate([around, around + 1]))
+    return ends[(ends >= 1) & (ends < count)]
 
 
 class _SphereSets:
@@ -149,13 +166,6 @@ class ConfigChecker:
         self._counts = dict(calls=0, configs=0, bullet_configs=0)
         self._times = dict(spheres=0.0, bullet=0.0)
 
-    @staticmethod
-    def _configs(q) -> np.ndarray:
-        q = np.ascontiguousarray(q, dtype=np.float64)
-        if q.ndim != 2 or q.shape[0] < 1 or q.shape[1] != 7 or not np.isfinite(q).all():
-            raise ValueError(f"configurations must be a finite (N ≥ 1, 7) array, got shape {q.shape}")
-        return q
-
     def _spheres(self, q: np.ndarray, margin: float, early_exit: bool) -> tuple[np.ndarray, np.ndarray]:
         """(collision (N,), unsure (N,)) by the spheres; unsure = scene clearance < ``margin`` or self distance
         < self_margin, and not a collision."""
@@ -196,18 +206,18 @@ class ConfigChecker:
     def valid(self, q) -> np.ndarray:
         """(N,) bool: configuration q[n] of q (N, 7) is collision-free (scene and self)."""
         self._counts["calls"] += 1
-        return self._decide(self._configs(q), early_exit=False)
+        return self._decide(check_configs(q), early_exit=False)
 
     def all_valid(self, q) -> bool:
         """Every configuration of q (N, 7) is collision-free (stops at the first collision found)."""
         self._counts["calls"] += 1
-        return bool(self._decide(self._configs(q), early_exit=True).all())
+        return bool(self._decide(check_configs(q), early_exit=True).all())
 
     def path_valid(self, path, include_start: bool = False) -> bool:
         """The piecewise-linear joint path (K, 7) is collision-free (see the class docstring). The first
         waypoint is checked only if ``include_start`` (OMPL's convention: a motion's start is valid)."""
         self._counts["calls"] += 1
-        full = _densify(self._configs(path), self.resolution)
+        full = _densify(check_configs(path), self.resolution)
         first = 0 if include_start else 1
         if len(full) <= 1:
             return len(full) == first or bool(self._decide(full, early_exit=True).all())
@@ -216,9 +226,7 @@ class ConfigChecker:
             return False
         if not unsure.any():
             return True
-        around = np.flatnonzero(unsure) + first
-        ends = np.unique(np.concatenate([around, around + 1]))
-        ends = ends[(ends >= 1) & (ends < len(full))]
+        ends = _segments_around(unsure, first, len(full))
         fine = np.concatenate([_interpolate(full[k - 1], full[k], self.band_resolution,
                                             include_start=k - 1 >= first) for k in ends])
         return bool(self._decide(fine, early_exit=True).all())
@@ -231,6 +239,46 @@ def _ompl():
     from ompl import base as ob, geometric as og, util as ou  # noqa: PLC0415  (heavy; only when planning)
 
     return ob, og, ou
+
+
+@contextlib.contextmanager
+def _seeded_ompl(seed: int):
+    """OMPL's (base, geometric) modules, its generator seeded from ``seed`` (OMPL ignores seed 0) and its log
+    silenced for the block (it logs "Random number generation already started", see the module doc)."""
+    ob, og, ou = _ompl()
+    level = ou.getLogLevel()
+    ou.setLogLevel(ou.LOG_NONE)
+    try:
+        ou.RNG.setSeed(seed % (2**31 - 2) + 1)
+        yield ob, og
+    finally:
+        ou.setLogLevel(level)
+
+
+def _set_bounds(space, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Bound the real-vector part of an OMPL state space to [lo, hi] (one entry per dimension)."""
+    bounds = _ompl()[0].RealVectorBounds(len(lo))
+    for i in range(len(lo)):
+        bounds.setLow(i, float(lo[i]))
+        bounds.setHigh(i, float(hi[i]))
+    space.setBounds(bounds)
+
+
+def _setup_planner(ss, planner: str, time_limit: float, planner_range: float | None = None):
+    """Give the OMPL SimpleSetup ``ss`` the planner named in PLANNERS (``planner_range``: the RRTConnect / AORRTC
+    extension length) and set it up; returns the termination condition: ``time_limit`` s or the first exact
+    solution."""
+    ob, og, _ = _ompl()
+    algorithm = {"rrtconnect": og.RRTConnect, "bitstar": og.BITstar, "aorrtc": og.AORRTC}[planner](
+        ss.getSpaceInformation())
+    if planner == "bitstar":
+        algorithm.setStopOnSolnImprovement(True)  # else BIT* keeps improving until the time limit
+    elif planner_range is not None:
+        algorithm.setRange(planner_range)
+    ss.setPlanner(algorithm)  # before setup(): the other order segfaults in these bindings
+    ss.setup()
+    return ob.plannerOrTerminationCondition(ob.timedPlannerTerminationCondition(time_limit),
+                                            ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
 
 
 @dataclass
@@ -254,6 +302,57 @@ class ExpertResult:
     seed: int | None = None
     timings: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
+
+
+def check_positive_numbers(values: dict) -> None:
+    """ValueError naming the first entry of ``values`` (name → value) that is not a finite number > 0."""
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+
+def check_seed(seed) -> int:
+    """A query seed: a non-negative integer (Python or numpy), as int."""
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
+def ik_goal(goal_pose, q_start: np.ndarray, valid, seed: int) -> np.ndarray | None:
+    """The IK solution (7,) of ``goal_pose`` nearest q_start that ``valid`` ((N, 7) array → (N,) bool) accepts,
+    or None (:func:`raft_gym.robot.solve_ik`)."""
+    ik = solve_ik(torch.as_tensor(goal_pose, dtype=torch.float64), num_solutions=1,
+                  reference=torch.as_tensor(q_start),
+                  collision_fn=lambda q: torch.from_numpy(~valid(q.double().cpu().numpy())), seed=seed)
+    if not bool(ik.valid[0, 0]):
+        return None
+    return ik.q[0, 0].double().numpy().copy()
+
+
+class PybulletExpert:
+    """An expert that owns a pybullet verifier, opened on first use and released by :meth:`close` (or at the end
+    of a ``with`` block; a later query opens a new one)."""
+
+    _verifier: BulletVerifier | None = None
+
+    @property
+    def verifier(self) -> BulletVerifier:
+        """The pybullet verifier of this expert's checks."""
+        if self._verifier is None:
+            self._verifier = BulletVerifier()
+        return self._verifier
+
+    def close(self) -> None:
+        """Release the pybullet client (a later query opens a new one)."""
+        if self._verifier is not None:
+            self._verifier.close()
+            self._verifier = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def _state_to_numpy(state) -> np.ndarray:
@@ -287,7 +386,7 @@ def BatchedMotionValidator(si, checker: ConfigChecker):  # noqa: N802  (a class 
     return _motion_validator_class()(si, checker)
 
 
-class GlobalExpert:
+class GlobalExpert(PybulletExpert):
     """OMPL joint-space expert: our sphere checker, simplification, time parametrisation, pybullet verification.
 
     ``planner`` in PLANNERS; ``time_limit`` s of OMPL solve per query (2 s: see the measurements above); ``validity_resolution`` (rad, max joint
@@ -308,10 +407,8 @@ class GlobalExpert:
                  checker_kwargs: dict | None = None):
         if planner not in PLANNERS:
             raise ValueError(f"planner must be one of {PLANNERS}, got {planner!r}")
-        for name, value in (("time_limit", time_limit), ("validity_resolution", validity_resolution),
-                            ("planner_range", 1.0 if planner_range is None else planner_range)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        check_positive_numbers({"time_limit": time_limit, "validity_resolution": validity_resolution,
+                                "planner_range": 1.0 if planner_range is None else planner_range})
         for name, value in (("band_resolution", band_resolution), ("verify_resolution", verify_resolution)):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= validity_resolution:
                 raise ValueError(f"{name} must be in (0, validity_resolution = {validity_resolution}], got {value!r}")
@@ -328,36 +425,10 @@ class GlobalExpert:
         self.verify_resolution = float(verify_resolution)
         self.shortcut_steps, self.smooth_bspline = shortcut_steps, bool(smooth_bspline)
         self.max_deviation, self.num_waypoints = float(max_deviation), num_waypoints
-        self.seed, self.device = self._check_seed(seed), torch.device(device)
+        self.seed, self.device = check_seed(seed), torch.device(device)
         self.planner_range = None if planner_range is None else float(planner_range)
         self.checker_kwargs = dict(checker_kwargs or {})
         self.last_result: ExpertResult | None = None
-        self._verifier: BulletVerifier | None = None
-
-    @staticmethod
-    def _check_seed(seed) -> int:
-        if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-        return int(seed)
-
-    @property
-    def verifier(self) -> BulletVerifier:
-        """The pybullet verifier shared by the checker's fallback and the final verification."""
-        if self._verifier is None:
-            self._verifier = BulletVerifier()
-        return self._verifier
-
-    def close(self) -> None:
-        """Release the pybullet client (a later query opens a new one)."""
-        if self._verifier is not None:
-            self._verifier.close()
-            self._verifier = None
-
-    def __enter__(self) -> "GlobalExpert":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     # ------------------------------------------------------------------ queries
     def plan(self, query, seed: int | None = None) -> ExpertResult | None:
@@ -369,13 +440,18 @@ class GlobalExpert:
         """Plan ``query``: a :class:`PlanningProblem` or a tuple (obstacles, q_start, q_goal). An unsolvable
         query gives ``success`` False with a ``reason``; bad input raises ValueError."""
         obstacles, q_start, q_goal, goal_pose = self._unpack(query)
-        seed = self.seed if seed is None else self._check_seed(seed)
+        seed = self.seed if seed is None else check_seed(seed)
         t_total = time.perf_counter()
-        result = ExpertResult(success=False, planner=self.planner, seed=seed)
         self.verifier.set_scene(obstacles)
         checker = ConfigChecker(obstacles, verifier=self.verifier, device=self.device,
                                 resolution=self.validity_resolution, band_resolution=self.band_resolution,
                                 **self.checker_kwargs)
+        return self._solve_with(checker, q_start, q_goal, goal_pose, seed, t_total)
+
+    def _solve_with(self, checker, q_start, q_goal, goal_pose, seed: int, t_total: float) -> ExpertResult:
+        """The result of the pipeline with ``checker``: ``timings["total"]`` counts from ``t_total``, the
+        checker's stats are added and it becomes :attr:`last_result`, also when a step raises."""
+        result = ExpertResult(success=False, planner=self.planner, seed=seed)
         try:
             self._run(result, checker, q_start, q_goal, goal_pose, seed)
         finally:
@@ -418,34 +494,19 @@ class GlobalExpert:
         if result.path is None:
             result.reason = f"no exact solution within {self.time_limit:g} s ({status})"
             return
-        self._time_and_verify(result, result.path)
+        self._time_and_verify(result, checker, result.path)
 
     def _goal_from_ik(self, checker: ConfigChecker, q_start, goal_pose, seed: int):
-        target = torch.as_tensor(goal_pose, dtype=torch.float64)
-        ik = solve_ik(target, num_solutions=1, reference=torch.as_tensor(q_start),
-                      collision_fn=lambda q: torch.from_numpy(~checker.valid(q.double().cpu().numpy())),
-                      seed=seed)
-        if not bool(ik.valid[0, 0]):
-            return None
-        return ik.q[0, 0].double().numpy().copy()
+        return ik_goal(goal_pose, q_start, checker.valid, seed)
 
     def _ompl_plan(self, result: ExpertResult, checker: ConfigChecker, q_start, q_goal, seed: int) -> str:
         """OMPL set-up, solve and simplification; fills raw_path / path on success, returns the status."""
-        ob, og, ou = _ompl()
         timings, stats = result.timings, result.stats
-        level = ou.getLogLevel()
-        ou.setLogLevel(ou.LOG_NONE)  # silences "Random number generation already started" (see module doc)
-        try:
-            t = time.perf_counter()
-            ou.RNG.setSeed(seed % (2**31 - 2) + 1)  # OMPL ignores seed 0
+        t = time.perf_counter()
+        with _seeded_ompl(seed) as (ob, og):
             space = ob.RealVectorStateSpace(7)
-            bounds = ob.RealVectorBounds(7)
-            lo = np.minimum(JOINT_LIMITS[:, 0].numpy() + BOUNDS_MARGIN, np.minimum(q_start, q_goal))
-            hi = np.maximum(JOINT_LIMITS[:, 1].numpy() - BOUNDS_MARGIN, np.maximum(q_start, q_goal))
-            for i in range(7):
-                bounds.setLow(i, float(lo[i]))
-                bounds.setHigh(i, float(hi[i]))
-            space.setBounds(bounds)
+            _set_bounds(space, np.minimum(JOINT_LIMITS[:, 0].numpy() + BOUNDS_MARGIN, np.minimum(q_start, q_goal)),
+                        np.maximum(JOINT_LIMITS[:, 1].numpy() - BOUNDS_MARGIN, np.maximum(q_start, q_goal)))
             ss = og.SimpleSetup(space)
             si = ss.getSpaceInformation()
             ss.setStateValidityChecker(lambda state: checker.all_valid(_state_to_numpy(state)[None]))
@@ -455,15 +516,7 @@ class GlobalExpert:
             for i in range(7):
                 start[i], goal[i] = float(q_start[i]), float(q_goal[i])
             ss.setStartAndGoalStates(start, goal)
-            planner = {"rrtconnect": og.RRTConnect, "bitstar": og.BITstar, "aorrtc": og.AORRTC}[self.planner](si)
-            if self.planner == "bitstar":
-                planner.setStopOnSolnImprovement(True)  # else BIT* keeps improving until the time limit
-            elif self.planner_range is not None:
-                planner.setRange(self.planner_range)
-            ss.setPlanner(planner)  # before setup(): the other order segfaults in these bindings
-            ss.setup()
-            ptc = ob.plannerOrTerminationCondition(ob.timedPlannerTerminationCondition(self.time_limit),
-                                                   ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
+            ptc = _setup_planner(ss, self.planner, self.time_limit, self.planner_range)
             timings["setup"] = time.perf_counter() - t
             t = time.perf_counter()
             status = ss.solve(ptc).asString()
@@ -485,14 +538,12 @@ class GlobalExpert:
             stats["simplify_motions"] = validator.valid_count + validator.invalid_count - stats["plan_motions"]
             simplified = np.stack([_state_to_numpy(s) for s in path.getStates()])
             ss.clear()
-        finally:
-            ou.setLogLevel(level)
         raw[0], raw[-1], simplified[0], simplified[-1] = q_start, q_goal, q_start, q_goal
         result.raw_path, result.path = raw, simplified
         return status
 
-    def _time_and_verify(self, result: ExpertResult, path: np.ndarray) -> None:
-        """Time ``path``, resample it and verify it with pybullet: blends of max_deviation, then a quarter of
+    def _time_and_verify(self, result: ExpertResult, checker, path: np.ndarray) -> None:
+        """Time ``path``, resample it and verify it (:meth:`_verify`): blends of max_deviation, then a quarter of
         it, then sharp corners (the samples' polyline is then the path itself); the first that passes wins."""
         timings = result.timings
         deviations = [self.max_deviation, self.max_deviation / 4, 0.0] if self.max_deviation > 0 else [0.0]
@@ -503,14 +554,21 @@ class GlobalExpert:
             traj, times = timed.resample(self.num_waypoints)
             timings["retime"] += time.perf_counter() - t
             t = time.perf_counter()
-            check = self.verifier.check_trajectory(traj, resolution=self.verify_resolution)
+            reason = self._verify(checker, traj)
             timings["verify"] += time.perf_counter() - t
             result.stats["retime_attempts"] = attempt + 1
-            if not check.physical_violation:
+            if reason is None:
                 result.trajectory, result.times, result.duration = traj, times, float(times[-1])
                 result.success = True
                 return
+        result.reason = reason
+
+    def _verify(self, checker: ConfigChecker, traj: np.ndarray) -> str | None:
+        """None when pybullet (robot meshes, at ``verify_resolution``) accepts ``traj``, else why not."""
+        check = self.verifier.check_trajectory(traj, resolution=self.verify_resolution)
+        if not check.physical_violation:
+            return None
         what = [name for name, bad in (("scene collision", check.in_collision),
                                        ("self collision", check.in_self_collision),
                                        ("joint limit violation", check.violates_joint_limits)) if bad]
-        result.reason = f"pybullet verification failed: {', '.join(what)}"
+        return f"pybullet verification failed: {', '.join(what)}"

@@ -51,13 +51,15 @@ import numpy as np
 import torch
 
 from raft_gym.experts.fabric_controller import FabricController
+from raft_gym.experts.global_expert import (PybulletExpert, _ompl, _seeded_ompl, _set_bounds, _setup_planner,
+                                            check_positive_numbers, check_seed)
 from raft_gym.experts.timing import retime
 from raft_gym.geometry.sdf import PreparedScene, prepare_scene, scene_sdf
 from raft_gym.problems import PlanningProblem
 from raft_gym.robot import JOINT_LIMITS, NEUTRAL, fk, link_poses
 from raft_gym.robot.spheres import load_collision_spheres, load_self_collision_spheres
 from raft_gym.scene.primitives import Primitives
-from raft_gym.sim.verifier import BulletVerifier, orientation_error_deg
+from raft_gym.sim.verifier import orientation_error_deg
 
 __all__ = ["HybridExpert", "HybridResult", "GripperChecker", "gripper_spheres", "PLANNERS"]
 
@@ -153,18 +155,12 @@ class HybridResult:
     stats: dict = field(default_factory=dict)
 
 
-def _ompl():
-    from ompl import base as ob, geometric as og, util as ou  # noqa: PLC0415  (heavy; only when planning)
-
-    return ob, og, ou
-
-
 def _state_pose(state) -> tuple[np.ndarray, np.ndarray]:
     rot = state.rotation()
     return np.array([state.getX(), state.getY(), state.getZ()]), np.array([rot.w, rot.x, rot.y, rot.z])
 
 
-class HybridExpert:
+class HybridExpert(PybulletExpert):
     """Task-space plan + reactive tracking + retiming + verification (module docstring).
 
     ``planner`` in PLANNERS, ``time_limit`` s of OMPL per plan; ``controller`` a FabricController (default
@@ -180,11 +176,9 @@ class HybridExpert:
                  device: str | torch.device = "cpu"):
         if planner not in PLANNERS:
             raise ValueError(f"planner must be one of {PLANNERS}, got {planner!r}")
-        for name, v in (("time_limit", time_limit), ("position_resolution", position_resolution),
-                        ("rotation_resolution", rotation_resolution), ("downsample_step", downsample_step),
-                        ("max_miss", max_miss), ("max_jerk", max_jerk), ("verify_resolution", verify_resolution)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        check_positive_numbers({"time_limit": time_limit, "position_resolution": position_resolution,
+                                "rotation_resolution": rotation_resolution, "downsample_step": downsample_step,
+                                "max_miss": max_miss, "max_jerk": max_jerk, "verify_resolution": verify_resolution})
         for name, v in (("margin", margin), ("max_deviation", max_deviation)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -203,57 +197,24 @@ class HybridExpert:
         self.downsample_step, self.max_deviation = float(downsample_step), float(max_deviation)
         self.max_miss, self.max_jerk = float(max_miss), float(max_jerk)
         self.verify_resolution = float(verify_resolution)
-        self.seed = self._check_seed(seed)
+        self.seed = check_seed(seed)
         self.controller = FabricController() if controller is None else controller
         self.dtype, self.device = dtype, torch.device(device)
         self.last_result: HybridResult | None = None
-        self._verifier: BulletVerifier | None = None
-
-    @staticmethod
-    def _check_seed(seed) -> int:
-        if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-        return int(seed)
-
-    @property
-    def verifier(self) -> BulletVerifier:
-        if self._verifier is None:
-            self._verifier = BulletVerifier()
-        return self._verifier
-
-    def close(self) -> None:
-        if self._verifier is not None:
-            self._verifier.close()
-            self._verifier = None
-
-    def __enter__(self) -> "HybridExpert":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     # ------------------------------------------------------------------ task-space planning
     def plan_task_space(self, obstacles, start_pose, goal_pose, seed: int | None = None,
                         stats: dict | None = None) -> tuple[np.ndarray | None, str]:
         """(poses (num_task_waypoints, 4, 4) or None, OMPL status) of a floating-gripper plan."""
-        seed = self.seed if seed is None else self._check_seed(seed)
+        seed = self.seed if seed is None else check_seed(seed)
         start, goal = (self._pose(p, name) for p, name in ((start_pose, "start_pose"), (goal_pose, "goal_pose")))
         checker = GripperChecker(obstacles)
         ends = checker.clearance(np.stack([start[:3, 3], goal[:3, 3]]), np.stack([start[:3, :3], goal[:3, :3]]))
         threshold = min(self.margin, float(ends.min())) - 1e-6  # 1 µm: the ends' quaternion round trip
-        ob, og, ou = _ompl()
-        level = ou.getLogLevel()
-        ou.setLogLevel(ou.LOG_NONE)
-        try:
-            ou.RNG.setSeed(seed % (2**31 - 2) + 1)
+        with _seeded_ompl(seed) as (ob, og):
             space = ob.SE3StateSpace()
-            bounds = ob.RealVectorBounds(3)
-            lo = np.minimum(self.bounds[:, 0], np.minimum(start[:3, 3], goal[:3, 3]))
-            hi = np.maximum(self.bounds[:, 1], np.maximum(start[:3, 3], goal[:3, 3]))
-            for i in range(3):
-                bounds.setLow(i, float(lo[i]))
-                bounds.setHigh(i, float(hi[i]))
-            space.setBounds(bounds)
+            _set_bounds(space, np.minimum(self.bounds[:, 0], np.minimum(start[:3, 3], goal[:3, 3])),
+                        np.maximum(self.bounds[:, 1], np.maximum(start[:3, 3], goal[:3, 3])))
             ss = og.SimpleSetup(space)
             si = ss.getSpaceInformation()
 
@@ -271,13 +232,7 @@ class HybridExpert:
                 rot = state.rotation()
                 rot.w, rot.x, rot.y, rot.z = float(w), float(x), float(y), float(z)
             ss.setStartAndGoalStates(s, g)
-            planner = {"rrtconnect": og.RRTConnect, "bitstar": og.BITstar, "aorrtc": og.AORRTC}[self.planner](si)
-            if self.planner == "bitstar":
-                planner.setStopOnSolnImprovement(True)
-            ss.setPlanner(planner)  # before setup(): the other order segfaults in these bindings
-            ss.setup()
-            ptc = ob.plannerOrTerminationCondition(ob.timedPlannerTerminationCondition(self.time_limit),
-                                                   ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
+            ptc = _setup_planner(ss, self.planner, self.time_limit)
             status = ss.solve(ptc).asString()
             if not ss.haveExactSolutionPath():
                 return None, status
@@ -292,8 +247,6 @@ class HybridExpert:
                 p, q = _state_pose(state)
                 poses[k, :3, 3], poses[k, :3, :3] = p, _quat_to_matrix(*q)
             ss.clear()
-        finally:
-            ou.setLogLevel(level)
         if stats is not None:
             stats.update(task_checker_calls=checker.calls, task_checker_poses=checker.poses,
                          task_threshold=threshold)
@@ -344,7 +297,7 @@ class HybridExpert:
         if not queries:
             raise ValueError("solve_batch needs at least one query")
         unpacked = [self._unpack(q) for q in queries]
-        seeds = [self.seed] * len(queries) if seeds is None else [self._check_seed(s) for s in seeds]
+        seeds = [self.seed] * len(queries) if seeds is None else [check_seed(s) for s in seeds]
         if len(seeds) != len(queries):
             raise ValueError(f"got {len(seeds)} seeds for {len(queries)} queries")
         results, tracked = [], []

@@ -56,10 +56,9 @@ import time
 import numpy as np
 import torch
 
-from raft_gym.experts.global_expert import ExpertResult, GlobalExpert, _densify, _interpolate
-from raft_gym.experts.timing import time_parametrize
+from raft_gym.experts.global_expert import (ExpertResult, GlobalExpert, _densify, _interpolate, _segments_around,
+                                            check_configs, check_seed, ik_goal)
 from raft_gym.geometry.reconstruct import PointCloudGeometry, configuration_clearance
-from raft_gym.robot import solve_ik
 from raft_gym.robot.spheres import load_collision_spheres, load_self_collision_spheres
 from raft_gym.scene.primitives import quat_to_rotation
 
@@ -105,13 +104,6 @@ class PointCloudChecker:
         self._counts = dict(calls=0, configs=0, self_configs=0)
         self._time = 0.0
 
-    @staticmethod
-    def _configs_of(q) -> np.ndarray:
-        q = np.ascontiguousarray(q, dtype=np.float64)
-        if q.ndim != 2 or q.shape[0] < 1 or q.shape[1] != 7 or not np.isfinite(q).all():
-            raise ValueError(f"configurations must be a finite (N >= 1, 7) array, got shape {q.shape}")
-        return q
-
     def _tensor(self, q: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(q).to(self.device, self.dtype)
 
@@ -139,7 +131,7 @@ class PointCloudChecker:
         gap ≥ self_margin."""
         t = time.perf_counter()
         self._counts["calls"] += 1
-        qt = self._tensor(self._configs_of(q))
+        qt = self._tensor(check_configs(q))
         out = (self._clearance(qt) >= self.threshold - self.endpoint_tolerance) & self._self_free(qt)
         self._time += time.perf_counter() - t
         return out.cpu().numpy()
@@ -149,7 +141,7 @@ class PointCloudChecker:
         clearance c_e gets the allowance a_e = clip(threshold − c_e, 0, endpoint_tolerance) + ENDPOINT_SLACK (so
         that e itself passes despite float rounding), and any q must then satisfy
         clearance(q) ≥ threshold − max_e a_e · max(0, 1 − ‖q − e‖ / endpoint_radius)."""
-        qt = self._tensor(self._configs_of(q))
+        qt = self._tensor(check_configs(q))
         self._ends = qt
         self._allowance = (self.threshold - self._clearance(qt)).clamp(0, self.endpoint_tolerance) + ENDPOINT_SLACK
 
@@ -168,7 +160,7 @@ class PointCloudChecker:
         """(N,) bool: configuration q[n] of q (N, 7) is free (module doc)."""
         t = time.perf_counter()
         self._counts["calls"] += 1
-        out = self._check(self._configs_of(q), early_exit=False)[0]
+        out = self._check(check_configs(q), early_exit=False)[0]
         self._time += time.perf_counter() - t
         return out
 
@@ -184,7 +176,7 @@ class PointCloudChecker:
         t = time.perf_counter()
         self._counts["calls"] += 1
         try:
-            full = _densify(self._configs_of(path), self.resolution)
+            full = _densify(check_configs(path), self.resolution)
             first = 0 if include_start else 1
             if len(full) <= first:
                 return True
@@ -193,9 +185,7 @@ class PointCloudChecker:
                 return False
             if not near.any():
                 return True
-            around = np.flatnonzero(near) + first
-            ends = np.unique(np.concatenate([around, around + 1]))
-            ends = ends[(ends >= 1) & (ends < len(full))]
+            ends = _segments_around(near, first, len(full))
             if len(ends) == 0:
                 return True
             fine = np.concatenate([_interpolate(full[k - 1], full[k], self.band_resolution) for k in ends])
@@ -241,7 +231,6 @@ class PointCloudExpert(GlobalExpert):
         self.checker_settings = dict(threshold=float(threshold), endpoint_tolerance=float(endpoint_tolerance),
                                      endpoint_radius=float(endpoint_radius), self_margin=float(self_margin))
         self.geometry_kwargs = dict(geometry_kwargs or {})
-        self._checker: PointCloudChecker | None = None
 
     def checker(self, points) -> PointCloudChecker:
         """The validity checker of an observation's points (P, 4) (label-1 rows) or obstacle points (P, 3)."""
@@ -257,14 +246,9 @@ class PointCloudExpert(GlobalExpert):
     def _goal_from_ik(self, checker: PointCloudChecker, q_start, goal_pose, seed: int):
         """The IK solution nearest q_start that :meth:`PointCloudChecker.endpoint_valid` accepts (None if
         none); the checker is then relaxed around q_start and it."""
-        ik = solve_ik(torch.as_tensor(goal_pose, dtype=torch.float64), num_solutions=1,
-                      reference=torch.as_tensor(q_start),
-                      collision_fn=lambda q: torch.from_numpy(~checker.endpoint_valid(q.double().cpu().numpy())),
-                      seed=seed)
-        if not bool(ik.valid[0, 0]):
-            return None
-        q_goal = ik.q[0, 0].double().numpy().copy()
-        checker.set_endpoints(np.stack([q_start, q_goal]))
+        q_goal = ik_goal(goal_pose, q_start, checker.endpoint_valid, seed)
+        if q_goal is not None:
+            checker.set_endpoints(np.stack([q_start, q_goal]))
         return q_goal
 
     def solve(self, query, seed: int | None = None) -> ExpertResult:
@@ -277,35 +261,12 @@ class PointCloudExpert(GlobalExpert):
         if q_start.shape != (7,) or not np.isfinite(q_start).all():
             raise ValueError(f"q_start must be a finite (7,) configuration, got shape {q_start.shape}")
         goal = _goal_matrix(goal_pose)
-        seed = self.seed if seed is None else self._check_seed(seed)
+        seed = self.seed if seed is None else check_seed(seed)
         t_total = time.perf_counter()
-        result = ExpertResult(success=False, planner=self.planner, seed=seed)
-        self._checker = checker = self.checker(points)  # also the final check of _time_and_verify
-        try:
-            self._run(result, checker, q_start, None, goal, seed)
-        finally:
-            result.timings["total"] = time.perf_counter() - t_total
-            result.stats.update(checker.stats())
-            self.last_result, self._checker = result, None
-        return result
+        return self._solve_with(self.checker(points), q_start, None, goal, seed, t_total)
 
-    def _time_and_verify(self, result: ExpertResult, path: np.ndarray) -> None:
-        """Time and resample ``path``; accept the first of blends max_deviation, a quarter of it and sharp
-        corners whose 50-waypoint polyline the cloud checker accepts (module doc, step 4)."""
-        timings = result.timings
-        deviations = [self.max_deviation, self.max_deviation / 4, 0.0] if self.max_deviation > 0 else [0.0]
-        timings["retime"] = timings["verify"] = 0.0
-        for attempt, deviation in enumerate(deviations):
-            t = time.perf_counter()
-            timed = time_parametrize(path, max_deviation=deviation).aligned(self.num_waypoints - 1)
-            traj, times = timed.resample(self.num_waypoints)
-            timings["retime"] += time.perf_counter() - t
-            t = time.perf_counter()
-            ok = self._checker.path_valid(traj, include_start=True)
-            timings["verify"] += time.perf_counter() - t
-            result.stats["retime_attempts"] = attempt + 1
-            if ok:
-                result.trajectory, result.times, result.duration = traj, times, float(times[-1])
-                result.success = True
-                return
-        result.reason = "the timed path leaves the point-cloud free space"
+    def _verify(self, checker: PointCloudChecker, traj: np.ndarray) -> str | None:
+        """None when the cloud checker accepts the 50-waypoint polyline of ``traj`` (module doc, step 4)."""
+        if checker.path_valid(traj, include_start=True):
+            return None
+        return "the timed path leaves the point-cloud free space"
