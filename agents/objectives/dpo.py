@@ -33,7 +33,6 @@ mode of plain Flow-DPO (reference rl-finetuning §1.1, §4.10). A sustained rise
 from __future__ import annotations
 
 import copy
-import math
 from dataclasses import dataclass
 
 import torch
@@ -44,6 +43,7 @@ from torchrl.objectives import LossModule
 
 from agents.flow import check_anchors, gaussian_noise, sample_flow_time
 from agents.objectives.flow_matching import FlowMatchingLoss
+from agents.objectives.rwr import check_float, check_positive_int, read_inputs
 from raft_gym.robot import normalize_joints
 
 
@@ -87,12 +87,8 @@ class DPOLoss(LossModule):
                  time_distribution: str = "uniform", use_kin: bool = False, kin_weight: float = 1.0, *,
                  seed: int = 0, generator: torch.Generator | None = None):
         super().__init__()
-        if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not math.isfinite(beta) or beta < 0:
-            raise ValueError(f"beta must be a finite float >= 0, got {beta!r}")
-        if isinstance(num_mc, bool) or not isinstance(num_mc, int) or num_mc < 1:
-            raise ValueError(f"num_mc must be a positive int, got {num_mc!r}")
-        self.register_coeff_buffer("beta", float(beta))
-        self.num_mc = num_mc
+        self.register_coeff_buffer("beta", check_float("beta", beta))
+        self.num_mc = check_positive_int("num_mc", num_mc)
         gen = generator if generator is not None else torch.Generator().manual_seed(seed)
         self.fm = FlowMatchingLoss(model, use_kin=use_kin, kin_weight=kin_weight, eps=eps,
                                    time_distribution=time_distribution, generator=gen)
@@ -141,11 +137,7 @@ class DPOLoss(LossModule):
         return losses.reshape(m, 2, batch).mean(0)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        values = [tensordict.get(k, None) for k in self.in_keys]
-        for key, value in zip(self.in_keys, values):
-            if value is None:
-                raise KeyError(f"input tensordict has no {key!r} entry (see set_keys)")
-        points, winner, loser, expert = values
+        points, winner, loser, expert = read_inputs(tensordict, self.in_keys)
         _check_pair_anchors(winner, "winner")
         _check_pair_anchors(loser, "loser")
         if loser.shape != winner.shape:

@@ -26,7 +26,6 @@ Flow-GRPO); δ = 0.01 (metres for the clearance reward, see agents.objectives.rw
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -38,16 +37,9 @@ from torchrl.objectives import LossModule
 from agents.objectives.dpo import frozen_copy
 from agents.objectives.flow_chain import (check_chain, check_sigma, gaussian_kl, gaussian_log_prob,
                                           num_stochastic_dims, sample_noisy_chain, step_means)
-from agents.objectives.rwr import check_rewards, group_advantages
+from agents.objectives.rwr import check_float, check_rewards, group_advantages, read_inputs
 
 LOG_PROB_REDUCTIONS = ("mean", "sum")
-
-
-def _finite(name: str, value, low: float, low_open: bool = False) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or value < low or (low_open and value == low):
-        raise ValueError(f"{name} must be a finite float {'>' if low_open else '>='} {low}, got {value!r}")
-    return float(value)
 
 
 def check_no_dropout(model: torch.nn.Module) -> None:
@@ -93,14 +85,14 @@ class FlowPPOLoss(LossModule):
         if not any(s > 0 for s in self.sigma):
             raise ValueError(f"at least one step needs sigma > 0 for a policy gradient, got {sigma!r}")
         self.num_steps = num_steps
-        self.clip_epsilon = _finite("clip_epsilon", clip_epsilon, 0.0, low_open=True)
-        self.register_coeff_buffer("kl_coef", _finite("kl_coef", kl_coef, 0.0))
+        self.clip_epsilon = check_float("clip_epsilon", clip_epsilon, low_open=True)
+        self.register_coeff_buffer("kl_coef", check_float("kl_coef", kl_coef))
         if log_prob_reduction not in LOG_PROB_REDUCTIONS:
             raise ValueError(f"log_prob_reduction must be one of {LOG_PROB_REDUCTIONS}, got {log_prob_reduction!r}")
         self.log_prob_reduction = log_prob_reduction
-        self.advantage_clip = _finite("advantage_clip", advantage_clip, 0.0, low_open=True)
-        self.std_eps = _finite("std_eps", std_eps, 0.0, low_open=True)
-        self.eps = _finite("eps", eps, 0.0, low_open=True)
+        self.advantage_clip = check_float("advantage_clip", advantage_clip, low_open=True)
+        self.std_eps = check_float("std_eps", std_eps, low_open=True)
+        self.eps = check_float("eps", eps, low_open=True)
         self.policy = model
         self.reference = frozen_copy(model) if kl_coef > 0 else None
 
@@ -130,11 +122,7 @@ class FlowPPOLoss(LossModule):
         return TensorDict({"anchors": anchors, "chain": chain, "log_prob": log_prob}, batch_size=[q_start.shape[0]])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        values = [tensordict.get(k, None) for k in self.in_keys]
-        for key, value in zip(self.in_keys, values):
-            if value is None:
-                raise KeyError(f"input tensordict has no {key!r} entry (see set_keys)")
-        points, chain, old_log_prob, reward, group = values
+        points, chain, old_log_prob, reward, group = read_inputs(tensordict, self.in_keys)
         check_chain(chain)
         batch = chain.shape[0]
         if chain.shape[1] - 1 != self.num_steps:

@@ -32,6 +32,30 @@ from agents.objectives.flow_matching import FlowMatchingLoss
 from raft_gym.robot import normalize_joints
 
 
+def check_float(name: str, value, low: float = 0, low_open: bool = False) -> float:
+    """``value`` as a float; ValueError unless it is a finite number (not a bool) ≥ ``low`` (> when ``low_open``)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or value < low or (low_open and value == low):
+        raise ValueError(f"{name} must be a finite float {'>' if low_open else '>='} {low}, got {value!r}")
+    return float(value)
+
+
+def check_positive_int(name: str, value) -> int:
+    """``value`` itself; ValueError unless it is an int ≥ 1 (not a bool)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return value
+
+
+def read_inputs(tensordict: TensorDictBase, keys: list) -> list:
+    """The entries ``keys`` of ``tensordict``, in order; KeyError naming the first one missing."""
+    values = [tensordict.get(k, None) for k in keys]
+    for key, value in zip(keys, values):
+        if value is None:
+            raise KeyError(f"input tensordict has no {key!r} entry (see set_keys)")
+    return values
+
+
 def check_rewards(reward: torch.Tensor, group: torch.Tensor, batch: int | None = None) -> None:
     """reward: finite floating (B,); group: integer (B,) problem ids."""
     if not isinstance(reward, torch.Tensor) or not reward.is_floating_point() or reward.ndim != 1:
@@ -56,8 +80,7 @@ def group_mean(values: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
 def group_advantages(reward: torch.Tensor, group: torch.Tensor, std_eps: float = 1e-2) -> torch.Tensor:
     """A_b = (r_b − mean_g r) / (std_g r + δ) (B,), population std within each group; singleton groups get 0."""
     check_rewards(reward, group)
-    if not (isinstance(std_eps, (int, float)) and math.isfinite(std_eps) and std_eps > 0):
-        raise ValueError(f"std_eps must be a finite float > 0, got {std_eps!r}")
+    check_float("std_eps", std_eps, low_open=True)
     centred = reward - group_mean(reward, group)
     return centred / (group_mean(centred.square(), group).sqrt() + std_eps)
 
@@ -71,13 +94,6 @@ def rwr_weights(reward: torch.Tensor, group: torch.Tensor, beta: float | torch.T
 def _weights(z: torch.Tensor, group: torch.Tensor, beta, weight_clip: float, normalize: bool) -> torch.Tensor:
     w = torch.exp(beta * z).clamp(max=weight_clip)  # exp may overflow to inf: clamped to w_max
     return w / group_mean(w, group) if normalize else w
-
-
-def _check_positive(name: str, value, allow_zero: bool = False) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or value < 0 or (value == 0 and not allow_zero):
-        raise ValueError(f"{name} must be a finite float {'>=' if allow_zero else '>'} 0, got {value!r}")
-    return float(value)
 
 
 class RWRLoss(LossModule):
@@ -108,15 +124,13 @@ class RWRLoss(LossModule):
                  normalize_weights: bool = True, num_mc: int = 1, eps: float = 0.05,
                  time_distribution: str = "uniform", *, seed: int = 0, generator: torch.Generator | None = None):
         super().__init__()
-        self.register_coeff_buffer("beta", _check_positive("beta", beta, allow_zero=True))
-        self.weight_clip = _check_positive("weight_clip", weight_clip)
+        self.register_coeff_buffer("beta", check_float("beta", beta))
+        self.weight_clip = check_float("weight_clip", weight_clip, low_open=True)
         if self.weight_clip < 1:
             raise ValueError(f"weight_clip must be >= 1 (exp(0) = 1 weighs an average sample), got {weight_clip}")
-        self.std_eps = _check_positive("std_eps", std_eps)
+        self.std_eps = check_float("std_eps", std_eps, low_open=True)
         self.normalize_weights = bool(normalize_weights)
-        if isinstance(num_mc, bool) or not isinstance(num_mc, int) or num_mc < 1:
-            raise ValueError(f"num_mc must be a positive int, got {num_mc!r}")
-        self.num_mc = num_mc
+        self.num_mc = check_positive_int("num_mc", num_mc)
         gen = generator if generator is not None else torch.Generator().manual_seed(seed)
         self.fm = FlowMatchingLoss(model, use_kin=False, eps=eps, time_distribution=time_distribution, generator=gen)
 
@@ -137,11 +151,7 @@ class RWRLoss(LossModule):
         pass
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        values = [tensordict.get(k, None) for k in self.in_keys]
-        for key, value in zip(self.in_keys, values):
-            if value is None:
-                raise KeyError(f"input tensordict has no {key!r} entry (see set_keys)")
-        points, anchors, reward, group = values
+        points, anchors, reward, group = read_inputs(tensordict, self.in_keys)
         check_anchors(anchors, "anchors")
         if anchors.shape[1] < 3:
             raise ValueError(f"anchors must have shape (B, N >= 3, 7), got {tuple(anchors.shape)}")
