@@ -9,35 +9,10 @@ from tensordict import TensorDict
 
 from agents.objectives.dpo import DPOLoss
 from agents.objectives.flow_matching import FlowMatchingLoss
-from raft_gym.robot import JOINT_LIMITS, normalize_joints
+from helpers import TinyFlowNet, hand_fm, labelled_points, objective_config, random_q
+from raft_gym.robot import normalize_joints
 
 N = 5
-
-
-class TinyFlowNet(torch.nn.Module):
-    """Test double with AnchorFlowModel's interface: encode (B, P, 4) -> (B, F), forward(x_t, t, feature) -> x1_hat."""
-
-    def __init__(self, num_anchors=N, feature_dim=6, hidden=48, dropout=0.0, dtype=torch.float32, seed=0):
-        super().__init__()
-        torch.manual_seed(seed)
-        self.cfg = type("Cfg", (), {"num_anchors": num_anchors})()
-        self.enc = torch.nn.Linear(4, feature_dim, dtype=dtype)
-        self.net = torch.nn.Sequential(
-            torch.nn.Linear(num_anchors * 8 + feature_dim, hidden, dtype=dtype), torch.nn.Tanh(),
-            torch.nn.Dropout(dropout), torch.nn.Linear(hidden, num_anchors * 7, dtype=dtype))
-
-    def encode(self, points):
-        return torch.tanh(self.enc(points)).mean(1)
-
-    def forward(self, x_t, t, feature):
-        b, n, _ = x_t.shape
-        return self.net(torch.cat([x_t.reshape(b, -1), t, feature], -1)).reshape(b, n, 7)
-
-
-def random_q(shape, generator, dtype=torch.float32):
-    lim = JOINT_LIMITS
-    u = torch.rand(*shape, 7, generator=generator, dtype=torch.float64)
-    return (lim[:, 0] + 0.1 + u * (lim[:, 1] - lim[:, 0] - 0.2)).to(dtype)
 
 
 def pair_batch(batch=3, n=N, dtype=torch.float32, seed=1):
@@ -51,21 +26,6 @@ def pair_batch(batch=3, n=N, dtype=torch.float32, seed=1):
 
     return TensorDict({"points": torch.randn(batch, 16, 4, generator=g).to(dtype), "winner": seq(),
                        "loser": seq(), "anchors": seq()}, batch_size=[batch])
-
-
-def hand_fm(model, feature, x1, x0, t, eps=0.05):
-    """Per-sample interior L_FM (B,) by an explicit loop: mean over interior anchors of ||û − u||² (sum over joints)."""
-    out = []
-    for b in range(x1.shape[0]):
-        n = x1.shape[1]
-        tt = torch.ones(n, dtype=x1.dtype)
-        tt[1:-1] = t[b]
-        xt = x1[b].clone()
-        xt[1:-1] = (1 - t[b]) * x0[b, 1:-1] + t[b] * x1[b, 1:-1]
-        pred = model(xt[None], tt[None], feature[b:b + 1])[0]
-        u_hat = (pred[1:-1] - xt[1:-1]) / max(1 - float(t[b]), eps)
-        out.append((u_hat - (x1[b, 1:-1] - x0[b, 1:-1])).square().sum(-1).mean())
-    return torch.stack(out)
 
 
 def replay_draws(seed, td, num_mc):
@@ -265,16 +225,11 @@ def test_cuda_matches_cpu():
 def test_with_the_anchor_flow_model():
     """The real network (tiny config, dropout 0.2 in eval mode): log 2 at initialisation, then 15 DPO steps on one
     pair lower the DPO loss and leave the reference untouched."""
-    from agents.models import AnchorFlowModel, FlowModelConfig
+    from agents.models import AnchorFlowModel
 
-    cfg = FlowModelConfig(num_anchors=N, d_model=32, num_layers=3, num_heads=2, ffn_dim=64, dropout=0.2,
-                          feature_dim=16, num_robot_points=16, num_obstacle_points=16, sa1_centroids=16,
-                          sa1_radius=0.3, sa1_neighbours=8, sa1_mlp=(8, 8), sa2_centroids=8, sa2_radius=0.6,
-                          sa2_neighbours=8, sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
-    model = AnchorFlowModel(cfg, generator=torch.Generator().manual_seed(0)).eval()
+    model = AnchorFlowModel(objective_config(N, dropout=0.2), generator=torch.Generator().manual_seed(0)).eval()
     td = pair_batch(batch=2)
-    td["points"] = 0.3 * torch.randn(2, 32, 4, generator=torch.Generator().manual_seed(1))
-    td["points"][..., 3] = (torch.arange(32) >= 16).float()  # robot / obstacle labels
+    td["points"] = labelled_points(2)
     loss = DPOLoss(model, beta=1.0)
     out = loss(td)
     assert out["loss_dpo"].item() == pytest.approx(math.log(2), abs=1e-7) and out["reward_margin"].item() == 0.0

@@ -8,42 +8,20 @@ import math
 import numpy as np
 import pytest
 import torch
-from tensordict import TensorDict
 from torch.distributions import Normal, kl_divergence
 
 from agents.flow import sample_anchors
 from agents.objectives.flow_chain import chain_log_prob, check_sigma, sample_noisy_chain
 from agents.objectives.flow_ppo import FlowPPOLoss
+from helpers import TinyFlowNet, labelled_points, objective_config, random_q
 from raft_gym.robot import JOINT_LIMITS, normalize_joints, unnormalize_joints
 
 N = 5
 
 
-class TinyFlowNet(torch.nn.Module):
-    """Test double with AnchorFlowModel's interface: encode (B, P, 4) -> (B, F), forward(x_t, t, feature) -> x1_hat."""
-
-    def __init__(self, num_anchors=N, feature_dim=6, hidden=48, dropout=0.0, dtype=torch.float32, seed=0):
-        super().__init__()
-        torch.manual_seed(seed)
-        self.cfg = type("Cfg", (), {"num_anchors": num_anchors})()
-        self.enc = torch.nn.Linear(4, feature_dim, dtype=dtype)
-        self.net = torch.nn.Sequential(
-            torch.nn.Linear(num_anchors * 8 + feature_dim, hidden, dtype=dtype), torch.nn.Tanh(),
-            torch.nn.Dropout(dropout), torch.nn.Linear(hidden, num_anchors * 7, dtype=dtype))
-
-    def encode(self, points):
-        return torch.tanh(self.enc(points)).mean(1)
-
-    def forward(self, x_t, t, feature):
-        b, n, _ = x_t.shape
-        return self.net(torch.cat([x_t.reshape(b, -1), t, feature], -1)).reshape(b, n, 7)
-
-
 def problems(batch, dtype=torch.float32, seed=1):
     g = torch.Generator().manual_seed(seed)
-    lim = JOINT_LIMITS
-    q = (lim[:, 0] + 0.1 + torch.rand(2, batch, 7, generator=g, dtype=torch.float64)
-         * (lim[:, 1] - lim[:, 0] - 0.2)).to(dtype)
+    q = random_q((2, batch), g, dtype)
     return torch.randn(batch, 16, 4, generator=g).to(dtype), q[0], q[1]
 
 
@@ -331,20 +309,15 @@ def test_cuda_matches_cpu():
 def test_with_the_anchor_flow_model():
     """The real network (tiny config, dropout 0.2): the guard fires in training mode; in eval mode the chain's
     log-probability matches the hand loop and the ratio is 1 before the first update."""
-    from agents.models import AnchorFlowModel, FlowModelConfig
+    from agents.models import AnchorFlowModel
 
-    cfg = FlowModelConfig(num_anchors=N, d_model=32, num_layers=3, num_heads=2, ffn_dim=64, dropout=0.2,
-                          feature_dim=16, num_robot_points=16, num_obstacle_points=16, sa1_centroids=16,
-                          sa1_radius=0.3, sa1_neighbours=8, sa1_mlp=(8, 8), sa2_centroids=8, sa2_radius=0.6,
-                          sa2_neighbours=8, sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
-    model = AnchorFlowModel(cfg, generator=torch.Generator().manual_seed(0))
+    model = AnchorFlowModel(objective_config(N, dropout=0.2), generator=torch.Generator().manual_seed(0))
     with torch.no_grad():  # the zero-initialised output layer would predict x̂₁ = 0 whatever the input
         for p in model.final.parameters():
             p.copy_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(2)))
     loss = FlowPPOLoss(model, sigma=(0.1, 0.05))
     _, q_start, q_goal = problems(4)
-    points = 0.3 * torch.randn(4, 32, 4, generator=torch.Generator().manual_seed(1))
-    points[..., 3] = (torch.arange(32) >= 16).float()
+    points = labelled_points(4)
     with pytest.raises(ValueError, match="dropout"):
         loss.sample(points, q_start, q_goal)
     model.eval()
