@@ -6,20 +6,13 @@ from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from agents.cli import main as cli_main
-from agents.demo import BUNDLED_CHECKPOINT
-from agents.models.anchor_flow import AnchorFlowModel, FlowModelConfig
-from agents.train.checkpoint import load_model, save_checkpoint
-
-TINY = FlowModelConfig(num_anchors=6, d_model=16, num_layers=2, num_heads=2, ffn_dim=32, dropout=0.0, feature_dim=16,
-                       num_robot_points=64, num_obstacle_points=128, sa1_centroids=32, sa1_radius=0.1,
-                       sa1_neighbours=8, sa1_mlp=(8,), sa2_centroids=8, sa2_radius=0.3, sa2_neighbours=8,
-                       sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
+from agents.models.anchor_flow import AnchorFlowModel
+from helpers import planner_config, save_model
 
 
 def test_demo_writes_table_json_png_and_tensorboard(tmp_path, capsys):
-    model = AnchorFlowModel(TINY, generator=torch.Generator().manual_seed(0))
-    ckpt = save_checkpoint(tmp_path / "tiny.pt", {"model_config": TINY.to_dict(), "model": model.state_dict(),
-                                                   "step": 0})
+    model = AnchorFlowModel(planner_config(6), generator=torch.Generator().manual_seed(0))
+    ckpt = save_model(tmp_path / "tiny.pt", model)
     out = tmp_path / "demo"
     assert cli_main(["demo", "--checkpoint", str(ckpt), "--num-problems", "2", "--regimes", "1x1,Kx1",
                      "--out", str(out), "--quiet"]) == 0

@@ -238,16 +238,11 @@ def test_planner_regimes_with_a_tiny_random_model(subset, tmp_path):
     """The four regimes of a randomly initialised tiny model from a checkpoint file, through the CLI; the
     regimes' candidate counts follow their goals × samples, and every candidate is scored against the true
     scene (results need not be good)."""
-    from agents.models.anchor_flow import AnchorFlowModel, FlowModelConfig
-    from agents.train.checkpoint import save_checkpoint
+    from agents.models.anchor_flow import AnchorFlowModel
+    from helpers import planner_config, save_model
 
-    cfg = FlowModelConfig(num_anchors=6, d_model=16, num_layers=2, num_heads=2, ffn_dim=32, dropout=0.0,
-                          feature_dim=16, num_robot_points=64, num_obstacle_points=128, sa1_centroids=32,
-                          sa1_radius=0.1, sa1_neighbours=8, sa1_mlp=(8,), sa2_centroids=8, sa2_radius=0.3,
-                          sa2_neighbours=8, sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
-    model = AnchorFlowModel(cfg, generator=torch.Generator().manual_seed(0))
-    ckpt = save_checkpoint(tmp_path / "tiny.pt", {"model_config": cfg.to_dict(), "model": model.state_dict(),
-                                                   "step": 0})
+    model = AnchorFlowModel(planner_config(6), generator=torch.Generator().manual_seed(0))
+    ckpt = save_model(tmp_path / "tiny.pt", model)
     path, problems = subset
     out = tmp_path / "p.json"
     assert main(["--checkpoint", str(ckpt), "--split", str(path), "--num-problems", "3", "--references", "none",

@@ -2,45 +2,22 @@
 stops at the same counts with the fixed TensorBoard tags, the output loads as a model with its finetune section,
 resume reproduces the uninterrupted run exactly (in-process for every method, and after SIGKILL of a CLI run), and
 configs (the shipped YAML files included) are validated."""
-import os
-import signal
-import subprocess
-import sys
-import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 import yaml
 
-from agents.models.anchor_flow import AnchorFlowModel, FlowModelConfig
-from agents.train.checkpoint import load_checkpoint, load_model, save_checkpoint
+from agents.train.checkpoint import load_checkpoint, load_model
 from agents.train.common import file_sha256
 from agents.train.finetune import LOSS_TERMS, METHODS, TAGS, FinetuneConfig, finetune, load_config, main
 from agents.train.prefs import PrefsConfig, build_preferences
+from helpers import REPO, same_state, scalars, sigkill_mid_run, write_base
 from raft_gym.data import DemoRecord, write_shard
 from raft_gym.envs.common import resolve_split
 from raft_gym.problems import load_problems
 
-REPO = Path(__file__).resolve().parents[2]
-N = 6
-TINY = FlowModelConfig(num_anchors=N, d_model=16, num_layers=3, num_heads=2, ffn_dim=32, dropout=0.0, feature_dim=16,
-                       num_robot_points=24, num_obstacle_points=40, sa1_centroids=12, sa1_radius=0.1,
-                       sa1_neighbours=6, sa1_mlp=(8,), sa2_centroids=6, sa2_radius=0.3, sa2_neighbours=6,
-                       sa2_mlp=(16,), global_mlp=(16,), head_mlp=())
 R, S = 12, 4   # the equal budget: 4 contexts × 3 candidates = 2 iterations × 2 problems × 3 samples; 4 steps
-
-
-def write_base(path, seed=0):
-    """A tiny checkpoint with perturbed weights (a fresh DiT init predicts x̂₁ ≡ 0: every sample would coincide)."""
-    model = AnchorFlowModel(TINY, generator=torch.Generator().manual_seed(seed))
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in model.parameters():
-            p.add_(0.1 * torch.randn(p.shape, generator=g))
-    save_checkpoint(path, {"kind": "pretrain", "model_config": TINY.to_dict(), "model": model.state_dict(), "step": 0})
 
 
 @pytest.fixture(scope="module")
@@ -66,17 +43,6 @@ def config(world, method, run, **kw) -> FinetuneConfig:
                 device="cpu", ppo={"sigma": 0.1, "clip_epsilon": 0.2, "kl_coef": 0.1}, rwr={"beta": 2.0})
     return FinetuneConfig(**{**base, **kw})
 
-
-def scalars(run_dir) -> dict:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(str(run_dir))
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
-
-
-def same_state(a: dict, b: dict) -> bool:
-    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 @pytest.fixture(scope="module")
@@ -134,27 +100,12 @@ def test_sigkill_then_resume(world, tmp_path):
     cfg["run_dir"] = str(tmp_path / "killed")
     path = tmp_path / "ppo.yaml"
     path.write_text(yaml.safe_dump(cfg))
-    # the child slows its reward evaluations down (0.3 s each) so the kill lands mid-run
-    child = textwrap.dedent(f"""
-        import sys, time
-        import torch
-        torch.set_num_threads(1)
-        import agents.train.prefs as prefs
-        score = prefs.RewardScorer.score
-        prefs.RewardScorer.score = lambda self, *a, **k: (time.sleep(0.3), score(self, *a, **k))[1]
-        from agents.train.finetune import main
-        sys.exit(main(["--config", {str(path)!r}, "--no-progress"]))
-    """)
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_WAIT_POLICY": "PASSIVE"}
-    proc = subprocess.Popen([sys.executable, "-c", child], env=env, cwd=REPO, stderr=subprocess.PIPE)
     last = tmp_path / "killed" / "last.pt"
-    deadline = time.time() + 60
-    while not last.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.4)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+    sigkill_mid_run("agents.train.finetune", path, """
+        import agents.train.prefs as prefs
+        score = prefs.RewardScorer.score  # each reward evaluation 0.3 s slower
+        prefs.RewardScorer.score = lambda self, *a, **k: (time.sleep(0.3), score(self, *a, **k))[1]
+    """, last)
     killed_at = load_checkpoint(last)["counters"]["iteration"]
     assert 1 <= killed_at < 6
     assert main(["--config", str(path), "--no-progress"]) == 0

@@ -7,9 +7,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from agents.models.anchor_flow import AnchorFlowModel, FlowModelConfig
+from agents.models.anchor_flow import AnchorFlowModel
 from agents.planner import PlannerConfig, NeurRAFTPlanner, ee_path_length, select_candidate
-from agents.train.checkpoint import save_checkpoint
+from helpers import planner_config, save_model
 from raft_gym.geometry.clearance import config_clearance
 from raft_gym.geometry.reconstruct import PointCloudGeometry, trajectory_collision
 from raft_gym.geometry.spline import interpolate
@@ -19,10 +19,7 @@ from raft_gym.scene.pointcloud import observation_points
 from raft_gym.scene.primitives import Cuboid, Primitives
 
 N = 8
-TINY = FlowModelConfig(num_anchors=N, d_model=16, num_layers=2, num_heads=2, ffn_dim=32, dropout=0.0,
-                       feature_dim=16, num_robot_points=64, num_obstacle_points=128, sa1_centroids=32,
-                       sa1_radius=0.1, sa1_neighbours=8, sa1_mlp=(8,), sa2_centroids=8, sa2_radius=0.3,
-                       sa2_neighbours=8, sa2_mlp=(16,), global_mlp=(32,), head_mlp=())
+TINY = planner_config(N)
 
 
 def random_model(seed: int = 0) -> AnchorFlowModel:
@@ -189,8 +186,7 @@ def test_determinism_and_seeds(obs):
 def test_vector_env_and_checkpoint(venv, tmp_path):
     obs, _ = venv.reset(seed=0)
     model = random_model(3)
-    path = save_checkpoint(tmp_path / "ckpt.pt", {"model_config": TINY.to_dict(), "model": model.state_dict(),
-                                                  "step": 0})
+    path = save_model(tmp_path / "ckpt.pt", model)
     planner = NeurRAFTPlanner.from_checkpoint(path, regime="Kx1", seed=4)
     actions = planner.predict_action(obs)
     assert actions.shape == (2, N, 7) and actions.dtype == np.float32

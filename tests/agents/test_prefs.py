@@ -11,33 +11,17 @@ import pytest
 import torch
 import yaml
 
-from agents.models.anchor_flow import AnchorFlowModel, FlowModelConfig
 from agents.objectives import DPOLoss
-from agents.train.checkpoint import save_checkpoint
 from agents.train.prefs import (DatasetProblems, PreferencePairs, PrefsConfig, RewardScorer, build_preferences,
                                 context_indices, demo_goal_samples, main, select_pair)
 from agents.data import DemoDataset
+from helpers import TRAIN_TINY, write_base
 from raft_gym.data import DemoRecord, write_shard
 from raft_gym.envs.common import resolve_split
 from raft_gym.problems import load_problems
 from raft_gym.robot import fk
 
-N = 6
-TINY = FlowModelConfig(num_anchors=N, d_model=16, num_layers=3, num_heads=2, ffn_dim=32, dropout=0.0, feature_dim=16,
-                       num_robot_points=24, num_obstacle_points=40, sa1_centroids=12, sa1_radius=0.1,
-                       sa1_neighbours=6, sa1_mlp=(8,), sa2_centroids=6, sa2_radius=0.3, sa2_neighbours=6,
-                       sa2_mlp=(16,), global_mlp=(16,), head_mlp=())
-
-
-def write_base(path, seed=0):
-    """A tiny checkpoint with perturbed weights (a fresh DiT init predicts x̂₁ ≡ 0: every sample would coincide)."""
-    model = AnchorFlowModel(TINY, generator=torch.Generator().manual_seed(seed))
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in model.parameters():
-            p.add_(0.1 * torch.randn(p.shape, generator=g))
-    save_checkpoint(path, {"kind": "pretrain", "model_config": TINY.to_dict(), "model": model.state_dict(), "step": 0})
-    return model.eval()
+N = TRAIN_TINY.num_anchors
 
 
 def mini_demos(path, count=4, store_problem=True):

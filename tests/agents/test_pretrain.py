@@ -5,9 +5,6 @@ import os
 import signal
 import subprocess
 import sys
-import textwrap
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,11 +13,11 @@ import yaml
 
 from agents.train.checkpoint import load_checkpoint, load_model
 from agents.train.pretrain import TAGS, PretrainConfig, learning_rate, load_config, main, pretrain
+from helpers import REPO, same_state, scalars, sigkill_mid_run
 from raft_gym.data import DemoRecord, write_shard
 from raft_gym.robot import JOINT_LIMITS, fk
 from raft_gym.scene.scenes import generate_scene
 
-REPO = Path(__file__).resolve().parents[2]
 LO, HI = JOINT_LIMITS[:, 0].numpy(), JOINT_LIMITS[:, 1].numpy()
 TINY_MODEL = {"preset": "cpu_small", "d_model": 16, "num_layers": 3, "num_heads": 2, "ffn_dim": 32, "feature_dim": 16,
               "num_robot_points": 24, "num_obstacle_points": 40, "sa1_centroids": 12, "sa1_neighbours": 6,
@@ -50,17 +47,6 @@ def tiny(demo_dir, run_dir, **kw) -> PretrainConfig:
                 checkpoint_every=3, device="cpu", seed=3)
     return PretrainConfig(**{**base, **kw})
 
-
-def same_state(a: dict, b: dict) -> bool:
-    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-
-
-def scalars(run_dir) -> dict:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(str(run_dir))
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
 def test_resume_reproduces_the_uninterrupted_run(demo_dir, tmp_path):
@@ -123,27 +109,12 @@ def test_sigkill_then_resume(demo_dir, tmp_path):
     cfg = tiny(demo_dir, tmp_path / "killed", max_steps=10, checkpoint_every=2)
     config = tmp_path / "tiny.yaml"
     config.write_text(yaml.safe_dump(cfg.to_dict()))
-    # the child slows its batches down (0.3 s each) so the kill lands mid-run
-    child = textwrap.dedent(f"""
-        import sys, time
-        import torch
-        torch.set_num_threads(1)
-        import agents.data
-        batch = agents.data.DemoDataset.batch
-        agents.data.DemoDataset.batch = lambda self, *a, **k: (time.sleep(0.3), batch(self, *a, **k))[1]
-        from agents.train.pretrain import main
-        sys.exit(main(["--config", {str(config)!r}, "--no-progress"]))
-    """)
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_WAIT_POLICY": "PASSIVE"}
-    proc = subprocess.Popen([sys.executable, "-c", child], env=env, cwd=REPO, stderr=subprocess.PIPE)
     last = tmp_path / "killed" / "last.pt"
-    deadline = time.time() + 60
-    while not last.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.4)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+    sigkill_mid_run("agents.train.pretrain", config, """
+        import agents.data
+        batch = agents.data.DemoDataset.batch  # each batch 0.3 s slower
+        agents.data.DemoDataset.batch = lambda self, *a, **k: (time.sleep(0.3), batch(self, *a, **k))[1]
+    """, last)
     killed_at = load_checkpoint(last)["step"]
     assert 2 <= killed_at < 10
     assert main(["--config", str(config), "--no-progress"]) == 0
