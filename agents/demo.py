@@ -1,14 +1,16 @@
-"""``raft-gym demo`` (what ``make demo`` runs): the bundled NeurRAFT checkpoint planning the bundled ``mini`` split.
+"""``raft-gym demo`` (what ``make demo`` runs): the bundled NeurRAFT checkpoints planning the bundled ``mini`` split.
 
-    raft-gym demo                                   # bundled cpu_small checkpoint, mini split, regimes 1x1 and Kx5
+    raft-gym demo              # pretrained cpu_small vs its DPO-fine-tuned sibling, mini split, regimes 1x1 and Kx5
     raft-gym demo --regimes 1x1,Kx1,1x5,Kx5 --references pointcloud_ompl,expert --out runs/demo
+    raft-gym demo --checkpoint my.pt --compare none
 
-Steps: load the checkpoint (``weights_only``), plan every problem of the split with each regime through the
+Steps: load the checkpoints (``weights_only``), plan every problem of the split with each regime of each checkpoint
+(agents ``pretrained_<regime>`` and ``finetuned_<regime>``) through the
 vector env (:func:`agents.evaluate.evaluate`, success verified with pybullet meshes on the true scene), print the
 Markdown table, and write under ``--out``:
 
 * ``results.md`` / ``metrics.json`` — the table and the per-problem records (:func:`agents.evaluate.to_json`);
-* ``trajectory.png`` — the first regime's plan of the first problem it solved (else of the first problem),
+* ``trajectory.png`` — the first agent's plan of the first problem it solved (else of the first problem),
   rendered as an overlay of the dense trajectory in the scene with the goal pose;
 * ``tensorboard/`` — one scalar per agent under the fixed tags ``charts/success_rate``,
   ``charts/feasible_fraction`` and ``charts/plan_time_s`` (TensorBoard's run selector splits them by agent).
@@ -25,6 +27,7 @@ from pathlib import Path
 import torch
 
 BUNDLED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "cpu_small.pt"
+BUNDLED_FINETUNED = Path(__file__).resolve().parent / "checkpoints" / "cpu_small_dpo.pt"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,7 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="raft-gym demo", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--checkpoint", default=str(BUNDLED_CHECKPOINT), help="NeurRAFT checkpoint")
+    parser.add_argument("--checkpoint", default=str(BUNDLED_CHECKPOINT), help="NeurRAFT checkpoint (pretrained_*)")
+    parser.add_argument("--compare", default=str(BUNDLED_FINETUNED),
+                        help="a second checkpoint planned side by side (finetuned_*), or 'none'")
     parser.add_argument("--split", default="mini", help="bundled split name or problems file")
     parser.add_argument("--regimes", default="1x1,Kx5", help=f"comma-separated, from {','.join(REGIMES)}")
     parser.add_argument("--references", default="none", help=f"'none' or from {','.join(REFERENCES)}")
@@ -81,19 +86,29 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    if not Path(args.checkpoint).is_file():
-        parser.error(f"checkpoint {args.checkpoint} not found (the bundled one is {BUNDLED_CHECKPOINT})")
+    checkpoints = {"pretrained": args.checkpoint, **({} if args.compare == "none" else {"finetuned": args.compare})}
+    for path in checkpoints.values():
+        if not Path(path).is_file():
+            parser.error(f"checkpoint {path} not found (the bundled ones are {BUNDLED_CHECKPOINT.name} and "
+                         f"{BUNDLED_FINETUNED.name} in {BUNDLED_CHECKPOINT.parent})")
     if args.threads:
         torch.set_num_threads(args.threads)
-    agents = build_agents(argparse.Namespace(checkpoint=args.checkpoint, regimes=args.regimes,
-                                             references=args.references, device=args.device, seed=args.seed,
-                                             time_limit=1.0, expert_time_limit=2.0), parser)
+    agents = {}
+    for label, path in checkpoints.items():
+        planners = build_agents(argparse.Namespace(checkpoint=path, regimes=args.regimes, references="none",
+                                                   device=args.device, seed=args.seed), parser)
+        agents.update({name.replace("neurraft", label): planner for name, planner in planners.items()})
+    if args.references != "none":
+        agents.update(build_agents(argparse.Namespace(checkpoint=None, regimes=args.regimes,
+                                                      references=args.references, device=args.device,
+                                                      seed=args.seed, time_limit=1.0, expert_time_limit=2.0), parser))
     path, problems = split_problems(args.split, args.num_problems)
     records = evaluate(agents, args.split, device=args.device, seed=args.seed, progress=not args.quiet,
                        num_problems=args.num_problems)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    title = f"NeurRAFT demo: {Path(args.checkpoint).name} on split {args.split} ({len(problems)} problems)"
+    names = " vs ".join(Path(p).name for p in checkpoints.values())
+    title = f"NeurRAFT demo: {names} on split {args.split} ({len(problems)} problems)"
     markdown = to_markdown(records, title)
     print(markdown)
     (out / "results.md").write_text(markdown, encoding="utf-8")

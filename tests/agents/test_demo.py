@@ -14,13 +14,15 @@ def test_demo_writes_table_json_png_and_tensorboard(tmp_path, capsys):
     model = AnchorFlowModel(planner_config(6), generator=torch.Generator().manual_seed(0))
     ckpt = save_model(tmp_path / "tiny.pt", model)
     out = tmp_path / "demo"
-    assert cli_main(["demo", "--checkpoint", str(ckpt), "--num-problems", "2", "--regimes", "1x1,Kx1",
-                     "--out", str(out), "--quiet"]) == 0
+    assert cli_main(["demo", "--checkpoint", str(ckpt), "--compare", str(ckpt), "--num-problems", "2",
+                     "--regimes", "1x1,Kx1", "--out", str(out), "--quiet"]) == 0
     printed = capsys.readouterr().out
-    assert "| neurraft_1x1 | 2 |" in printed and "| neurraft_Kx1 | 2 |" in printed
+    assert "| pretrained_1x1 | 2 |" in printed and "| finetuned_Kx1 | 2 |" in printed
     assert (out / "results.md").read_text().startswith("# NeurRAFT demo")
     doc = json.loads((out / "metrics.json").read_text())
-    assert list(doc["agents"]) == ["neurraft_1x1", "neurraft_Kx1"]
+    assert list(doc["agents"]) == ["pretrained_1x1", "pretrained_Kx1", "finetuned_1x1", "finetuned_Kx1"]
+    same = [[r["reward"] for r in doc["agents"][f"{label}_1x1"]["records"]] for label in ("pretrained", "finetuned")]
+    assert same[0] == same[1]                        # one checkpoint twice: identical plans (seeded)
     assert all(len(a["records"]) == 2 for a in doc["agents"].values())
     width, height = Image.open(out / "trajectory.png").size
     assert width > 100 and height > 100
@@ -38,3 +40,19 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
     except SystemExit as e:
         assert e.code == 2
     assert "nope.pt not found" in capsys.readouterr().err
+
+
+def test_bundled_checkpoints_load_and_the_finetuned_one_names_its_base():
+    import hashlib
+
+    from agents.demo import BUNDLED_CHECKPOINT, BUNDLED_FINETUNED
+    from agents.train.checkpoint import load_model
+
+    pretrained, ckpt = load_model(BUNDLED_CHECKPOINT)
+    finetuned, tuned = load_model(BUNDLED_FINETUNED)
+    assert ckpt["kind"] == "pretrain" and tuned["kind"] == "finetune" and tuned["finetune"]["method"] == "dpo"
+    assert tuned["finetune"]["base_sha256"] == hashlib.sha256(BUNDLED_CHECKPOINT.read_bytes()).hexdigest()
+    assert BUNDLED_CHECKPOINT.stat().st_size < 5e6 and BUNDLED_FINETUNED.stat().st_size < 5e6
+    assert pretrained.cfg.to_dict() == finetuned.cfg.to_dict()
+    differs = [not torch.equal(a, b) for a, b in zip(pretrained.state_dict().values(), finetuned.state_dict().values())]
+    assert any(differs)                              # fine-tuning moved the weights
