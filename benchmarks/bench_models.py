@@ -1,6 +1,7 @@
 """Speed and size of the NeurRAFT network (agents.models) for the paper and cpu_small presets.
 
     .venv/bin/python benchmarks/bench_models.py [--threads 1] [--device cpu|cuda] [--json out.json] [--repeats 5]
+                                                [--presets paper cpu_small]
 
 What is measured (median of ``--repeats`` calls after one warm-up; wall time, and on CPU also this process's
 CPU time, which is less sensitive to other jobs on a shared machine):
@@ -87,9 +88,9 @@ def build(cfg: FlowModelConfig, device: torch.device, trained_output: bool = Tru
     return model
 
 
-def parameter_rows() -> list[dict]:
+def parameter_rows(presets: dict = PRESETS) -> list[dict]:
     rows = []
-    for name, make in PRESETS.items():
+    for name, make in presets.items():
         with torch.device("meta"):
             model = AnchorFlowModel(make())
         total = sum(p.numel() for p in model.parameters())
@@ -98,11 +99,11 @@ def parameter_rows() -> list[dict]:
     return rows
 
 
-def encoder_rows(device, repeats) -> list[dict]:
+def encoder_rows(device, repeats, presets: dict = PRESETS) -> list[dict]:
     rows = []
     for total in (6144, 1536):
         points = scene_points(total, 1, device)
-        for name, make in PRESETS.items():
+        for name, make in presets.items():
             model = build(make(), device).eval()
             with torch.no_grad():
                 fps = timed(lambda: farthest_point_sample(points[..., :3], model.cfg.sa1_centroids), device, repeats)
@@ -111,9 +112,9 @@ def encoder_rows(device, repeats) -> list[dict]:
     return rows
 
 
-def transformer_rows(device, repeats, batch: int = 40) -> list[dict]:
+def transformer_rows(device, repeats, batch: int = 40, presets: dict = PRESETS) -> list[dict]:
     rows = []
-    for name, make in PRESETS.items():
+    for name, make in presets.items():
         for n in (4, 8, 16, 50):
             cfg = dataclasses.replace(make(), num_anchors=n)
             model = build(cfg, device).eval()
@@ -130,9 +131,9 @@ def transformer_rows(device, repeats, batch: int = 40) -> list[dict]:
     return rows
 
 
-def train_rows(device, repeats, batch: int) -> list[dict]:
+def train_rows(device, repeats, batch: int, presets: dict = PRESETS) -> list[dict]:
     rows = []
-    for name, make in PRESETS.items():
+    for name, make in presets.items():
         if name == "paper" and device.type != "cuda":
             continue
         cfg = make()
@@ -181,18 +182,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
     ap.add_argument("--repeats", type=int, default=5, help="timed calls per measurement (median)")
     ap.add_argument("--train-batch", type=int, default=64, help="batch of the training-step row")
+    ap.add_argument("--presets", nargs="+", choices=tuple(PRESETS), default=list(PRESETS),
+                    help="model presets to measure (default both)")
     ap.add_argument("--json", help="also write the results to this JSON file")
     args = ap.parse_args(argv)
     if args.threads < 1 or args.repeats < 1 or args.train_batch < 1:
         ap.error("--threads, --repeats and --train-batch must be positive")
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    presets = {name: PRESETS[name] for name in args.presets}
     res = {"platform": platform.platform(), "torch": torch.__version__, "threads": args.threads,
            "device": str(device) if device.type == "cpu" else torch.cuda.get_device_name(device),
            "load_average": [round(x, 2) for x in os.getloadavg()],
-           "parameters": parameter_rows(), "encoder": encoder_rows(device, args.repeats),
-           "transformer": transformer_rows(device, args.repeats),
-           "train": train_rows(device, args.repeats, args.train_batch)}
+           "parameters": parameter_rows(presets), "encoder": encoder_rows(device, args.repeats, presets),
+           "transformer": transformer_rows(device, args.repeats, presets=presets),
+           "train": train_rows(device, args.repeats, args.train_batch, presets)}
     print(markdown(res, device))
     if args.json:
         with open(args.json, "w") as f:
