@@ -82,7 +82,7 @@ def bench_preset(name: str, paths, args, device: torch.device) -> dict:
     return row
 
 
-def main(argv=None) -> int:
+def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default="data/demos")
     p.add_argument("--max-files", type=int, default=2)
@@ -106,12 +106,12 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"| {r['preset']} | {r['num_points']} | {r['batch']} | {r['data_samples_per_s']:.0f} | {r['model_batch']} "
               f"| {r['model_step_s']:.3f} | {r['model_samples_per_s']:.1f} | {r['ratio']:.1f} |")
+    result = {"platform": platform.platform(), "threads": torch.get_num_threads(), "device": str(device), "rows": rows}
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"platform": platform.platform(), "threads": torch.get_num_threads(), "device": str(device),
-                       "rows": rows}, f, indent=1)
-    return 0
+            json.dump(result, f, indent=1)
+    return result
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    main()

@@ -1,0 +1,82 @@
+"""benchmarks/bench_data.py on a tiny DemoDataset written here (two shards of 3 and 2 demos), cpu_small only,
+batches of 4 and 2: one row per preset with positive times, samples/s = batch / time, ratio = data / model rate,
+--max-files reading the first shards only, the JSON and the table."""
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agents.models.anchor_flow import FlowModelConfig
+from raft_gym.data import DemoRecord, write_shard
+from raft_gym.robot import JOINT_LIMITS, fk
+from raft_gym.scene.scenes import generate_scene
+
+ROOT = Path(__file__).resolve().parents[2]
+SMALL = ["--presets", "cpu_small", "--batch", "4", "--repeats", "1", "--model-batch", "2", "--model-repeats", "1",
+         "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("bench_data", ROOT / "benchmarks" / "bench_data.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def records(scene_type: str, seeds, rng: np.random.Generator) -> list[DemoRecord]:
+    """Straight joint-space demos between random configurations inside the limits, in generated scenes."""
+    lo, hi = 0.8 * JOINT_LIMITS[:, 0].numpy(), 0.8 * JOINT_LIMITS[:, 1].numpy()
+    out = []
+    for seed in seeds:
+        a, b = rng.uniform(lo, hi), rng.uniform(lo, hi)
+        traj = a + np.linspace(0, 1, 50)[:, None] * (b - a)
+        out.append(DemoRecord(global_solution=traj, obstacles=generate_scene(scene_type, seed).obstacles,
+                              scene_type=scene_type, problem_type="neutral_start", seed=seed, q_start=traj[0],
+                              goal_pose=fk(torch.as_tensor(traj[-1])).numpy(), expert="rrtconnect",
+                              planning_time=0.1))
+    return out
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    d = tmp_path_factory.mktemp("demos")
+    rng = np.random.default_rng(0)
+    write_shard(d / "shard_00000.h5", records("tabletop", [1, 2, 3], rng))
+    write_shard(d / "shard_00001.h5", records("cubby", [4, 5], rng))
+    return d
+
+
+def check_row(row, num_demos):
+    cfg = FlowModelConfig.cpu_small()
+    assert row["preset"] == "cpu_small" and row["num_demos"] == num_demos
+    assert row["num_points"] == cfg.num_robot_points + cfg.num_obstacle_points
+    assert (row["batch"], row["model_batch"]) == (4, 2)
+    for key in ("data_s", "data_samples_per_s", "model_step_s", "model_samples_per_s", "ratio"):
+        assert math.isfinite(row[key]) and row[key] > 0, (row, key)
+    assert row["data_samples_per_s"] == pytest.approx(row["batch"] / row["data_s"], rel=1e-12)
+    assert row["model_samples_per_s"] == pytest.approx(row["model_batch"] / row["model_step_s"], rel=1e-12)
+    assert row["ratio"] == pytest.approx(row["data_samples_per_s"] / row["model_samples_per_s"], rel=1e-12)
+
+
+def test_both_shards_rows_json_and_table(bench, demos, tmp_path, capsys):
+    out = tmp_path / "data.json"
+    result = bench.main(["--data", str(demos), "--json", str(out), *SMALL])
+    [row] = result["rows"]
+    check_row(row, 5)
+    assert result["threads"] == 1 and result["device"] == "cpu"
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    printed = capsys.readouterr().out
+    assert "2 file(s) of " + str(demos) in printed
+    assert f"| cpu_small | {row['num_points']} | 4 | {row['data_samples_per_s']:.0f} | 2 |" in printed
+
+
+def test_max_files_reads_the_first_shards(bench, demos):
+    [row] = bench.main(["--data", str(demos), "--max-files", "1", *SMALL])["rows"]
+    check_row(row, 3)
