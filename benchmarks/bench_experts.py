@@ -1,8 +1,10 @@
 """Global vs hybrid expert on the same sampled problems: solve rate, demos/s, SPARC and path length per family.
 
     .venv/bin/python benchmarks/bench_experts.py [--per-type 2] [--seed 0] [--json out.json]
+                                                 [--families tabletop ...] [--problem-types neutral_start ...]
 
-Problems: ``sample_problem(family, problem_type, seed + i)`` for i < per_type, every family and problem type.
+Problems: ``sample_problem(family, problem_type, seed + i)`` for i < per_type, every family and problem type (or
+those of ``--families`` / ``--problem-types``).
 Global expert: ``GlobalExpert()`` defaults, one problem at a time. Hybrid expert: ``HybridExpert()`` defaults, all
 problems of a family in one ``solve_batch`` (the controller runs them at once). demos/s = accepted demos / wall
 seconds of the expert calls (one torch thread, problem sampling excluded). Smoothness and length of the accepted
@@ -39,12 +41,12 @@ def _summary(rows: list[dict], seconds: float) -> dict:
             "joint_sparc": mean("joint_sparc"), "ee_sparc": mean("ee_sparc"), "ee_path_length": mean("ee_path_length")}
 
 
-def run(per_type: int, seed: int) -> dict:
+def run(per_type: int, seed: int, families=SCENE_TYPES, problem_types=PROBLEM_TYPES) -> dict:
     torch.set_num_threads(1)
     glob, hybrid, verifier = GlobalExpert(), HybridExpert(), BulletVerifier()
     out = {}
-    for family in SCENE_TYPES:
-        problems = [sample_problem(family, kind, seed + i) for kind in PROBLEM_TYPES for i in range(per_type)]
+    for family in families:
+        problems = [sample_problem(family, kind, seed + i) for kind in problem_types for i in range(per_type)]
         t0 = time.perf_counter()
         g = [glob.plan(p, seed=p.seed) for p in problems]
         g_s = time.perf_counter() - t0
@@ -65,13 +67,15 @@ def run(per_type: int, seed: int) -> dict:
     return out
 
 
-def main() -> None:
+def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--per-type", type=int, default=2, help="problems per (family, problem type)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--families", nargs="+", choices=SCENE_TYPES, default=list(SCENE_TYPES))
+    parser.add_argument("--problem-types", nargs="+", choices=PROBLEM_TYPES, default=list(PROBLEM_TYPES))
     parser.add_argument("--json", default=None)
-    args = parser.parse_args()
-    results = run(args.per_type, args.seed)
+    args = parser.parse_args(argv)
+    results = run(args.per_type, args.seed, args.families, args.problem_types)
     fmt = lambda x, f: "-" if x is None else format(x, f)  # noqa: E731
     print(f"{'family':13s} {'expert':7s} {'solved':>7s} {'demos/s':>8s} {'jSPARC':>7s} {'eeSPARC':>8s} {'EE m':>6s}")
     for family, res in results.items():
@@ -83,6 +87,7 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(results, fh, indent=1)
+    return results
 
 
 if __name__ == "__main__":
