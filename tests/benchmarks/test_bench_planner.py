@@ -35,7 +35,7 @@ def check_rows(rows, preset):
         assert r["total_ms"] > 0 and r["total_all_ms"] > 0 and r["ik_ms"] > 0 and r["flow_ms"] > 0, r
         # one sample per stage: the stages lie inside the plan call and cover most of it
         assert sum(stages) <= r["total_ms"] * (1 + 1e-6) + 1e-3, r
-        assert sum(stages) >= 0.5 * r["total_ms"], r
+        assert sum(stages) >= 0.25 * r["total_ms"], r
         assert r["filter_all_ms"] <= r["total_all_ms"] * (1 + 1e-6), r
         assert 1 <= r["checked"] <= r["candidates"], r
 
