@@ -121,12 +121,25 @@ def same_state(a: dict, b: dict) -> bool:
 
 
 def scalars(run_dir) -> dict:
-    """TensorBoard scalars of ``run_dir``: tag → [(step, value), …]."""
+    """TensorBoard scalars of ``run_dir``: tag → [(step, value), …].
+
+    TensorBoard reads a directory's event files in name order, and torch names them
+    ``events.out.tfevents.<unix s>.<host>.<pid>.<writer counter>``: two writers of one test process within one
+    second whose counters cross a digit (9 → 10) sort in the wrong order. The files are read through copies named
+    in (second, counter) order, which is the order they were written."""
+    import shutil
+    import tempfile
+
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    acc = EventAccumulator(str(run_dir))
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+    files = sorted(Path(run_dir).glob("events.out.tfevents.*"),
+                   key=lambda f: (int(f.name.split(".")[3]), int(f.name.split(".")[-1])))
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, f in enumerate(files):
+            shutil.copy(f, Path(tmp) / f"events.out.tfevents.{f.name.split('.')[3]}.ordered.{i:06d}")
+        acc = EventAccumulator(tmp)
+        acc.Reload()
+        return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
 def sigkill_mid_run(module: str, config, slow_down: str, last: Path) -> None:
