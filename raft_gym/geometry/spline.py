@@ -61,8 +61,15 @@ def _check_count(value, name: str, minimum: int = 2) -> int:
 
 @lru_cache(maxsize=64)
 def _curvature_matrix(num_anchors: int) -> torch.Tensor:
-    """G (N, N) float64 with g = G a: g_i = h² τ''(t_i) / 6 of the natural spline, rows 0 and N−1 zero."""
-    n = num_anchors
+    """G (N, N) float64 with g = G a: g_i = h² τ''(t_i) / 6 of the natural spline, rows 0 and N−1 zero.
+
+    Cached, so always built as a normal tensor (a first call under ``torch.inference_mode()`` would otherwise
+    cache an inference tensor that later autograd calls cannot use)."""
+    with torch.inference_mode(False):
+        return _build_curvature_matrix(num_anchors)
+
+
+def _build_curvature_matrix(n: int) -> torch.Tensor:
     g = torch.zeros(n, n, dtype=torch.float64)
     if n > 2:
         m = n - 2
@@ -93,11 +100,13 @@ def _weights_at(u: torch.Tensor, num_anchors: int) -> torch.Tensor:
 
 @lru_cache(maxsize=128)
 def _grid_weights(num_anchors: int, num_waypoints: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """Cached W_H (H, N) at t_h = h / (H − 1); built in float64, then cast."""
-    steps = torch.arange(num_waypoints, dtype=torch.float64)
-    # u_h = h (N − 1) / (H − 1): an exact integer whenever (H − 1) divides h (N − 1), so anchor rows are unit vectors.
-    u = steps * (num_anchors - 1) / (num_waypoints - 1)
-    return _weights_at(u, num_anchors).to(dtype=dtype, device=device)
+    """Cached W_H (H, N) at t_h = h / (H − 1); built in float64, then cast; a normal tensor even when first
+    built under ``torch.inference_mode()`` (see :func:`_curvature_matrix`)."""
+    with torch.inference_mode(False):
+        steps = torch.arange(num_waypoints, dtype=torch.float64)
+        # u_h = h (N − 1) / (H − 1): an exact integer whenever (H − 1) divides h (N − 1), so anchor rows are unit vectors.
+        u = steps * (num_anchors - 1) / (num_waypoints - 1)
+        return _weights_at(u, num_anchors).to(dtype=dtype, device=device)
 
 
 def spline_weights(num_anchors: int, num_waypoints: int, dtype: torch.dtype = torch.float64,

@@ -186,3 +186,19 @@ def test_cuda_matches_cpu():
     assert torch.allclose(interpolate(a.cuda(), 50).cpu(), interpolate(a, 50), atol=1e-12)
     path = torch.cumsum(torch.randn(4, 50, 7, dtype=torch.float64), 1)
     assert torch.allclose(subsample_arc_length(path.cuda(), 8).cpu(), subsample_arc_length(path, 8), atol=1e-12)
+
+
+def test_caches_first_filled_under_inference_mode_still_serve_autograd():
+    """A planner may call the spline under torch.inference_mode() first; the cached matrices must stay usable."""
+    from raft_gym.geometry import spline
+
+    spline._curvature_matrix.cache_clear()
+    spline._grid_weights.cache_clear()
+    a = torch.randn(7, 3, dtype=torch.float64)
+    with torch.inference_mode():
+        interpolate(a, 20)
+        evaluate(a, torch.tensor([0.3], dtype=torch.float64))
+    anchors = a.clone().requires_grad_(True)
+    t = torch.tensor([0.2, 0.7], dtype=torch.float64, requires_grad=True)
+    (interpolate(anchors, 20).sum() + evaluate(anchors, t).sum()).backward()
+    assert anchors.grad is not None and t.grad is not None and torch.isfinite(t.grad).all()
