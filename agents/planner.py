@@ -272,7 +272,7 @@ class NeurRAFTPlanner:
         return np.stack([r.anchors for r in self.plan(obs)]).astype(np.float32)
 
     # ------------------------------------------------------------------------------------------ pipeline
-    @torch.inference_mode()
+    @torch.no_grad()
     def plan(self, obs: dict) -> list[PlanResult]:
         """One :class:`PlanResult` per problem of the batched observation (module doc)."""
         cfg, dev = self.config, self.device
