@@ -1,11 +1,8 @@
 """benchmarks/bench_data.py on a tiny DemoDataset written here (two shards of 3 and 2 demos), cpu_small only,
 batches of 4 and 2: one row per preset with positive times, samples/s = batch / time, ratio = data / model rate,
 --max-files reading the first shards only, the JSON and the table."""
-import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,18 +13,9 @@ from raft_gym.data import DemoRecord, write_shard
 from raft_gym.robot import JOINT_LIMITS, fk
 from raft_gym.scene.scenes import generate_scene
 
-ROOT = Path(__file__).resolve().parents[2]
 SMALL = ["--presets", "cpu_small", "--batch", "4", "--repeats", "1", "--model-batch", "2", "--model-repeats", "1",
          "--threads", "1"]
 
-
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("bench_data", ROOT / "benchmarks" / "bench_data.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def records(scene_type: str, seeds, rng: np.random.Generator) -> list[DemoRecord]:

@@ -1,10 +1,7 @@
 """benchmarks/bench_env.py at tiny sizes: every row reports positive rates, the clearance timer counts the
 configurations the env scores and restores the kernel, bullet rows above 64 envs can be skipped."""
-import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,16 +10,7 @@ import torch
 import raft_gym.geometry.clearance as clearance
 from raft_gym.envs import PlanningVectorEnv
 
-ROOT = Path(__file__).resolve().parents[2]
 
-
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("bench_env", ROOT / "benchmarks" / "bench_env.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")

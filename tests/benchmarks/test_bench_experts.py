@@ -2,11 +2,8 @@
 ≤ problems, demos/s = solved / seconds, hybrid failures account for the rest, "both" ≤ either), the accepted demos
 have negative SPARC and an EE path no shorter than the start-goal chord; the summary on hand-made rows; JSON and
 the printed table."""
-import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,17 +12,8 @@ import torch
 from raft_gym.problems import sample_problem
 from raft_gym.robot import fk
 
-ROOT = Path(__file__).resolve().parents[2]
 MAX_MISS = 0.05  # HybridExpert default: its demo ends within 5 cm of the planned goal (hindsight goal)
 
-
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("bench_experts", ROOT / "benchmarks" / "bench_experts.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def check_summary(s, problems):

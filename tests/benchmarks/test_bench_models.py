@@ -1,11 +1,8 @@
 """benchmarks/bench_models.py for the cpu_small preset at its smallest (3 repeats, training batch 2): every
 documented row with positive timings, parameter counts and transformer FLOPs equal to hand counts from the
 config (the FLOPs include the attention N² term, so the CPU SDPA registration counts), the JSON and the tables."""
-import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -13,17 +10,8 @@ import torch
 from agents.models import AnchorFlowModel, FlowModelConfig
 from agents.models.transformer import FREQUENCY_DIM
 
-ROOT = Path(__file__).resolve().parents[2]
 ANCHORS = (4, 8, 16, 50)
 
-
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("bench_models", ROOT / "benchmarks" / "bench_models.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")

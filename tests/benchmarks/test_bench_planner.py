@@ -1,11 +1,8 @@
 """benchmarks/bench_planner.py at its smallest (cpu_small, 1 problem × 1 repeat): a wall and a CPU row with positive
 stage times that add up to at most the whole plan call, candidate counts that fit the regime, the JSON and the
 table; the problems cycle through the scene families and problem types."""
-import importlib.util
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -14,16 +11,7 @@ from agents.planner import STAGES
 from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.scene.scenes import SCENE_TYPES
 
-ROOT = Path(__file__).resolve().parents[2]
 
-
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("bench_planner", ROOT / "benchmarks" / "bench_planner.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def check_rows(rows, preset):
