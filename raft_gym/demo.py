@@ -14,7 +14,6 @@ import time
 import numpy as np
 import torch
 
-from raft_gym import robot
 from raft_gym.geometry.clearance import config_clearance, min_clearance, scene_collision
 from raft_gym.geometry.spline import interpolate
 from raft_gym.problems import sample_problem
