@@ -22,6 +22,10 @@ Per problem of a batched env observation (paper §"Anchor-Level Flow Matching", 
 5. **Filter** (no privileged geometry: :class:`raft_gym.geometry.reconstruct.PointCloudGeometry` of the observed
    obstacle points only): a candidate is *feasible* when its dense trajectory stays within the published joint
    limits, is free of the cloud (collision spheres vs points, ``margin``, ``densify``) and of self collision.
+   "Free of the cloud" is relative to its own endpoints: its clearance may not drop below min(0, clearance at
+   q_start, clearance at its goal) — the given start (and an IK goal) can read up to ~2 cm negative against the
+   sampled cloud (9 of the 60 ``mini`` starts at the 5 mm margin), which would otherwise flag every candidate;
+   depth is measured below that floor.
    **Selection** (:func:`select_candidate`): the feasible candidate with the shortest end-effector path (sum of
    right_gripper translations between consecutive waypoints); if none is feasible, the least cloud penetration
    depth among candidates without a known joint-limit / self-collision violation (all candidates if every one
@@ -405,7 +409,9 @@ class NeurRAFTPlanner:
         while start < m:
             idx = order[start:start + chunk]
             start, chunk = start + len(idx), 2 * chunk
-            res = trajectory_collision(geo, traj32[idx], densify=cfg.densify, max_clearance=cfg.max_clearance)
+            ends = configuration_clearance(geo, traj32[idx][:, [0, -1]]).amin(-1)      # the given start / goal
+            res = trajectory_collision(geo, traj32[idx], densify=cfg.densify, max_clearance=cfg.max_clearance,
+                                       floor=ends.clamp(max=0))
             checked[idx] = True
             collision[idx] = res.collides.cpu().numpy()
             depth[idx], clearance[idx] = res.depth.cpu().numpy(), res.min_clearance.cpu().numpy()

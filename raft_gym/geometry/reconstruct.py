@@ -191,9 +191,9 @@ class PointCloudGeometry:
 
 
 class TrajectoryCollision(NamedTuple):
-    """Per trajectory (M,): ``collides`` bool (min_clearance < 0), ``depth`` = max(0, −min_clearance) m (how far
-    the deepest sphere reaches into the cloud, incl. the margin), ``min_clearance`` m (capped at max_clearance
-    when one was given)."""
+    """Per trajectory (M,): ``collides`` bool (min_clearance < floor), ``depth`` = max(0, floor − min_clearance) m
+    (how far the deepest sphere reaches into the cloud beyond the tolerated floor, incl. the margin; floor = 0
+    unless given), ``min_clearance`` m (capped at max_clearance when one was given)."""
 
     collides: torch.Tensor
     depth: torch.Tensor
@@ -227,13 +227,25 @@ def configuration_clearance(geometry: PointCloudGeometry, q: torch.Tensor, spher
 
 def trajectory_collision(geometry: PointCloudGeometry, trajectories: torch.Tensor,
                          spheres: SphereModel | None = None, densify: int = 1,
-                         max_clearance: float | None = None) -> TrajectoryCollision:
+                         max_clearance: float | None = None, floor: torch.Tensor | None = None
+                         ) -> TrajectoryCollision:
     """Collision of trajectories (M, H, 7) (rad) with the cloud geometry (module doc): checks every waypoint
     (plus ``densify`` − 1 linear sub-steps per interval) with the robot's non-base collision spheres. With
-    ``max_clearance`` the clearance is only resolved up to that value (flags and depth stay exact)."""
+    ``max_clearance`` the clearance is only resolved up to that value (flags and depth stay exact).
+
+    ``floor`` (M,) ≤ 0, optional: the clearance each trajectory may go down to without counting as a collision —
+    e.g. min(0, clearance at its two given endpoints), since a start or goal configuration that the problem
+    declares free can read slightly negative against a sampled cloud (the spheres over-cover the robot); without
+    it every path from such a start would be flagged."""
     check_q(trajectories, "trajectories")
     if trajectories.ndim != 3 or trajectories.shape[1] < 1:
         raise ValueError(f"trajectories must have shape (M, H, 7) with H >= 1, got {tuple(trajectories.shape)}")
     dense = densify_trajectories(trajectories, densify)
     clearance = configuration_clearance(geometry, dense, spheres, max_clearance).amin(-1)   # (M,)
-    return TrajectoryCollision(clearance < 0, (-clearance).clamp(min=0), clearance)
+    if floor is None:
+        floor = torch.zeros_like(clearance)
+    elif tuple(floor.shape) != tuple(clearance.shape) or not bool((floor <= 0).all()):
+        raise ValueError(f"floor must be a ({len(clearance)},) tensor of values <= 0, got "
+                         f"{tuple(getattr(floor, 'shape', ()))}")
+    floor = floor.to(clearance)
+    return TrajectoryCollision(clearance < floor, (floor - clearance).clamp(min=0), clearance)

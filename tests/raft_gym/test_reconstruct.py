@@ -169,3 +169,24 @@ def test_bad_input_raises():
         trajectory_collision(geo, JOINT_LIMITS.mean(1)[None, None].repeat(1, 2, 1), densify=0)
     with pytest.raises(ValueError, match="geometry"):
         configuration_clearance(object(), NEUTRAL[None])
+
+
+
+def test_floor_tolerates_the_start_reading_but_not_a_deeper_dip():
+    """With a floor = the clearance a trajectory may reach (its endpoints' reading), a path whose minimum is at the
+    floor is free; one dipping below it is flagged with depth measured below the floor; floors must be <= 0."""
+    board = [Cuboid([0.3, 0.0, 0.45], [0.01, 1.2, 1.2])]
+    geo = PointCloudGeometry(dense_cloud(board, 20000))
+    q0 = NEUTRAL.double().clone()
+    q0[0] = -1.2
+    sweep = _sweep(q0, 0, -1.2, 1.2, 41)[None]                       # crosses the board mid-way
+    lowest = float(configuration_clearance(geo, sweep[0]).min())
+    assert lowest < -0.02                                            # the sweep goes deep into the board
+    plain = trajectory_collision(geo, sweep)
+    assert plain.collides[0] and float(plain.depth[0]) == pytest.approx(-lowest)
+    shallow = trajectory_collision(geo, sweep, floor=torch.tensor([-0.01], dtype=torch.float64))
+    assert shallow.collides[0] and float(shallow.depth[0]) == pytest.approx(-0.01 - lowest)
+    tolerant = trajectory_collision(geo, sweep, floor=torch.tensor([lowest - 1e-9], dtype=torch.float64))
+    assert not tolerant.collides[0] and float(tolerant.depth[0]) == 0
+    with pytest.raises(ValueError, match="floor"):
+        trajectory_collision(geo, sweep, floor=torch.tensor([0.01], dtype=torch.float64))
