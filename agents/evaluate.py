@@ -37,6 +37,8 @@ the true q_start) and the scored ``trajectory`` (50, 7). Feasibility (the paper:
   gets ``num_candidates``, ``num_feasible_candidates``, ``chosen``, ``chosen_feasible`` and, when the plan
   carries its own per-candidate ``feasible`` flags (the planner's observed-cloud filter),
   ``chosen_filter_feasible``;
+* a planner plan without any IK goal (``ik_found`` False: its candidates loop back to q_start) counts as one
+  infeasible candidate, with ``plan_found`` False;
 * a dense reference plan is its own one candidate (feasible ⇔ a plan was found and has no violation);
 * otherwise :func:`raft_gym.metrics.summarize` counts the record as one candidate.
 
@@ -187,7 +189,10 @@ def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, v
     if "total" in timings:
         out["time"] = float(timings["total"])
     candidates = getattr(plan, "candidates", None)
-    if candidates is not None:
+    if candidates is not None and getattr(plan, "ik_found", True) is False:
+        # no IK goal: the planner's candidates loop back to q_start; the problem counts as one infeasible candidate
+        out.update(plan_found=False, num_candidates=1, num_feasible_candidates=0)
+    elif candidates is not None:
         feasible = score_candidates(_numpy(candidates), problem, verify, verifier, num_waypoints,
                                     device)["feasible"]
         out.update(num_candidates=len(feasible), num_feasible_candidates=int(feasible.sum()))

@@ -265,3 +265,16 @@ def test_planner_regimes_with_a_tiny_random_model(subset, tmp_path):
     assert [5 * k for k in counts["neurraft_Kx1"]] == counts["neurraft_Kx5"]     # same IK goals, 5 samples each
     with h5py.File(tmp_path / "p.h5", "r") as f:
         assert f["anchors"].shape == (12, 6, 7) and f["trajectory"].shape == (12, 50, 7)
+
+
+def test_a_plan_without_ik_goal_counts_as_one_infeasible_candidate():
+    """Its candidates are q_start loops that would score as feasible: they must not inflate feasibility."""
+    from types import SimpleNamespace
+
+    from agents.evaluate import _plan_fields
+
+    loops = np.zeros((10, 8, 7))
+    plan = SimpleNamespace(candidates=loops, chosen=0, feasible=np.ones(10, bool), ik_found=False,
+                           timings={"total": 0.01})
+    out = _plan_fields(plan, None, False, "spheres", None, "cpu", 50)
+    assert out["num_candidates"] == 1 and out["num_feasible_candidates"] == 0 and out["plan_found"] is False
