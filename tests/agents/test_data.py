@@ -6,27 +6,15 @@ import pytest
 import torch
 
 from agents.data import BatchSchedule, DemoDataset, derive_seed, epoch_permutation, resolve_paths
-from raft_gym.data import DemoRecord, write_shard
+from raft_gym.data import write_shard
 from raft_gym.geometry.spline import subsample_arc_length
 from raft_gym.problems import PROBLEM_TYPES
-from raft_gym.robot import JOINT_LIMITS, fk
+from raft_gym.robot import fk
 from raft_gym.robot.points import RobotPointSampler
 from raft_gym.scene.scenes import SCENE_TYPES, generate_scene
 
-LO, HI = JOINT_LIMITS[:, 0].numpy(), JOINT_LIMITS[:, 1].numpy()
+from demo_data import demo_records  # tests/ is on the path (its conftest.py lives there)
 
-
-def demo_records(scene_type: str, seeds, rng: np.random.Generator) -> list[DemoRecord]:
-    """Scenes of ``scene_type`` with paths a + s²(b − a): a non-uniform speed, so arc length ≠ sample index."""
-    out = []
-    for seed in seeds:
-        a, b = rng.uniform(LO * 0.8, HI * 0.8), rng.uniform(LO * 0.8, HI * 0.8)
-        traj = a + np.linspace(0, 1, 50)[:, None] ** 2 * (b - a)
-        out.append(DemoRecord(global_solution=traj, obstacles=generate_scene(scene_type, seed).obstacles,
-                              scene_type=scene_type, problem_type=str(rng.choice(PROBLEM_TYPES[:3])), seed=seed,
-                              q_start=traj[0], goal_pose=fk(torch.as_tensor(traj[-1])).numpy(),
-                              expert="rrtconnect", planning_time=0.1))
-    return out
 
 
 @pytest.fixture(scope="module")

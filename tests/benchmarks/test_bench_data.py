@@ -6,38 +6,23 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
 from agents.models.anchor_flow import FlowModelConfig
-from raft_gym.data import DemoRecord, write_shard
-from raft_gym.robot import JOINT_LIMITS, fk
-from raft_gym.scene.scenes import generate_scene
+from raft_gym.data import write_shard
+
+from demo_data import demo_records
 
 SMALL = ["--presets", "cpu_small", "--batch", "4", "--repeats", "1", "--model-batch", "2", "--model-repeats", "1",
          "--threads", "1"]
 
 
 
-def records(scene_type: str, seeds, rng: np.random.Generator) -> list[DemoRecord]:
-    """Straight joint-space demos between random configurations inside the limits, in generated scenes."""
-    lo, hi = 0.8 * JOINT_LIMITS[:, 0].numpy(), 0.8 * JOINT_LIMITS[:, 1].numpy()
-    out = []
-    for seed in seeds:
-        a, b = rng.uniform(lo, hi), rng.uniform(lo, hi)
-        traj = a + np.linspace(0, 1, 50)[:, None] * (b - a)
-        out.append(DemoRecord(global_solution=traj, obstacles=generate_scene(scene_type, seed).obstacles,
-                              scene_type=scene_type, problem_type="neutral_start", seed=seed, q_start=traj[0],
-                              goal_pose=fk(torch.as_tensor(traj[-1])).numpy(), expert="rrtconnect",
-                              planning_time=0.1))
-    return out
-
-
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
     d = tmp_path_factory.mktemp("demos")
     rng = np.random.default_rng(0)
-    write_shard(d / "shard_00000.h5", records("tabletop", [1, 2, 3], rng))
-    write_shard(d / "shard_00001.h5", records("cubby", [4, 5], rng))
+    write_shard(d / "shard_00000.h5", demo_records("tabletop", [1, 2, 3], rng))
+    write_shard(d / "shard_00001.h5", demo_records("cubby", [4, 5], rng))
     return d
 
 
