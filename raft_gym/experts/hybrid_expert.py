@@ -241,10 +241,12 @@ class HybridExpert(PybulletExpert):
             simplifier.reduceVertices(path)
             simplifier.partialShortcutPath(path)
             simplifier.smoothBSpline(path)
-            path.interpolate(self.num_task_waypoints)
-            poses = np.tile(np.eye(4), (path.getStateCount(), 1, 1))
-            for k, state in enumerate(path.getStates()):
-                p, q = _state_pose(state)
+            path.interpolate(self.num_task_waypoints)  # adds states only: a longer path keeps its count
+            states = path.getStates()
+            keep = np.round(np.linspace(0, len(states) - 1, self.num_task_waypoints)).astype(int)
+            poses = np.tile(np.eye(4), (self.num_task_waypoints, 1, 1))
+            for k, i in enumerate(keep):
+                p, q = _state_pose(states[i])
                 poses[k, :3, 3], poses[k, :3, :3] = p, _quat_to_matrix(*q)
             ss.clear()
         if stats is not None:

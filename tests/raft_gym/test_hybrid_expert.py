@@ -58,6 +58,11 @@ def test_task_space_plan(expert):
                                atol=1e-9)
     clear = GripperChecker([wall]).clearance(poses[:, :3, 3], poses[:, :3, :3])
     assert (clear >= expert.margin - 1e-6 - 1e-9).all()  # waypoints; the straight line would cross the wall
+    few = HybridExpert(num_task_waypoints=4)  # fewer than the smoothed path's states: resampled, not kept
+    short, _ = few.plan_task_space([wall], start, goal, seed=3)
+    assert short.shape == (4, 4, 4)
+    np.testing.assert_array_equal(short[[0, -1]], poses[[0, -1]])
+    few.close()
     again, _ = expert.plan_task_space([wall], start, goal, seed=3)
     np.testing.assert_array_equal(poses, again)
     near = goal.copy()
