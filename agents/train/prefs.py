@@ -7,7 +7,8 @@ For each context c of a strided subset of the training demonstrations (``problem
    ``"planner"`` (default, the paper's "multiple candidate anchor sequences from the pretrained planner" with its
    default pipeline): :meth:`agents.planner.NeurRAFTPlanner.plan` in regime Kx5, i.e. ``samples`` flow samples
    for each of up to ``num_ik`` self-collision-free IK goals of the demo's goal pose (cloud-feasible goals
-   preferred), interior anchors clipped to the joint limits; ``"demo_goal"``: ``samples`` flow samples
+   preferred), interior anchors clipped to the joint limits (a context without any IK goal, ``ik_found`` False,
+   has no candidates and no pair: counted in ``totals["no_ik"]``); ``"demo_goal"``: ``samples`` flow samples
    (:func:`agents.flow.sample_anchors`, clipped the same way) all ending at the demonstration's own goal
    configuration (a fixed number per context, no IK; what the online methods of ``raft-gym finetune`` sample,
    so the equal-budget comparison draws from one candidate distribution).
@@ -266,7 +267,9 @@ def _candidates(cfg: PrefsConfig, c: int, td, model, planner) -> list[torch.Tens
         planner.reset(derive_seed(cfg.seed, c, 3))
         obs = {"points": td["points"].cpu().numpy(), "q_start": td["q_start"].cpu().numpy(),
                "goal_pose": pose7(td["goal_pose"])}
-        return [torch.as_tensor(r.candidates, dtype=torch.float64) for r in planner.plan(obs)]
+        plans = planner.plan(obs)  # a plan without any IK goal loops back to q_start: no candidates
+        return [torch.as_tensor(r.candidates, dtype=torch.float64)[:len(r.candidates) if r.ik_found else 0]
+                for r in plans]
     gen = torch.Generator().manual_seed(derive_seed(cfg.seed, c, 2))
     a = demo_goal_samples(model, td["points"], td["q_start"], td["anchors"][:, -1], cfg.samples, cfg.num_steps, gen)
     return list(a.cpu().double().reshape(len(td), cfg.samples, *a.shape[1:]))
@@ -278,14 +281,20 @@ def _process_chunk(cfg, c, idx, dataset, problems, model, planner, scorer) -> tu
     cands = _candidates(cfg, c, td, model, planner)
     counts = np.array([len(x) for x in cands])
     owner = np.repeat(np.arange(len(idx)), counts)
-    info = scorer.score(torch.cat(cands), problems.get(idx[owner]))
-    reward, ok, success = info["min_clearance"].astype(np.float64), feasible(info), info["success"]
+    if counts.sum():
+        info = scorer.score(torch.cat(cands), problems.get(idx[owner]))
+        reward, ok, success = info["min_clearance"].astype(np.float64), feasible(info), info["success"]
     n = cands[0].shape[1]
     pairs = {"index": [], "winner": [], "loser": [], "winner_reward": [], "loser_reward": []}
     ctx = {"context_index": idx, "num_candidates": counts, "best": [], "worst": [], "num_free": [],
            "num_feasible": [], "num_success": []}
     lo = 0
     for b, m in enumerate(counts):
+        if m == 0:  # no IK goal: no candidates, no pair
+            for k, v in (("best", np.nan), ("worst", np.nan), ("num_free", 0), ("num_feasible", 0),
+                         ("num_success", 0)):
+                ctx[k].append(v)
+            continue
         r = reward[lo:lo + m]
         w, l, _, keep = select_pair(r, cfg.margin)
         ctx["best"].append(r[w])
@@ -347,7 +356,7 @@ def build_preferences(cfg: PrefsConfig, progress: bool = False) -> dict:
     problems, scorer = DatasetProblems(dataset), RewardScorer(cfg.verify, cfg.num_waypoints, device)
     num_chunks = -(-len(contexts) // cfg.chunk)
     totals = {"contexts": 0, "pairs": 0, "reward_evals": 0, "dropped_small_gap": 0,
-              "regimes": {"some_free": 0, "none_free": 0, "all_free": 0}, "feasible_candidates": 0,
+              "no_ik": 0, "regimes": {"some_free": 0, "none_free": 0, "all_free": 0}, "feasible_candidates": 0,
               "success_candidates": 0}
     try:
         for c in tqdm(range(num_chunks), desc="prefs", unit="chunk", disable=not progress):
@@ -364,11 +373,13 @@ def build_preferences(cfg: PrefsConfig, progress: bool = False) -> dict:
                 evals = meta["reward_evals"]
                 _write_h5_atomic(path, arrays, {"format": FORMAT_NAME, "version": FORMAT_VERSION, "chunk": c,
                                                 "settings": settings_json, "reward_evals": evals})
-            num_free, m = arrays["num_free"], arrays["num_candidates"]
+            num_free, m = arrays["num_free"][arrays["num_candidates"] > 0], arrays["num_candidates"]
             totals["contexts"] += len(m)
+            totals["no_ik"] += int((m == 0).sum())
             totals["pairs"] += len(arrays["index"])
             totals["reward_evals"] += evals
-            totals["dropped_small_gap"] += len(m) - len(arrays["index"])
+            totals["dropped_small_gap"] += int((m > 0).sum()) - len(arrays["index"])
+            m = m[m > 0]
             totals["regimes"]["all_free"] += int((num_free == m).sum())
             totals["regimes"]["none_free"] += int((num_free == 0).sum())
             totals["regimes"]["some_free"] += int(((num_free > 0) & (num_free < m)).sum())

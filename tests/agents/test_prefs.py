@@ -146,6 +146,25 @@ def test_planner_source_candidates_reach_the_goal(world):
             assert np.linalg.norm(err) < 1e-3
 
 
+def test_planner_contexts_without_ik_give_no_pair(world, monkeypatch):
+    """A plan that found no IK goal (its candidates only loop back to q_start) is neither scored nor paired."""
+    from agents.planner import NeurRAFTPlanner
+
+    plan = NeurRAFTPlanner.plan
+
+    def first_without_ik(self, obs, *args, **kwargs):
+        results = plan(self, obs, *args, **kwargs)
+        results[0].ik_found = False
+        return results
+
+    monkeypatch.setattr(NeurRAFTPlanner, "plan", first_without_ik)
+    manifest = build_preferences(prefs_cfg(world, "noik", source="planner", samples=2, num_ik=2, limit=2, chunk=2))
+    t = manifest["totals"]
+    assert t["contexts"] == 2 and t["no_ik"] == 1 and sum(t["regimes"].values()) == 1
+    assert 2 <= t["reward_evals"] <= 4 and t["pairs"] + t["dropped_small_gap"] == 1   # context 1 only
+    assert PreferencePairs(world["dir"] / "noik").index.tolist() in ([], [1])
+
+
 def test_stored_pairs_recompute_the_same_dpo_loss(world):
     build_preferences(prefs_cfg(world, "p0"))
     pairs = PreferencePairs(world["dir"] / "p0")
