@@ -10,9 +10,10 @@ metric M_i of a task map x_i(q) with Jacobian J_i) into one joint acceleration, 
   ẋ_ref = e · min(k, v_max / ‖e‖) per part (position e_p = p* − p, orientation e_r = log(R* Rᵀ)), tracked as
   a = c (ẋ_ref − ẋ) with c = 4k (critically damped near the target); metric diag(w_p I, w_r I), raised by
   ``goal_boost`` · exp(−‖e_p‖ / ``goal_radius``) on the final target so that it wins against repulsion there;
-* **obstacle repulsion**, one 1-D task per collision sphere: x_i = d_i(q) = sdf(c_i(q)) − r_i, J_i = ∇sdf(c_i)ᵀ
-  ∂c_i/∂q (central differences of the scene SDF at the centre, the sphere's geometric Jacobian),
-  a_i = k_rep exp(−d_i / ℓ) − c_rep ḋ_i, metric w_rep (1 − d_i / d_inf)₊² / max(d_i, d_floor);
+* **obstacle repulsion**, one 1-D task per collision sphere: x_i = d_i(q) − m with d_i = sdf(c_i(q)) − r_i and
+  a safety margin m = ``scene_margin`` (the spheres follow the meshes only to ≈ 1 cm), J_i = ∇sdf(c_i)ᵀ ∂c_i/∂q
+  (central differences of the scene SDF at the centre, the sphere's geometric Jacobian),
+  a_i = k_rep exp(−x_i / ℓ) − c_rep ẋ_i, metric w_rep (1 − x_i / d_inf)₊² / max(x_i, d_floor);
 * **self-collision repulsion**, the same law on the ``self_pairs`` closest non-adjacent sphere pairs
   (x = ‖c_i − c_j‖ − r_i − r_j, J = n̂ᵀ (∂c_i/∂q − ∂c_j/∂q));
 * **joint-limit barrier**, the same law on x = q_j − lo_j and hi_j − q_j (real limits shrunk by ``limit_margin``);
@@ -28,6 +29,12 @@ it); on the last waypoint the controller runs until the gripper is within ``goal
 ``orientation_tolerance`` rad of it and the joints have slowed below ``settle_speed`` rad/s, or
 ``final_timeout`` s have passed. Every problem of a batch runs at once; finished ones are frozen.
 Deterministic: no random numbers.
+
+Default gains: tuned on 84 sampled problems (seeds 100–102 and 200–203 of every family and type; never the
+bench's seeds 0–1) for the hybrid expert's solve rate, 61 % → 90 %: stronger and wider repulsion
+(k_rep 2 → 10, ℓ 0.01 → 0.02, w_rep 0.01 → 0.05, d_inf 0.05 → 0.1), a 2 cm scene margin (pybullet contacts
+at positive sphere clearance were the commonest failure) and a 5× stronger posture / damping term λ (stalls at
+joint limits were the next). docs/RESULTS.md has the sweep.
 """
 from __future__ import annotations
 
@@ -105,11 +112,12 @@ class FabricController:
                  gain: float = 5.0, max_speed: float = 0.5, max_angular_speed: float = 1.0,
                  position_weight: float = 1.0, orientation_weight: float = 0.1, goal_boost: float = 30.0,
                  goal_radius: float = 0.05,
-                 repulsion_gain: float = 2.0, repulsion_length: float = 0.01, repulsion_damping: float = 20.0,
-                 repulsion_weight: float = 0.01, influence: float = 0.05, floor: float = 0.002,
+                 repulsion_gain: float = 10.0, repulsion_length: float = 0.02, repulsion_damping: float = 20.0,
+                 repulsion_weight: float = 0.05, influence: float = 0.1, floor: float = 0.002,
+                 scene_margin: float = 0.02,
                  self_pairs: int = 8, self_influence: float = 0.04,
                  limit_margin: float = 0.02, limit_influence: float = 0.15, limit_gain: float = 5.0,
-                 damping: float = 2.0, regularization: float = 0.02, posture_gain: float = 1.0,
+                 damping: float = 2.0, regularization: float = 0.1, posture_gain: float = 1.0,
                  limit_weight: float = 0.1, speed_fraction: float = 0.9,
                  spheres: SphereModel | None = None):
         values = dict(locals())
@@ -121,7 +129,7 @@ class FabricController:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         for name in ("orientation_weight", "goal_boost", "repulsion_gain", "repulsion_damping", "repulsion_weight",
-                     "limit_margin", "limit_gain", "limit_weight", "damping", "posture_gain"):
+                     "limit_margin", "limit_gain", "limit_weight", "damping", "posture_gain", "scene_margin"):
             v = values[name]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -206,7 +214,7 @@ class FabricController:
         dist = sdf[:, 0] - radii[non_base]
         jac = (grad[..., None, :] @ cjac[:, non_base])[..., 0, :]  # (B, S, 7)
         rate = (jac * qd[:, None]).sum(-1)
-        acc, metric = _barrier(dist, rate, self.repulsion_gain, self.repulsion_length, self.repulsion_damping,
+        acc, metric = _barrier(dist - self.scene_margin, rate, self.repulsion_gain, self.repulsion_length, self.repulsion_damping,
                                self.repulsion_weight, self.influence, self.floor)
         return dist, acc, metric, jac
 

@@ -114,6 +114,9 @@ def test_keeps_clear_of_an_obstacle_and_is_deterministic(controller):
     clear_with = config_clearance(runs[0].paths[0], prims, spheres=controller.spheres).min()
     clear_free = config_clearance(free.paths[0], prims, spheres=controller.spheres).min()
     assert clear_with > 0 and clear_with > clear_free
+    # a wider scene margin keeps the spheres farther off
+    wide = FabricController(scene_margin=0.05).track(q0, wp[None], [box])
+    assert config_clearance(wide.paths[0], prims, spheres=controller.spheres).min() > clear_with + 0.01
 
 
 def test_float32_and_bad_input(controller):
