@@ -62,6 +62,19 @@ def test_summary_of_hand_made_rows(bench):
     assert (none["solved"], none["solve_rate"], none["demos_per_s"], none["joint_sparc"]) == (0, 0.0, 0.0, None)
 
 
-def test_unknown_family_rejected(bench):
+def test_unknown_family_and_bad_controller_rejected(bench, capsys):
     with pytest.raises(SystemExit):
         bench.main(["--families", "kitchen"])
+    for bad, message in (("[1]", "JSON object"), ("{\"gain\": -1}", "gain"), ("{\"speed\": 1}", "speed")):
+        with pytest.raises(SystemExit):
+            bench.main(["--controller", bad])
+        assert message in capsys.readouterr().err
+
+
+def test_hybrid_only_with_controller_settings(bench, capsys):
+    results = bench.main(["--per-type", "1", "--families", "tabletop", "--problem-types", "neutral_start",
+                          "--hybrid-only", "--controller", '{"scene_margin": 0.0}'])
+    assert list(results["tabletop"]) == ["hybrid"]
+    check_summary(results["tabletop"]["hybrid"], 1)
+    printed = capsys.readouterr().out
+    assert "global" not in printed.split("\n", 1)[1] and "both solved" not in printed
