@@ -184,6 +184,52 @@ def test_full_split_when_built(name, mini):
             assert large[:len(small)] == small
 
 
+PAPER_CLASSES = ("global_solvable", "hybrid_solvable", "both_solvable")
+
+
+def _built_paper_splits() -> dict:
+    """name → problems of every bundled split built under a paper-class definition."""
+    return {name: load_split(name) for name in available_splits()
+            if split_info(name).get("definition") in PAPER_CLASSES}
+
+
+def test_bundled_paper_splits_follow_their_definitions_and_are_disjoint():
+    """Bundled paper-class splits (the *_mini ones first): counts, thirds of types, the stored problem as the
+    definition says (revised to an in-limits, self-collision-free reached configuration for hybrid / both,
+    as sampled for global_solvable), the env loads them by name, and no problem is in two classes."""
+    from raft_gym.robot import JOINT_LIMITS
+    from raft_gym.robot.spheres import self_collision
+
+    built = _built_paper_splits()
+    if not built:
+        pytest.skip("no paper-class split is built (raft-gym make-split both_solvable_mini)")
+    owner = {}
+    lim = JOINT_LIMITS.numpy()
+    for name, problems in built.items():
+        definition = split_info(name)["definition"]
+        counts = MINI_COUNTS if name.endswith("_mini") else FULL_COUNTS
+        assert Counter(p.scene_type for p in problems) == Counter(counts)
+        kinds = Counter((p.scene_type, p.problem_type) for p in problems)
+        for family, n in counts.items():
+            assert {t: kinds[family, t] for t in PROBLEM_TYPES} == type_counts(n)
+        for p in problems:
+            sampled = sample_problem(p.scene_type, p.problem_type, p.seed)
+            np.testing.assert_array_equal(p.q_start, sampled.q_start)
+            if definition == "global_solvable":
+                assert p == sampled
+            else:
+                assert "hindsight" in p.info and p.info["hindsight"]["position_shift"] < 0.05
+                np.testing.assert_allclose(p.goal_pose, fk(torch.as_tensor(p.q_goal)).numpy(), atol=1e-12)
+                assert ((p.q_goal >= lim[:, 0]) & (p.q_goal <= lim[:, 1])).all()
+                assert not bool(self_collision(torch.as_tensor(p.q_goal)))
+            key = (p.scene_type, p.problem_type, p.seed)
+            assert owner.setdefault(key, definition) == definition, (key, owner[key], definition)
+        env = gym.make("RaftGym/FrankaPlanning-v0", split=name, verify="spheres")
+        env.reset(seed=0)
+        assert env.unwrapped.problem == problems[0]
+        env.close()
+
+
 # ---------------------------------------------------------------------------------------------- paper splits
 def _outcome(seed: int) -> int:
     """Scripted classification of a problem seed: 0 global only, 1 hybrid only, 2 both, 3 neither."""
