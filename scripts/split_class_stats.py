@@ -1,0 +1,90 @@
+"""Class fractions and build-cost estimates from a paper-split classification log (``make-split --work-dir``).
+
+    .venv/bin/python scripts/split_class_stats.py data/splits_work [--markdown]
+
+Reads every ``split-classes-*.jsonl`` in the work dir (one line per classified problem: key = (family, type,
+seed), class, seconds of CPU) and prints, per scene family and problem type, how many problems fell in each
+class of :data:`raft_gym.data.splits.CLASSES`, the hybrid expert's success rate (hybrid_solvable +
+both_solvable), the mean CPU seconds per classified problem, and for every paper split the CPU hours a full
+build (FULL_COUNTS, thirds of types) would still need from scratch: Σ over (family, type) of slots / fraction ×
+CPU s per problem (∞ where the class was never seen).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections import Counter, defaultdict
+from pathlib import Path
+
+from raft_gym.data.splits import FULL_COUNTS, type_counts
+from raft_gym.problems import PROBLEM_TYPES
+
+PAPER = ("global_solvable", "hybrid_solvable", "both_solvable")
+
+
+def read_log(work_dir: Path) -> list[dict]:
+    files = sorted(work_dir.glob("split-classes-*.jsonl"))
+    if not files:
+        raise SystemExit(f"{work_dir}: no split-classes-*.jsonl (a make-split --work-dir of a paper split)")
+    rows = []
+    for f in files:
+        for n, line in enumerate(f.read_text().splitlines(), 1):
+            if line.strip():
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError as err:
+                    raise SystemExit(f"{f}:{n}: not a JSON line ({err})") from None
+    return rows
+
+
+def stats(rows: list[dict]) -> dict:
+    """{(family, type): {"classes": Counter, "n": int, "cpu_s": mean}} and per-split CPU-hour estimates."""
+    groups: dict = defaultdict(lambda: {"classes": Counter(), "seconds": 0.0})
+    for r in rows:
+        if r["class"] == "unsampled":
+            continue
+        g = groups[tuple(r["key"][:2])]
+        g["classes"][r["class"]] += 1
+        g["seconds"] += r["seconds"]
+    for g in groups.values():
+        g["n"] = sum(g["classes"].values())
+        g["cpu_s"] = g["seconds"] / g["n"]
+    hours = {}
+    for split in PAPER:
+        total = 0.0
+        for family, n in FULL_COUNTS.items():
+            for kind, slots in type_counts(n).items():
+                g = groups.get((family, kind))
+                frac = g["classes"][split] / g["n"] if g else 0.0
+                total += math.inf if frac == 0 else slots / frac * g["cpu_s"]
+        hours[split] = total / 3600
+    return {"groups": dict(groups), "hours": hours}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("work_dir", type=Path)
+    args = parser.parse_args(argv)
+    out = stats(read_log(args.work_dir))
+    print("| family | type | classified | global_solvable | hybrid_solvable | both_solvable | neither "
+          "| hybrid success | CPU s / problem |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for family in FULL_COUNTS:
+        for kind in PROBLEM_TYPES:
+            g = out["groups"].get((family, kind))
+            if g is None:
+                continue
+            c, n = g["classes"], g["n"]
+            hyb = (c["hybrid_solvable"] + c["both_solvable"]) / n
+            cells = " | ".join(f"{c[k]} ({100 * c[k] / n:.0f} %)" for k in (*PAPER, "neither"))
+            print(f"| {family} | {kind} | {n} | {cells} | {100 * hyb:.0f} % | {g['cpu_s']:.2f} |")
+    print()
+    for split, h in out["hours"].items():
+        print(f"{split}: a full build from scratch ≈ {h:.1f} CPU h" if math.isfinite(h) else
+              f"{split}: some (family, type) never gave this class: not estimable (infinite at these fractions)")
+    return out
+
+
+if __name__ == "__main__":
+    main()
