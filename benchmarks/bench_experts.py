@@ -9,8 +9,7 @@ those of ``--families`` / ``--problem-types``).
 Global expert: ``GlobalExpert()`` defaults, one problem at a time (skipped with ``--hybrid-only``). Hybrid expert:
 ``HybridExpert()`` defaults with a ``FabricController(**CONTROLLER)`` (``--controller``: a JSON object of its
 keyword arguments, default none), all problems of a family in one ``solve_batch`` (the controller runs them at
-once). demos/s = accepted demos / wall
-seconds of the expert calls (one torch thread, problem sampling excluded). Smoothness and length of the accepted
+once). demos/s = accepted demos / wall seconds of the expert calls (one torch thread, problem sampling excluded). Smoothness and length of the accepted
 demos, scored by ``BulletVerifier.evaluate`` (dt = 0.08 s as the benchmark): joint and EE SPARC (more negative =
 less smooth), EE path length (m); the hybrid demo against its reached pose (hindsight goal), the global one
 against the problem's goal.

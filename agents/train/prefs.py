@@ -373,13 +373,14 @@ def build_preferences(cfg: PrefsConfig, progress: bool = False) -> dict:
                 evals = meta["reward_evals"]
                 _write_h5_atomic(path, arrays, {"format": FORMAT_NAME, "version": FORMAT_VERSION, "chunk": c,
                                                 "settings": settings_json, "reward_evals": evals})
-            num_free, m = arrays["num_free"][arrays["num_candidates"] > 0], arrays["num_candidates"]
+            m = arrays["num_candidates"]
+            scored = m > 0  # contexts with an IK goal
             totals["contexts"] += len(m)
-            totals["no_ik"] += int((m == 0).sum())
+            totals["no_ik"] += int((~scored).sum())
             totals["pairs"] += len(arrays["index"])
             totals["reward_evals"] += evals
-            totals["dropped_small_gap"] += int((m > 0).sum()) - len(arrays["index"])
-            m = m[m > 0]
+            totals["dropped_small_gap"] += int(scored.sum()) - len(arrays["index"])
+            num_free, m = arrays["num_free"][scored], m[scored]
             totals["regimes"]["all_free"] += int((num_free == m).sum())
             totals["regimes"]["none_free"] += int((num_free == 0).sum())
             totals["regimes"]["some_free"] += int(((num_free > 0) & (num_free < m)).sum())
