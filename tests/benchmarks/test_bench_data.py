@@ -16,7 +16,6 @@ SMALL = ["--presets", "cpu_small", "--batch", "4", "--repeats", "1", "--model-ba
          "--threads", "1"]
 
 
-
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
     d = tmp_path_factory.mktemp("demos")

@@ -11,8 +11,6 @@ import raft_gym.geometry.clearance as clearance
 from raft_gym.envs import PlanningVectorEnv
 
 
-
-
 @pytest.fixture(scope="module")
 def problems(bench, tmp_path_factory):
     return bench.problems_file(tmp_path_factory.mktemp("bench") / "problems.json", 4, 0)

@@ -15,7 +15,6 @@ from raft_gym.robot import fk
 MAX_MISS = 0.05  # HybridExpert default: its demo ends within 5 cm of the planned goal (hindsight goal)
 
 
-
 def check_summary(s, problems):
     assert s["problems"] == problems and 0 <= s["solved"] <= problems
     assert s["solve_rate"] == pytest.approx(s["solved"] / problems)

@@ -13,7 +13,6 @@ from agents.models.transformer import FREQUENCY_DIM
 ANCHORS = (4, 8, 16, 50)
 
 
-
 @pytest.fixture(scope="module")
 def run(bench, tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "models.json"

@@ -12,8 +12,6 @@ from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.scene.scenes import SCENE_TYPES
 
 
-
-
 def check_rows(rows, preset):
     assert [(r["preset"], r["clock"]) for r in rows] == [(preset, "wall"), (preset, "cpu")]
     for r in rows:

@@ -22,7 +22,8 @@ from raft_gym.data.splits import (DEFAULT_EXPERT, FULL_COUNTS, MINI_COUNTS, RECI
 from raft_gym.experts.global_expert import GlobalExpert
 from raft_gym.envs.common import BUNDLED_SPLITS, EnvConfig, resolve_split
 from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, sample_problem
-from raft_gym.robot import fk
+from raft_gym.robot import JOINT_LIMITS, fk
+from raft_gym.robot.spheres import self_collision
 from raft_gym.scene.scenes import SCENE_TYPES, primitive_to_dict
 
 
@@ -197,9 +198,6 @@ def test_bundled_paper_splits_follow_their_definitions_and_are_disjoint():
     """Bundled paper-class splits (the *_mini ones first): counts, thirds of types, the stored problem as the
     definition says (revised to an in-limits, self-collision-free reached configuration for hybrid / both,
     as sampled for global_solvable), the env loads them by name, and no problem is in two classes."""
-    from raft_gym.robot import JOINT_LIMITS
-    from raft_gym.robot.spheres import self_collision
-
     built = _built_paper_splits()
     if not built:
         pytest.skip("no paper-class split is built (raft-gym make-split both_solvable_mini)")
