@@ -11,7 +11,9 @@ the checkpoint's N anchors. The references (``--references``) plan dense paths:
   :class:`agents.pointcloud_agent.PointCloudOMPLAgent` (OMPL on the geometry reconstructed from the observed
   points, ``--time-limit`` 1 s per problem);
 * ``expert`` — PRIVILEGED: :class:`DenseExpertAgent`, the global expert on the TRUE scene (and the sampler's
-  goal configuration where the problem has one), its pybullet-verified 50 waypoints.
+  goal configuration where the problem has one), its pybullet-verified 50 waypoints;
+* ``hybrid_expert`` — PRIVILEGED: :class:`DenseHybridAgent`, the hybrid expert (task-space plan + reactive
+  controller) on the TRUE scene, to the goal pose, its verified 50 waypoints (the paper's "Hybrid Planner" row).
 
 Dense paths act through an env with ``num_anchors = num_waypoints = 50``: the spline then reproduces the 50
 waypoints bit-exactly, so the env scores exactly the planner's path (:mod:`agents.pointcloud_agent`). A failed
@@ -83,12 +85,20 @@ __all__ = ["REGIMES", "REFERENCES", "DenseExpertAgent", "split_problems", "score
            "summarize_records", "to_markdown", "to_json", "save_h5", "build_parser", "main"]
 
 REGIMES = ("1x1", "Kx1", "1x5", "Kx5")
-REFERENCES = ("pointcloud_ompl", "expert")
+REFERENCES = ("pointcloud_ompl", "expert", "hybrid_expert")
+DEFAULT_REFERENCES = ("pointcloud_ompl", "expert")
 FORMAT, VERSION = "raft_gym.evaluation", 1
 H5_FORMAT = "raft_gym.evaluation_rows"
 
 
-class DenseExpertAgent(PrivilegedAgent):
+class _DenseReference(PrivilegedAgent):
+    """A privileged planner of dense paths: ``plan`` → DensePlans, ``predict_action`` their anchors."""
+
+    def predict_action(self, obs: dict, problems: list[PlanningProblem] | None = None) -> np.ndarray:
+        return np.stack([p.anchors for p in self.plan(obs, problems)])
+
+
+class DenseExpertAgent(_DenseReference):
     """PRIVILEGED reference: :class:`raft_gym.experts.GlobalExpert` on the TRUE scene (RRTConnect, its verified
     trajectory of 50 waypoints, the sampler's ``q_goal`` when the problem has one, else collision-free IK on the
     true scene). Unlike :class:`agents.baselines.ExpertAgent` (the expert as an 8-anchor sequence with a
@@ -116,8 +126,32 @@ class DenseExpertAgent(PrivilegedAgent):
                                   "total": time.perf_counter() - t}, result.reason))
         return out
 
-    def predict_action(self, obs: dict, problems: list[PlanningProblem] | None = None) -> np.ndarray:
-        return np.stack([p.anchors for p in self.plan(obs, problems)])
+
+class DenseHybridAgent(_DenseReference):
+    """PRIVILEGED reference: :class:`raft_gym.experts.HybridExpert` on the TRUE scene (task-space plan to the
+    goal pose within ``time_limit`` s, tracked by the batched reactive controller, retimed and verified: its
+    50 waypoints; a rejected demo is the no-motion plan). One batched ``solve_batch`` call per observation
+    batch; a plan's ``total`` time is the batch's wall time / batch size."""
+
+    name = "hybrid_expert"
+
+    def __init__(self, num_anchors: int = DENSE_WAYPOINTS, seed: int = 0, env=None, planner: str = "rrtconnect",
+                 time_limit: float = 5.0, device: str | torch.device = "cpu"):
+        super().__init__(num_anchors, seed, env)
+        from raft_gym.experts import HybridExpert
+
+        self.expert = HybridExpert(planner=planner, time_limit=time_limit, seed=seed, device=device,
+                                   num_waypoints=DENSE_WAYPOINTS)
+
+    def plan(self, obs: dict, problems: list[PlanningProblem] | None = None) -> list[DensePlan]:
+        q_start = _batched(obs, "q_start", 7)
+        problems = self._problems(problems, q_start)
+        t = time.perf_counter()
+        results = self.expert.solve_batch(problems, [int(self.rng.integers(2**31)) for _ in problems])
+        share = (time.perf_counter() - t) / len(problems)
+        return [DensePlan(dense_action(r.trajectory if r.success else None, q_start[b], self.num_anchors),
+                          bool(r.success), {**{k: float(v) for k, v in r.timings.items()}, "total": share}, r.reason)
+                for b, r in enumerate(results)]
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
@@ -409,7 +443,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--checkpoint", help="NeurRAFT checkpoint; without it only the references run")
     parser.add_argument("--split", default="mini", help="bundled split name or problems file")
     parser.add_argument("--regimes", default=",".join(REGIMES), help="planner regimes (goals x samples)")
-    parser.add_argument("--references", default=",".join(REFERENCES), help="reference planners, or 'none'")
+    parser.add_argument("--references", default=",".join(DEFAULT_REFERENCES),
+                        help=f"reference planners ({', '.join(REFERENCES)}), or 'none'")
     parser.add_argument("--num-problems", type=int,
                         help="evaluate the split's first N problems (None: all; bundled splits are ordered by family)")
     parser.add_argument("--json", help="write the metrics and per-problem records as JSON")
@@ -423,6 +458,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the env's success check (and the candidates' feasibility check)")
     parser.add_argument("--time-limit", type=float, default=1.0, help="pointcloud_ompl: OMPL seconds per problem")
     parser.add_argument("--expert-time-limit", type=float, default=2.0, help="expert: OMPL seconds per problem")
+    parser.add_argument("--hybrid-time-limit", type=float, default=5.0,
+                        help="hybrid_expert: task-space OMPL seconds per problem")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
@@ -450,8 +487,10 @@ def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | Non
     for ref in _names(args.references, REFERENCES, "--references", parser):
         if ref == "pointcloud_ompl":
             agents[ref] = PointCloudOMPLAgent(seed=args.seed, time_limit=args.time_limit, device=args.device)
-        else:
+        elif ref == "expert":
             agents[ref] = DenseExpertAgent(seed=args.seed, time_limit=args.expert_time_limit, device=args.device)
+        else:
+            agents[ref] = DenseHybridAgent(seed=args.seed, time_limit=args.hybrid_time_limit, device=args.device)
     if not agents:
         parser.error("nothing to evaluate: give --checkpoint and/or --references")
     return agents

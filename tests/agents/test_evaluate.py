@@ -12,8 +12,8 @@ import torch
 
 from agents.baselines import RandomAnchorAgent, StraightLineIKAgent
 from agents.pointcloud_agent import PointCloudOMPLAgent
-from agents.evaluate import (evaluate, main, save_h5, score_candidates, split_problems,
-                             summarize_records, to_json, to_markdown)
+from agents.evaluate import (DenseHybridAgent, build_agents, build_parser, evaluate, main, save_h5, score_candidates,
+                             split_problems, summarize_records, to_json, to_markdown)
 from raft_gym.envs import PlanningVectorEnv
 from raft_gym.geometry.clearance import min_clearance
 from raft_gym.geometry.spline import interpolate
@@ -150,6 +150,31 @@ def test_pointcloud_agent_actions_and_the_no_motion_plan(subset):
     end = fk(torch.as_tensor(plans[0].anchors[-1])).numpy()
     assert np.linalg.norm(end[:3, 3] - obs["goal_pose"][0, :3]) < 1e-3
     assert plans[0].timings["total"] >= plans[0].timings["plan"] > 0
+
+
+def test_hybrid_reference_plans_a_batch_and_keeps_its_dense_paths(subset):
+    """DenseHybridAgent: one batched hybrid run per observation batch; a found plan is the expert's own verified
+    50 waypoints (from q_start, ending at its reached pose within the 5 cm rule), a failure the no-motion plan;
+    the CLI builds it from --references hybrid_expert."""
+    path, problems = subset
+    env = PlanningVectorEnv(2, split=path, verify="spheres")
+    obs, _ = env.reset(seed=0)
+    env.close()
+    agent = DenseHybridAgent(seed=0, time_limit=2.0)
+    plans = agent.plan(obs, problems[:2])
+    assert len(plans) == 2 and any(p.found for p in plans)
+    for b, p in enumerate(plans):
+        assert p.anchors.shape == (50, 7) and p.timings["total"] > 0
+        np.testing.assert_array_equal(p.anchors[0], obs["q_start"][b].astype(np.float64))
+        if p.found:
+            end = fk(torch.as_tensor(p.anchors[-1])).numpy()[:3, 3]
+            assert np.linalg.norm(end - problems[b].goal_pose[:3, 3]) <= 0.05 + 1e-9
+            assert within_limits(torch.as_tensor(p.anchors)).all()
+        else:
+            np.testing.assert_array_equal(p.anchors, np.repeat(obs["q_start"][b:b + 1].astype(np.float64), 50, 0))
+    args = build_parser().parse_args(["--split", "mini", "--references", "hybrid_expert", "--hybrid-time-limit", "3"])
+    (name, built), = build_agents(args).items()
+    assert name == "hybrid_expert" and isinstance(built, DenseHybridAgent) and built.expert.time_limit == 3.0
 
 
 def _obstacles(f, i):
