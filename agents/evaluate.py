@@ -92,7 +92,19 @@ H5_FORMAT = "raft_gym.evaluation_rows"
 
 
 class _DenseReference(PrivilegedAgent):
-    """A privileged planner of dense paths: ``plan`` → DensePlans, ``predict_action`` their anchors."""
+    """A privileged planner of dense paths: ``self.expert`` an ``expert_class`` of :mod:`raft_gym.experts`
+    (``planner`` within ``time_limit`` s, 50 waypoints); ``plan`` → DensePlans, ``predict_action`` their
+    anchors."""
+
+    expert_class = "GlobalExpert"
+
+    def __init__(self, num_anchors: int = DENSE_WAYPOINTS, seed: int = 0, env=None, planner: str = "rrtconnect",
+                 time_limit: float = 2.0, device: str | torch.device = "cpu"):
+        super().__init__(num_anchors, seed, env)
+        from raft_gym import experts
+
+        self.expert = getattr(experts, self.expert_class)(planner=planner, time_limit=time_limit, seed=seed,
+                                                          device=device, num_waypoints=DENSE_WAYPOINTS)
 
     def predict_action(self, obs: dict, problems: list[PlanningProblem] | None = None) -> np.ndarray:
         return np.stack([p.anchors for p in self.plan(obs, problems)])
@@ -105,14 +117,6 @@ class DenseExpertAgent(_DenseReference):
     straight-line fallback) the env scores the expert's own dense path, and a failure stays a failure."""
 
     name = "expert"
-
-    def __init__(self, num_anchors: int = DENSE_WAYPOINTS, seed: int = 0, env=None, planner: str = "rrtconnect",
-                 time_limit: float = 2.0, device: str | torch.device = "cpu"):
-        super().__init__(num_anchors, seed, env)
-        from raft_gym.experts import GlobalExpert
-
-        self.expert = GlobalExpert(planner=planner, time_limit=time_limit, seed=seed, device=device,
-                                   num_waypoints=DENSE_WAYPOINTS)
 
     def plan(self, obs: dict, problems: list[PlanningProblem] | None = None) -> list[DensePlan]:
         q_start = _batched(obs, "q_start", 7)
@@ -129,19 +133,12 @@ class DenseExpertAgent(_DenseReference):
 
 class DenseHybridAgent(_DenseReference):
     """PRIVILEGED reference: :class:`raft_gym.experts.HybridExpert` on the TRUE scene (task-space plan to the
-    goal pose within ``time_limit`` s, tracked by the batched reactive controller, retimed and verified: its
+    goal pose within ``time_limit`` s (``raft-gym evaluate --hybrid-time-limit``, default 5), tracked by the batched reactive controller, retimed and verified: its
     50 waypoints; a rejected demo is the no-motion plan). One batched ``solve_batch`` call per observation
     batch; a plan's ``total`` time is the batch's wall time / batch size."""
 
     name = "hybrid_expert"
-
-    def __init__(self, num_anchors: int = DENSE_WAYPOINTS, seed: int = 0, env=None, planner: str = "rrtconnect",
-                 time_limit: float = 5.0, device: str | torch.device = "cpu"):
-        super().__init__(num_anchors, seed, env)
-        from raft_gym.experts import HybridExpert
-
-        self.expert = HybridExpert(planner=planner, time_limit=time_limit, seed=seed, device=device,
-                                   num_waypoints=DENSE_WAYPOINTS)
+    expert_class = "HybridExpert"
 
     def plan(self, obs: dict, problems: list[PlanningProblem] | None = None) -> list[DensePlan]:
         q_start = _batched(obs, "q_start", 7)
