@@ -149,16 +149,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     split = sub.add_parser("make-split", help="build, checksum and register a frozen benchmark split",
                            description="Sampled problems that meet a definition (global: the global expert joins "
-                                       "start and goal; global_solvable / hybrid_solvable / both_solvable: the "
-                                       "paper's test splits, classified by both experts with hindsight goal "
-                                       "revision), stored as gzip JSON and registered (version, sha256) in the "
-                                       "splits index.")
+                                       "start and goal; hybrid / both: the hybrid expert succeeds, goal revised, "
+                                       "and for both the global expert solves the revised problem; global_only / "
+                                       "hybrid_only: the exclusive classes), stored as gzip JSON and registered "
+                                       "(version, sha256) in the splits index.")
     split.add_argument("name", help="split name (the recipes, e.g. mini, global_solvable, hybrid_solvable, "
                                     "both_solvable, <those>_mini, have default counts, definition and version)")
     split.add_argument("--definition", default=None, choices=tuple(DEFINITIONS),
                        help="default: the recipe's, else global")
     split.add_argument("--counts", type=_parse_counts, default=None, help="e.g. tabletop=600,cubby=300,...")
-    split.add_argument("--seed", type=int, default=0)
+    split.add_argument("--seed", type=int, default=None, help="default: the recipe's, else 0")
     split.add_argument("--version", type=int, default=None,
                        help="default: the recipe's, else 1 (a re-cut needs a higher version than the registered)")
     split.add_argument("--workers", type=int, default=1)
@@ -169,14 +169,14 @@ def build_parser() -> argparse.ArgumentParser:
     split.add_argument("--hybrid-time-limit", type=float, default=None,
                        help="hybrid expert's task-space OMPL seconds (default 5)")
     split.add_argument("--max-attempts", type=int, default=None,
-                       help="problems tried per slot (default: the recipe's, else 20 for global, 1000 for the paper "
-                            "classes; hybrid_solvable recipes 3000); a paper-class build stops at the first slot "
-                            "that runs out")
+                       help="problems tried per slot (default: the recipe's, else 20 for global, 1000 for the "
+                            "classified definitions, 3000 for hybrid_only); a classified build stops at the first "
+                            "slot that runs out")
     split.add_argument("--batch-size", type=int, default=HYBRID_BATCH,
-                       help="problems per batched hybrid-expert call (paper classes)")
+                       help="problems per batched hybrid-expert call (classified definitions)")
     split.add_argument("--work-dir", default=None,
                        help="log finished slots / classified problems here so a killed build resumes (share it "
-                            "between the three paper splits: each problem is classified once)")
+                            "between builds: each problem is classified once)")
     split.add_argument("--root", default=None, help="splits directory (default: the bundled raft_gym/data/splits)")
     split.add_argument("--no-progress", action="store_true")
     split.set_defaults(func=_cmd_make_split)

@@ -4,10 +4,13 @@
 
 Reads every ``split-classes-*.jsonl`` in the work dir (one line per classified problem: key = (family, type,
 seed), class, seconds of CPU) and prints, per scene family and problem type, how many problems fell in each
-class of :data:`raft_gym.data.splits.CLASSES`, the hybrid expert's success rate (hybrid_solvable +
-both_solvable), the mean CPU seconds per classified problem, and for every paper split the CPU hours a full
-build (FULL_COUNTS, thirds of types) would still need from scratch: Σ over (family, type) of slots / fraction ×
-CPU s per problem (∞ where the class was never seen).
+outcome of :data:`raft_gym.data.splits.CLASSES` (logs with the old class names are read as the new ones), the
+hybrid expert's success rate (hybrid_only + both), the mean CPU seconds per classified problem, and for every
+classified definition (:data:`raft_gym.data.splits.ACCEPTED`) the CPU hours a full build (FULL_COUNTS, thirds
+of types) would need from scratch: Σ over (family, type) of slots / fraction × CPU s per problem (∞ where the
+definition's outcomes were never seen). "hybrid_failed" problems (classified by a hybrid / both build, which
+does not run the global expert after a hybrid failure) count as not global_only, so the global_only estimate
+is an upper bound where they occur.
 """
 from __future__ import annotations
 
@@ -17,10 +20,10 @@ import math
 from collections import Counter, defaultdict
 from pathlib import Path
 
-from raft_gym.data.splits import FULL_COUNTS, type_counts
+from raft_gym.data.splits import ACCEPTED, FULL_COUNTS, LEGACY_CLASSES, type_counts
 from raft_gym.problems import PROBLEM_TYPES
 
-PAPER = ("global_solvable", "hybrid_solvable", "both_solvable")
+OUTCOMES = ("global_only", "hybrid_only", "both", "neither", "hybrid_failed")
 
 
 def read_log(work_dir: Path) -> list[dict]:
@@ -45,20 +48,20 @@ def stats(rows: list[dict]) -> dict:
         if r["class"] == "unsampled":
             continue
         g = groups[tuple(r["key"][:2])]
-        g["classes"][r["class"]] += 1
+        g["classes"][LEGACY_CLASSES.get(r["class"], r["class"])] += 1
         g["seconds"] += r["seconds"]
     for g in groups.values():
         g["n"] = sum(g["classes"].values())
         g["cpu_s"] = g["seconds"] / g["n"]
     hours = {}
-    for split in PAPER:
+    for definition, accepted in ACCEPTED.items():
         total = 0.0
         for family, n in FULL_COUNTS.items():
             for kind, slots in type_counts(n).items():
                 g = groups.get((family, kind))
-                frac = g["classes"][split] / g["n"] if g else 0.0
+                frac = sum(g["classes"][c] for c in accepted) / g["n"] if g else 0.0
                 total += math.inf if frac == 0 else slots / frac * g["cpu_s"]
-        hours[split] = total / 3600
+        hours[definition] = total / 3600
     return {"groups": dict(groups), "hours": hours}
 
 
@@ -67,8 +70,7 @@ def main(argv=None) -> dict:
     parser.add_argument("work_dir", type=Path)
     args = parser.parse_args(argv)
     out = stats(read_log(args.work_dir))
-    print("| family | type | classified | global_solvable | hybrid_solvable | both_solvable | neither "
-          "| hybrid success | CPU s / problem |")
+    print("| family | type | classified | " + " | ".join(OUTCOMES) + " | hybrid success | CPU s / problem |")
     print("|---|---|---|---|---|---|---|---|---|")
     for family in FULL_COUNTS:
         for kind in PROBLEM_TYPES:
@@ -76,13 +78,14 @@ def main(argv=None) -> dict:
             if g is None:
                 continue
             c, n = g["classes"], g["n"]
-            hyb = (c["hybrid_solvable"] + c["both_solvable"]) / n
-            cells = " | ".join(f"{c[k]} ({100 * c[k] / n:.0f} %)" for k in (*PAPER, "neither"))
+            hyb = (c["hybrid_only"] + c["both"]) / n
+            cells = " | ".join(f"{c[k]} ({100 * c[k] / n:.0f} %)" for k in OUTCOMES)
             print(f"| {family} | {kind} | {n} | {cells} | {100 * hyb:.0f} % | {g['cpu_s']:.2f} |")
     print()
-    for split, h in out["hours"].items():
-        print(f"{split}: a full build from scratch ≈ {h:.1f} CPU h" if math.isfinite(h) else
-              f"{split}: some (family, type) never gave this class: not estimable (infinite at these fractions)")
+    for definition, h in out["hours"].items():
+        print(f"{definition}: a full build from scratch ≈ {h:.1f} CPU h" if math.isfinite(h) else
+              f"{definition}: some (family, type) never gave its outcomes: not estimable (infinite at these "
+              f"fractions)")
     return out
 
 

@@ -1,4 +1,4 @@
-"""Test-wide settings.
+"""Test-wide settings and the ``script`` fixture.
 
 Torch runs on one thread in tests: on a shared 2-core machine its OpenMP workers spin-wait for each other
 and small kernels run 10–50× slower with two threads (measured; see raft_gym/geometry/sdf.py). The
@@ -8,6 +8,27 @@ import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import importlib.util  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def script(request):
+    """The script a test module is named after, loaded by path (benchmarks/ and scripts/ are not packages):
+    tests/<folder>/test_<name>.py → <folder>/<name>.py, registered in sys.modules so dataclasses and pickling
+    resolve it."""
+    test = Path(request.module.__file__)
+    name = test.stem.removeprefix("test_")
+    spec = importlib.util.spec_from_file_location(name, ROOT / test.parent.name / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module

@@ -8,27 +8,36 @@ equal numbers of neutral starts and goals as upstream's neutral test files (benc
 Slot j of (family f, type t) draws problem seeds from ``numpy.random.default_rng([seed, f, t, j])`` (indices
 in SCENE_TYPES / PROBLEM_TYPES), one ``integers(2**62)`` per attempt, and keeps the first problem
 ``sample_problem(scene, type, seed)`` that meets the split's **definition** (DEFINITIONS), both experts run
-with the problem seed as their seed:
+with the problem seed as their seed. The paper's three test splits (NeurRAFT §V, MπNets' test sets, spec §4.2)
+follow upstream's ``gen_data.py``, the code that made the test sets the paper evaluates on:
 
-* ``global`` (the v1 rule of the bundled ``global_solvable`` v1 and ``mini``): the global expert joins start
-  and goal (``GlobalExpert.plan``: an exact plan within its time limit, smoothed, timed, verified in pybullet);
-* the paper's three test splits (NeurRAFT §V, MπNets' test sets, spec §4.2), from one classification of each
-  sampled problem (:func:`classify_problems`; the hybrid expert runs first, on the sampled problem):
-  ``global_solvable`` — the hybrid expert fails and the global expert solves the sampled problem;
-  ``hybrid_solvable`` — the hybrid expert succeeds, the goal is revised to the pose it reached (hindsight goal
-  revision, :func:`revise_goal`), and the global expert fails on the revised problem;
-  ``both_solvable`` — the hybrid expert succeeds and the global expert solves the revised problem.
-  Each sampled problem falls in at most one of the three (or in "neither"), so the three splits are
-  disjoint. A hybrid demo that ends outside a pocket / drawer target volume counts as a hybrid failure.
+* ``global`` (Global-Solvable, and ``mini``): the global expert joins start and goal (``GlobalExpert.plan``:
+  an exact plan within its time limit, smoothed, timed, verified in pybullet); the hybrid expert is not run;
+* ``hybrid`` (Hybrid-Solvable): the hybrid expert succeeds and the goal is revised to the pose it reached
+  (hindsight goal revision, :func:`revise_goal`); the global expert's outcome on the revised problem is
+  classified and logged but is no condition;
+* ``both`` (Both-Solvable): the hybrid expert succeeds and the global expert solves the revised problem.
 
-Stored problems are the sampled ones (``global`` / ``global_solvable``) or their revisions. A slot's problem
+The other expert is no condition of Global- / Hybrid-Solvable: the paper's own Table 1 has the hybrid planner
+at 50.22 % on Global-Solvable and the global planner at 78.44 % on Hybrid-Solvable, impossible if those splits
+held only problems that the other expert fails. The paper's prose ("… but not by the hybrid expert") reads as
+the exclusive classes, kept as definitions ``global_only`` / ``hybrid_only`` (not bundled: with our experts
+``hybrid_only`` has no candidates at all for some families and types, README.md). Classified definitions
+(all but ``global``) keep problems whose outcome (:func:`classify_problems`, CLASSES; the hybrid expert runs
+first, on the sampled problem) is in ``ACCEPTED[definition]``; their builds run the global expert after a
+hybrid failure only for ``global_only`` (otherwise the outcome "hybrid_failed" decides the slot). A hybrid demo
+that ends outside a pocket / drawer target volume counts as a hybrid failure. Each paper split has its own
+``seed`` (RECIPES), so the three never share a sampled problem.
+
+Stored problems are the sampled ones (``global`` / ``global_only``) or their revisions. A slot's problem
 does not depend on the counts, so with the same seed, definition and experts a smaller split is a subset of
-a larger one (``mini`` ⊂ ``global_solvable`` v1, ``<definition>_mini`` ⊂ ``<definition>``) up to plans that
-run into a time limit, whose outcome depends on the machine's speed.
+a larger one (``mini`` ⊂ ``global_solvable`` v1, ``<name>_mini`` ⊂ ``<name>``) up to plans that run into a
+time limit, whose outcome depends on the machine's speed.
 
 Building (:func:`build_split`) is resumable through ``work_dir``: the ``global`` rule logs finished slots; the
-three classes log every classified problem, keyed by (family, type, problem seed) and the two experts'
-settings, so builds of the three splits with one work dir classify each problem once (and share their
+classified definitions log every classified problem, keyed by (family, type, problem seed) and the two experts'
+settings, so builds with one work dir classify each problem once (a global_only build again where an earlier
+build logged "hybrid_failed"; builds with the same seed share their
 problems' seeds: slot j of every definition walks the same seed stream). Classification batches up to
 ``batch_size`` problems through the hybrid expert's batched controller (≈ 3× less tracking time for 4 than
 one at a time, measured) and spreads batches over ``workers`` processes.
@@ -65,7 +74,8 @@ from raft_gym.problems import (PROBLEM_TYPES, TARGET_CUBE, PlanningProblem, load
 from raft_gym.scene.primitives import Cuboid
 from raft_gym.scene.scenes import SCENE_TYPES
 
-__all__ = ["SPLITS_DIR", "INDEX_NAME", "FULL_COUNTS", "MINI_COUNTS", "DEFINITIONS", "CLASSES", "RECIPES",
+__all__ = ["SPLITS_DIR", "INDEX_NAME", "FULL_COUNTS", "MINI_COUNTS", "DEFINITIONS", "CLASSES", "ACCEPTED",
+           "LEGACY_CLASSES", "PAPER_SPLITS", "RECIPES",
            "DEFAULT_EXPERT", "DEFAULT_HYBRID_EXPERT", "type_counts", "checksum", "revise_goal", "Classification",
            "classify_problems", "build_split", "write_split", "make_split", "available_splits", "defined_splits",
            "split_info", "split_path", "load_split", "BundledSplits"]
@@ -77,39 +87,49 @@ FULL_COUNTS = {"tabletop": 600, "cubby": 300, "merged_cubby": 300, "dresser": 60
 MINI_COUNTS = {"tabletop": 20, "cubby": 10, "merged_cubby": 10, "dresser": 20}
 #: the rules a split's problems meet (module docstring)
 DEFINITIONS = {
-    "global": "the global expert joins start and goal",
-    "global_solvable": "the global expert solves it and the hybrid expert does not",
-    "hybrid_solvable": "the hybrid expert solves it (goal revised to the pose it reached) and the global expert "
-                       "fails on the revised problem",
-    "both_solvable": "the hybrid expert solves it (goal revised to the pose it reached) and the global expert "
-                     "solves the revised problem",
+    "global": "the global expert solves it",
+    "hybrid": "the hybrid expert solves it (goal revised to the pose it reached)",
+    "both": "the hybrid expert solves it (goal revised to the pose it reached) and the global expert solves the "
+            "revised problem",
+    "global_only": "the global expert solves it and the hybrid expert does not",
+    "hybrid_only": "the hybrid expert solves it (goal revised to the pose it reached) and the global expert fails "
+                   "on the revised problem",
 }
-#: outcomes of :func:`classify_problems`: the three paper classes, "neither", and "unsampled" (no problem)
-CLASSES = ("global_solvable", "hybrid_solvable", "both_solvable", "neither", "unsampled")
+#: outcomes of :func:`classify_problems`: which expert solved it (hybrid first, the global expert on the revised
+#: problem after a hybrid success), "neither", "hybrid_failed" (the global expert not run after a hybrid failure,
+#: as builds of every definition but global_only classify) and "unsampled" (the sampler gave no problem)
+CLASSES = ("global_only", "hybrid_only", "both", "neither", "hybrid_failed", "unsampled")
+#: the outcomes a classified definition keeps
+ACCEPTED = {"hybrid": ("hybrid_only", "both"), "both": ("both",), "global_only": ("global_only",),
+            "hybrid_only": ("hybrid_only",)}
+#: class names of logs written before the outcomes were renamed
+LEGACY_CLASSES = {"global_solvable": "global_only", "hybrid_solvable": "hybrid_only", "both_solvable": "both"}
 MAX_ATTEMPTS = 20  # problems tried per slot, rule "global"
-CLASS_MAX_ATTEMPTS = 1000  # problems tried per slot, global_solvable / both_solvable (≥ 12 % per family and type
-#                            measured, except global_solvable tabletop neutral_start: 0 of 8; README.md)
-RARE_MAX_ATTEMPTS = 3000  # problems tried per slot, hybrid_solvable (estimated 0.5–17 % per family and type,
-#                           tabletop neutral types unknown and possibly far rarer: README.md)
+CLASS_MAX_ATTEMPTS = 1000  # problems tried per slot, classified definitions (the hybrid expert solves ≥ 39 % per
+#                            family and type, measured; README.md)
+RARE_MAX_ATTEMPTS = 3000  # problems tried per slot, hybrid_only (0 of 571 in some family and type: README.md)
 
 
-def _recipe(counts, definition, version, description):
-    out = {"counts": counts, "definition": definition, "version": version, "description": description}
-    if definition == "hybrid_solvable":
+def _recipe(counts, definition, version, seed, description):
+    out = {"counts": counts, "definition": definition, "version": version, "seed": seed, "description": description}
+    if definition == "hybrid_only":
         out["max_attempts"] = RARE_MAX_ATTEMPTS
     return out
 
 
-#: the named splits: counts, definition, version of the next build, description, problems tried per slot
-#: (seed 0, default experts)
+#: the paper splits: definition, seed (one per split, so they share no sampled problem), version of the next build
+PAPER_SPLITS = {"global_solvable": ("global", 1, 2), "hybrid_solvable": ("hybrid", 2, 1),
+                "both_solvable": ("both", 0, 1)}
+#: the named splits: counts, definition, version of the next build, seed, description, problems tried per slot
+#: (default experts)
 RECIPES = {
-    "mini": _recipe(MINI_COUNTS, "global", 1, "60 problems, a proportional subset of global_solvable v1 (its "
-                                              "first slots), for CI and the demo"),
-    **{name: _recipe(FULL_COUNTS, name, 2 if name == "global_solvable" else 1,
-                     f"1,800 problems (upstream's test-set sizes): {DEFINITIONS[name]}")
-       for name in ("global_solvable", "hybrid_solvable", "both_solvable")},
-    **{f"{name}_mini": _recipe(MINI_COUNTS, name, 1, f"60 problems, the first slots of {name}: {DEFINITIONS[name]}")
-       for name in ("global_solvable", "hybrid_solvable", "both_solvable")},
+    "mini": _recipe(MINI_COUNTS, "global", 1, 0, "60 problems, a proportional subset of global_solvable v1 (its "
+                                                 "first slots), for CI and the demo"),
+    **{name: _recipe(FULL_COUNTS, d, version, seed, f"1,800 problems (upstream's test-set sizes): {DEFINITIONS[d]}")
+       for name, (d, seed, version) in PAPER_SPLITS.items()},
+    **{f"{name}_mini": _recipe(MINI_COUNTS, d, version, seed, f"60 problems, the first slots of {name}: "
+                                                             f"{DEFINITIONS[d]}")
+       for name, (d, seed, version) in PAPER_SPLITS.items()},
 }
 #: GlobalExpert settings of the bundled splits (RRT-Connect within 10 s, as upstream's solvability check)
 DEFAULT_EXPERT = {"planner": "rrtconnect", "time_limit": 10.0}
@@ -244,12 +264,12 @@ def revise_goal(problem: PlanningProblem, q_reached) -> PlanningProblem | None:
 
 @dataclass
 class Classification:
-    """Outcome of :func:`classify_problems` for one problem: ``split`` in CLASSES; ``problem`` the problem a
-    split of that class stores (the revised one for hybrid_solvable / both_solvable, else the given one);
+    """Outcome of :func:`classify_problems` for one problem: ``outcome`` in CLASSES; ``problem`` the problem a
+    split stores (the revised one after a hybrid success, else the given one);
     ``q_reached`` the hybrid demo's last configuration (None when it failed); ``hybrid_reason`` /
     ``global_reason`` why each expert failed (None: it succeeded; global: on ``problem``); ``seconds`` of CPU."""
 
-    split: str
+    outcome: str
     problem: PlanningProblem
     q_reached: np.ndarray | None
     hybrid_reason: str | None
@@ -258,13 +278,14 @@ class Classification:
 
 
 def classify_problems(problems: Sequence[PlanningProblem], global_expert=None, hybrid_expert=None,
-                      seeds: Sequence[int] | None = None) -> list[Classification]:
-    """Classify problems for the paper splits (module docstring): the hybrid expert on all problems in one
+                      seeds: Sequence[int] | None = None, global_after_failure: bool = True) -> list[Classification]:
+    """Classify problems into CLASSES (module docstring): the hybrid expert on all problems in one
     ``solve_batch`` call, then per problem the global expert on the revised problem (hybrid success) or on the
-    problem itself (hybrid failure). ``global_expert`` / ``hybrid_expert``: objects with GlobalExpert's
-    ``plan`` + ``last_result`` and HybridExpert's ``solve_batch``, dicts of their settings, or None (the
-    defaults DEFAULT_EXPERT / DEFAULT_HYBRID_EXPERT). ``seeds``: the experts' seeds (default: each
-    problem's seed)."""
+    problem itself (hybrid failure; with ``global_after_failure`` False it is not run and the outcome is
+    "hybrid_failed", enough for every definition but ``global_only``). ``global_expert`` / ``hybrid_expert``:
+    objects with GlobalExpert's ``plan`` + ``last_result`` and HybridExpert's ``solve_batch``, dicts of their
+    settings, or None (the defaults DEFAULT_EXPERT / DEFAULT_HYBRID_EXPERT). ``seeds``: the experts' seeds
+    (default: each problem's seed)."""
     problems = list(problems)
     bad = [i for i, p in enumerate(problems) if not isinstance(p, PlanningProblem)]
     if bad:
@@ -292,14 +313,18 @@ def classify_problems(problems: Sequence[PlanningProblem], global_expert=None, h
             revised = revise_goal(problem, h.trajectory[-1])
             if revised is None:
                 hybrid_reason = "the reached pose is outside the target volume"
+        if revised is None and not global_after_failure:
+            out.append(Classification("hybrid_failed", problem, None, hybrid_reason, None,
+                                      share + time.process_time() - t))
+            continue
         target = problem if revised is None else revised
         solved = glob.plan(target, seed=seed) is not None
         global_reason = None if solved else (glob.last_result.reason or "failed")
         if revised is None:
-            split = "global_solvable" if solved else "neither"
+            outcome = "global_only" if solved else "neither"
         else:
-            split = "both_solvable" if solved else "hybrid_solvable"
-        out.append(Classification(split, target, None if revised is None else np.array(h.trajectory[-1]),
+            outcome = "both" if solved else "hybrid_only"
+        out.append(Classification(outcome, target, None if revised is None else np.array(h.trajectory[-1]),
                                   hybrid_reason, global_reason, share + time.process_time() - t))
     return out
 
@@ -339,8 +364,9 @@ def _slot(args) -> dict:
 
 
 def _classify_batch(args) -> list[dict]:
-    """Sample and classify the problems ``args["items"]`` ([scene, kind, problem seed] each) → class-log entries
-    {key, class, q_reached, hybrid, global, seconds, sha256} plus ``problem`` (the dict a split stores)."""
+    """Sample and classify the problems ``args["items"]`` ([scene, kind, problem seed] each; the global expert
+    after a hybrid failure iff ``args["global_after_failure"]``) → class-log entries {key, class, q_reached,
+    hybrid, global, seconds, sha256} plus ``problem`` (the dict a split stores)."""
     glob = args.get("expert") or _EXPERTS["expert"]
     hyb = args.get("hybrid") or _EXPERTS["hybrid"]
     entries, sampled = [], []
@@ -353,9 +379,11 @@ def _classify_batch(args) -> list[dict]:
         entries.append({"key": [scene, kind, seed], "class": "unsampled", "q_reached": None, "hybrid": None,
                         "global": None, "seconds": time.process_time() - t, "sha256": None, "problem": None})
     if sampled:
-        for (i, _), c in zip(sampled, classify_problems([p for _, p in sampled], glob, hyb)):
+        classified = classify_problems([p for _, p in sampled], glob, hyb,
+                                       global_after_failure=args["global_after_failure"])
+        for (i, _), c in zip(sampled, classified):
             d = c.problem.to_dict()
-            entries[i].update({"class": c.split, "hybrid": c.hybrid_reason, "global": c.global_reason,
+            entries[i].update({"class": c.outcome, "hybrid": c.hybrid_reason, "global": c.global_reason,
                                "q_reached": None if c.q_reached is None else c.q_reached.tolist(),
                                "seconds": entries[i]["seconds"] + c.seconds, "sha256": checksum([d]), "problem": d})
     return entries
@@ -398,14 +426,14 @@ def _check_int(label: str, value, lo: int) -> int:
     return int(value)
 
 
-def build_split(name: str, counts: Mapping[str, int] | None = None, seed: int = 0, expert=None, *,
+def build_split(name: str, counts: Mapping[str, int] | None = None, seed: int | None = None, expert=None, *,
                 definition: str | None = None, hybrid_expert=None, workers: int = 1, max_attempts: int | None = None,
                 batch_size: int = HYBRID_BATCH, work_dir: str | os.PathLike | None = None,
                 progress: bool = True) -> tuple[list[PlanningProblem], dict]:
     """Build split ``name`` (module docstring) → (problems, registry record without file / version / sha256).
 
-    ``counts`` and ``definition`` default: the recipe of ``name`` (RECIPES); without a recipe ``counts`` is
-    required and ``definition`` is "global". ``expert``: a GlobalExpert, a dict of its settings, or None
+    ``counts``, ``seed`` and ``definition`` default: the recipe of ``name`` (RECIPES); without a recipe
+    ``counts`` is required, ``seed`` is 0 and ``definition`` is "global". ``expert``: a GlobalExpert, a dict of its settings, or None
     (DEFAULT_EXPERT); ``hybrid_expert`` likewise (HybridExpert, DEFAULT_HYBRID_EXPERT; the three classes
     only). With ``workers`` > 1 each worker builds its own experts from the settings. ``max_attempts``
     problems per slot (default: the recipe's, else MAX_ATTEMPTS for "global", CLASS_MAX_ATTEMPTS for the
@@ -435,6 +463,8 @@ def build_split(name: str, counts: Mapping[str, int] | None = None, seed: int = 
         max_attempts = RECIPES.get(name, {}).get("max_attempts") if definition == RECIPES.get(name, {}).get(
             "definition") else None
         max_attempts = max_attempts or (MAX_ATTEMPTS if definition == "global" else CLASS_MAX_ATTEMPTS)
+    if seed is None:
+        seed = RECIPES.get(name, {}).get("seed", 0)
     seed, workers = _check_int("seed", seed, 0), _check_int("workers", workers, 1)
     max_attempts, batch_size = _check_int("max_attempts", max_attempts, 1), _check_int("batch_size", batch_size, 1)
     settings = _expert_settings(DEFAULT_EXPERT if expert is None else expert)
@@ -534,6 +564,8 @@ class _Streams:
 
     def __init__(self, run: _SlotRun, definition: str, classes: dict):
         self.run, self.definition, self.classes = run, definition, classes
+        #: whether a hybrid failure needs the global expert's outcome (global_only) or decides the slot alone
+        self.global_after_failure = definition == "global_only"
         self.rngs = {s: np.random.default_rng([run.seed, SCENE_TYPES.index(s[0]), PROBLEM_TYPES.index(s[1]), s[2]])
                      for s in run.slots}
         self.seeds = {s: [] for s in run.slots}
@@ -549,6 +581,13 @@ class _Streams:
             seeds.append(int(self.rngs[slot].integers(2**62)))
         return slot[0], slot[1], seeds[i]
 
+    def usable(self, key) -> dict | None:
+        """The logged classification of ``key`` if it decides this definition (None: classify it)."""
+        entry = self.classes.get(key)
+        if entry is not None and entry["class"] == "hybrid_failed" and self.global_after_failure:
+            return None
+        return entry
+
     def advance(self, slot) -> bool:
         """Move the slot's cursor over classified attempts; True when the slot has just been decided."""
         while slot not in self.result:
@@ -556,10 +595,10 @@ class _Streams:
             if i == self.run.max_attempts:
                 self.result[slot] = None
                 return True
-            entry = self.classes.get(self.key(slot, i))
+            entry = self.usable(self.key(slot, i))
             if entry is None:
                 return False
-            if entry["class"] == self.definition:
+            if entry["class"] in ACCEPTED[self.definition]:
                 self.result[slot] = i
                 return True
             self.checked[slot] = i + 1
@@ -587,7 +626,7 @@ class _Streams:
                 while self.submitted[slot] < self.run.max_attempts:
                     key = self.key(slot, self.submitted[slot])
                     self.submitted[slot] += 1
-                    if key not in self.classes and key not in self.inflight:
+                    if self.usable(key) is None and key not in self.inflight:
                         self.inflight[key] = slot
                         out.append(list(key))
                         added = True
@@ -601,7 +640,8 @@ def _build_classified(run: _SlotRun, definition: str, settings: dict, hybrid: di
                       batch_size: int, work_dir) -> list[dict]:
     """Slots of a paper class: problems classified in batches (one task each), logged per problem."""
     log_path = _work_log(work_dir, "classes", [settings, hybrid])
-    classes = {tuple(e["key"]): e for e in _read_jsonl(log_path)}
+    classes = {tuple(e["key"]): {**e, "class": LEGACY_CLASSES.get(e["class"], e["class"])}
+               for e in _read_jsonl(log_path)}
     streams = _Streams(run, definition, classes)
     chosen: dict = {}  # class-log key → problem dict, for this run's problems of the wanted class
     for slot in run.slots:
@@ -612,7 +652,7 @@ def _build_classified(run: _SlotRun, definition: str, settings: dict, hybrid: di
     def handle(entries: list) -> None:
         for e in entries:
             key = tuple(e["key"])
-            if e["class"] == definition:
+            if e["class"] in ACCEPTED[definition]:
                 chosen[key] = e["problem"]
             e = {k: v for k, v in e.items() if k != "problem"}
             classes[key] = e
@@ -627,14 +667,16 @@ def _build_classified(run: _SlotRun, definition: str, settings: dict, hybrid: di
         if run.workers == 1:
             with _one_thread():
                 while batch := streams.next_batch(batch_size):
-                    handle(_classify_batch({"items": batch, "expert": expert, "hybrid": hybrid_expert}))
+                    handle(_classify_batch({"items": batch, "expert": expert, "hybrid": hybrid_expert,
+                                            "global_after_failure": streams.global_after_failure}))
         else:
             with worker_pool(run.workers, _init_split_worker, (settings, hybrid)) as pool:
                 done: queue.Queue = queue.Queue()
                 pending = 0
                 while True:
                     while pending < run.workers and (batch := streams.next_batch(batch_size)):
-                        pool.apply_async(_classify_batch, ({"items": batch},), callback=done.put,
+                        pool.apply_async(_classify_batch, ({"items": batch, "global_after_failure":
+                                                            streams.global_after_failure},), callback=done.put,
                                          error_callback=done.put)
                         pending += 1
                     if not pending:
@@ -653,7 +695,7 @@ def _build_classified(run: _SlotRun, definition: str, settings: dict, hybrid: di
         for key, e in classes.items():
             if key[:2] in groups and e["class"] != "unsampled":
                 n = rates.setdefault("/".join(key[:2]), [0, 0])
-                n[0] += e["class"] == definition
+                n[0] += e["class"] in ACCEPTED[definition]
                 n[1] += 1
         raise RuntimeError(f"split {run.name!r}: slot {streams.exhausted[0]} found no {definition} problem in "
                            f"{run.max_attempts} attempts, build stopped ({len(streams.result)} of {len(run.slots)} "
@@ -779,7 +821,7 @@ def write_split(name: str, problems: Sequence[PlanningProblem], record: dict, ve
     return path
 
 
-def make_split(name: str, counts: Mapping[str, int] | None = None, seed: int = 0, expert=None, *,
+def make_split(name: str, counts: Mapping[str, int] | None = None, seed: int | None = None, expert=None, *,
                version: int | None = None, root: str | os.PathLike | None = None, **build_kwargs) -> Path:
     """:func:`build_split` then :func:`write_split`; returns the split file's path. ``version`` default: the
     recipe's (RECIPES), else 1; a version that cannot replace the registered one fails before building."""

@@ -16,7 +16,8 @@ from scipy.spatial.transform import Rotation
 import raft_gym  # noqa: F401  (registers the env)
 import raft_gym.data.splits as splits_module
 from raft_gym.cli import main as cli_main
-from raft_gym.data.splits import (DEFAULT_EXPERT, FULL_COUNTS, MINI_COUNTS, RECIPES, SPLITS_DIR, available_splits,
+from raft_gym.data.splits import (DEFAULT_EXPERT, FULL_COUNTS, MINI_COUNTS, PAPER_SPLITS, RECIPES,
+                                  SPLITS_DIR, available_splits,
                                   build_split, checksum, defined_splits, load_split, make_split, revise_goal,
                                   split_info, type_counts, write_split)
 from raft_gym.experts.global_expert import GlobalExpert
@@ -161,22 +162,23 @@ def test_build_validation():
         build_split("x", {"cubby": -1})
 
 
-@pytest.mark.parametrize("name", ["global_solvable", "hybrid_solvable", "both_solvable"])
+@pytest.mark.parametrize("name", list(PAPER_SPLITS))
 def test_full_split_when_built(name, mini):
-    """A built full split has upstream's counts and thirds of types; its mini version (rule "global": mini;
-    the paper classes: <name>_mini, when built) holds its first slots of each (family, type)."""
+    """A built full split has its recipe's definition and seed, upstream's counts and thirds of types; its mini
+    version <name>_mini (same seed and definition) holds its first slots of each (family, type)."""
     if name not in available_splits():
         pytest.skip(f"{name} is not built (raft-gym make-split {name})")
     full, info = load_split(name), split_info(name)
-    definition = info["definition"]
-    assert definition == name or (name, definition, info["version"]) == ("global_solvable", "global", 1)
+    assert (info["definition"], info["seed"]) == (RECIPES[name]["definition"], RECIPES[name]["seed"])
     assert Counter(p.scene_type for p in full) == Counter(FULL_COUNTS)
     kinds = Counter((p.scene_type, p.problem_type) for p in full)
     for family, n in FULL_COUNTS.items():
         assert {t: kinds[family, t] for t in PROBLEM_TYPES} == type_counts(n)
-    small_name = "mini" if definition == "global" else f"{name}_mini"
+    small_name = f"{name}_mini"
     if small_name not in available_splits():
         pytest.skip(f"{small_name} is not built")
+    small_info = split_info(small_name)
+    assert (small_info["definition"], small_info["seed"]) == (info["definition"], info["seed"])
     small_split = load_split(small_name)
     for family in MINI_COUNTS:
         for t in PROBLEM_TYPES:
@@ -185,26 +187,24 @@ def test_full_split_when_built(name, mini):
             assert large[:len(small)] == small
 
 
-PAPER_CLASSES = ("global_solvable", "hybrid_solvable", "both_solvable")
-
-
 def _built_paper_splits() -> dict:
-    """name → problems of every bundled split built under a paper-class definition."""
-    return {name: load_split(name) for name in available_splits()
-            if split_info(name).get("definition") in PAPER_CLASSES}
+    """name → problems of every bundled paper split and paper-split mini."""
+    return {name: load_split(name) for name in available_splits() if name.removesuffix("_mini") in PAPER_SPLITS}
 
 
 def test_bundled_paper_splits_follow_their_definitions_and_are_disjoint():
-    """Bundled paper-class splits (the *_mini ones first): counts, thirds of types, the stored problem as the
-    definition says (revised to an in-limits, self-collision-free reached configuration for hybrid / both,
-    as sampled for global_solvable), the env loads them by name, and no problem is in two classes."""
+    """Bundled paper splits and their minis: their recipe's definition, counts, thirds of types, the stored
+    problem as the definition says (revised to an in-limits, self-collision-free reached configuration for
+    hybrid / both, as sampled for global), the env loads them by name, and no sampled problem is in two paper
+    splits (a mini shares its split's)."""
     built = _built_paper_splits()
     if not built:
-        pytest.skip("no paper-class split is built (raft-gym make-split both_solvable_mini)")
+        pytest.skip("no paper split is built (raft-gym make-split both_solvable_mini)")
     owner = {}
     lim = JOINT_LIMITS.numpy()
     for name, problems in built.items():
         definition = split_info(name)["definition"]
+        assert definition == RECIPES[name]["definition"]
         counts = MINI_COUNTS if name.endswith("_mini") else FULL_COUNTS
         assert Counter(p.scene_type for p in problems) == Counter(counts)
         kinds = Counter((p.scene_type, p.problem_type) for p in problems)
@@ -213,7 +213,7 @@ def test_bundled_paper_splits_follow_their_definitions_and_are_disjoint():
         for p in problems[::max(1, len(problems) // 60)]:  # replaying 60 problems per split is enough
             sampled = sample_problem(p.scene_type, p.problem_type, p.seed)
             np.testing.assert_array_equal(p.q_start, sampled.q_start)
-            if definition == "global_solvable":
+            if definition == "global":
                 assert p == sampled
             else:
                 assert "hindsight" in p.info and p.info["hindsight"]["position_shift"] < 0.05
@@ -222,7 +222,8 @@ def test_bundled_paper_splits_follow_their_definitions_and_are_disjoint():
                 assert not bool(self_collision(torch.as_tensor(p.q_goal)))
         for p in problems:
             key = (p.scene_type, p.problem_type, p.seed)
-            assert owner.setdefault(key, definition) == definition, (key, owner[key], definition)
+            base = name.removesuffix("_mini")
+            assert owner.setdefault(key, base) == base, (key, owner[key], name)
         env = gym.make("RaftGym/FrankaPlanning-v0", split=name, verify="spheres")
         env.reset(seed=0)
         assert env.unwrapped.problem == problems[0]
@@ -239,7 +240,8 @@ def _unsampled(seed: int) -> bool:
     return (seed >> 3) % 9 == 0
 
 
-SCRIPTED = {0: "global_solvable", 1: "hybrid_solvable", 2: "both_solvable"}
+SCRIPTED = {0: "global_only", 1: "hybrid_only", 2: "both", 3: "neither"}
+KEPT = {"global_only": {0}, "hybrid_only": {1}, "both": {2}, "hybrid": {1, 2}}  # the outcomes each definition keeps
 SHIFT = np.array([0.01, -0.01, 0.01, 0.0, 0.01, 0.0, 0.01])
 
 
@@ -309,28 +311,28 @@ def _stream(kind: str, j: int, n: int = 200) -> list[int]:
     return [int(rng.integers(2**62)) for _ in range(n)]
 
 
-def test_paper_splits_follow_their_definitions_and_are_disjoint(fake_sampler, tmp_path):
-    """Scripted experts: each slot holds the first problem of its seed stream of its class (global_solvable:
-    the sampled problem; the hybrid classes: the goal revised to the hybrid demo's end, planned by the global
-    expert), the three splits share no problem, and with one work dir no problem is classified twice; a second
-    build replays everything from the class log."""
+def test_classified_splits_follow_their_definitions(fake_sampler, tmp_path):
+    """Scripted experts, one seed: each slot holds the first problem of its seed stream whose outcome the
+    definition accepts (global_only: the sampled problem; the others: the goal revised to the hybrid demo's
+    end, planned by the global expert); the exclusive classes share no problem, "hybrid" holds "hybrid_only"
+    and "both" problems; with one work dir no problem is classified twice; a second build replays everything
+    from the class log."""
     counts, built, hybrid_seeds = {"tabletop": 6}, {}, []
     glob = _ScriptedGlobal()
-    for definition in ("hybrid_solvable", "global_solvable", "both_solvable"):
+    for definition in ("global_only", "hybrid_only", "both", "hybrid"):
         hyb = _ScriptedHybrid()
-        problems, record = build_split(definition, counts, 0, glob, hybrid_expert=hyb, max_attempts=60,
-                                       batch_size=4, work_dir=tmp_path, progress=False)
+        problems, record = build_split(definition, counts, 0, glob, definition=definition, hybrid_expert=hyb,
+                                       max_attempts=60, batch_size=4, work_dir=tmp_path, progress=False)
         built[definition] = problems
         hybrid_seeds += [s for b in hyb.batches for s in b]
         assert record["definition"] == definition and record["num_problems"] == 6
-        outcome = {v: k for k, v in SCRIPTED.items()}[definition]
         for p in problems:
             kind = p.problem_type
             j = [q for q in problems if q.problem_type == kind].index(p)
-            first = next(s for s in _stream(kind, j) if not _unsampled(s) and _outcome(s) == outcome)
+            first = next(s for s in _stream(kind, j) if not _unsampled(s) and _outcome(s) in KEPT[definition])
             assert p.seed == first
             sampled = fake_sampler[kind]
-            if definition == "global_solvable":
+            if definition == "global_only":
                 np.testing.assert_array_equal(p.goal_pose, sampled.goal_pose)
                 assert _same(p.target_volume, sampled.target_volume) and "hindsight" not in p.info
             else:
@@ -338,18 +340,53 @@ def test_paper_splits_follow_their_definitions_and_are_disjoint(fake_sampler, tm
                 np.testing.assert_allclose(p.goal_pose, fk(torch.as_tensor(p.q_goal)).numpy(), atol=1e-12)
                 np.testing.assert_allclose(p.target_volume.center, p.goal_pose[:3, 3], atol=1e-12)
         by_family = record["build"]["by_family"]["tabletop"]
-        assert sum(v["classes"].get(definition, 0) for v in by_family.values()) == 6
-    assert len(hybrid_seeds) == len(set(hybrid_seeds))  # each problem classified once across the three builds
+        assert sum(v["classes"].get(SCRIPTED[c], 0) for v in by_family.values() for c in KEPT[definition]) == 6
+    assert len(hybrid_seeds) == len(set(hybrid_seeds))  # each problem classified once across the four builds
     # the global expert ran on the revised problem exactly when the hybrid expert succeeded
     assert all(("hindsight" in p.info) == (_outcome(p.seed) in (1, 2)) for p in glob.calls)
     keys = {d: {(p.scene_type, p.problem_type, p.seed) for p in ps} for d, ps in built.items()}
-    assert not keys["global_solvable"] & keys["hybrid_solvable"]
-    assert not keys["global_solvable"] & keys["both_solvable"]
-    assert not keys["hybrid_solvable"] & keys["both_solvable"]
+    assert not keys["global_only"] & keys["hybrid_only"]
+    assert not keys["global_only"] & keys["both"]
+    assert not keys["hybrid_only"] & keys["both"]
+    assert keys["hybrid"] & keys["both"] and keys["hybrid"] & keys["hybrid_only"]
     for definition, problems in built.items():
-        again, _ = build_split(definition, counts, 0, _Refuse(), hybrid_expert=_Refuse(), max_attempts=60,
-                               work_dir=tmp_path, progress=False)
+        again, _ = build_split(definition, counts, 0, _Refuse(), definition=definition, hybrid_expert=_Refuse(),
+                               max_attempts=60, work_dir=tmp_path, progress=False)
         assert again == problems
+    # a log written before the outcomes were renamed replays the same problems
+    (log,) = tmp_path.glob("split-classes-*.jsonl")
+    old = {"global_only": "global_solvable", "hybrid_only": "hybrid_solvable", "both": "both_solvable"}
+    entries = [json.loads(line) for line in log.read_text().splitlines()]
+    log.write_text("".join(json.dumps({**e, "class": old.get(e["class"], e["class"])}) + "\n" for e in entries))
+    for definition in ("hybrid", "global_only"):
+        again, _ = build_split(definition, counts, 0, _Refuse(), definition=definition, hybrid_expert=_Refuse(),
+                               max_attempts=60, work_dir=tmp_path, progress=False)
+        assert again == built[definition]
+
+
+def test_hybrid_failures_skip_the_global_expert_unless_global_only_needs_it(fake_sampler, tmp_path):
+    """Builds of hybrid / both log a hybrid failure as "hybrid_failed" without running the global expert; a
+    later global_only build in the same work dir classifies exactly those problems again, and its problems are
+    those of a build from scratch."""
+    counts = {"tabletop": 3}
+    glob, hyb = _ScriptedGlobal(), _ScriptedHybrid()
+    build_split("b", counts, 0, glob, definition="both", hybrid_expert=hyb, max_attempts=60, work_dir=tmp_path,
+                progress=False)
+    assert glob.calls and all(_outcome(p.seed) in (1, 2) for p in glob.calls)  # only after hybrid successes
+    (log,) = tmp_path.glob("split-classes-*.jsonl")
+    entries = [json.loads(line) for line in log.read_text().splitlines()]
+    failed = {e["key"][2] for e in entries if e["class"] == "hybrid_failed"}
+    assert failed and all(_outcome(seed) in (0, 3) for seed in failed) and all(
+        e["global"] is None for e in entries if e["class"] == "hybrid_failed")
+    hyb2 = _ScriptedHybrid()
+    problems, _ = build_split("g", counts, 0, _ScriptedGlobal(), definition="global_only", hybrid_expert=hyb2,
+                              max_attempts=60, work_dir=tmp_path, progress=False)
+    again = {s for b in hyb2.batches for s in b}
+    assert again & failed and not again & {e["key"][2] for e in entries if e["class"] != "hybrid_failed"}
+    fresh, _ = build_split("g", counts, 0, _ScriptedGlobal(), definition="global_only",
+                           hybrid_expert=_ScriptedHybrid(), max_attempts=60, work_dir=tmp_path / "fresh",
+                           progress=False)
+    assert problems == fresh
 
 
 def test_paper_split_stops_at_the_first_exhausted_slot(fake_sampler, tmp_path):
@@ -357,9 +394,9 @@ def test_paper_split_stops_at_the_first_exhausted_slot(fake_sampler, tmp_path):
     observed fraction; the classified problems stay in the log."""
     hyb = _NeverHybrid()
     with pytest.raises(RuntimeError, match=r"split 'x': slot \('tabletop', 'task_oriented', 0\) found no "
-                                           r"both_solvable problem in 2 attempts, build stopped \(1 of 30 slots.*"
-                                           r"both_solvable among the classified problems: tabletop/task_oriented 0/1$"):
-        build_split("x", {"tabletop": 30}, 0, _ScriptedGlobal(), definition="both_solvable", hybrid_expert=hyb,
+                                           r"both problem in 2 attempts, build stopped \(1 of 30 slots.*"
+                                           r"both among the classified problems: tabletop/task_oriented 0/1$"):
+        build_split("x", {"tabletop": 30}, 0, _ScriptedGlobal(), definition="both", hybrid_expert=hyb,
                     max_attempts=2, batch_size=1, work_dir=tmp_path, progress=False)
     first, second = _stream("task_oriented", 0, 2)
     assert _unsampled(second) and hyb.batches == [[first]]  # the unsampled second attempt exhausts the slot
@@ -412,23 +449,26 @@ def test_revise_goal(mini):
 
 def test_unbuilt_recipes_name_their_build_command(tmp_path):
     """Recipe names without a file are defined but not built: loading them (directly or through the env)
-    raises a ValueError naming make-split; the bundled global_solvable is v1 of rule "global", re-cut by v2."""
+    raises a ValueError naming make-split with the recipe's definition; the bundled paper splits are at their
+    recipes' versions."""
     root = _copy_registry(tmp_path)
     info = defined_splits(root)
     assert set(RECIPES) <= set(info)
     assert info["mini"] == {"built": True, "version": 1, "definition": "global",
                             "recipe": {"definition": "global", "version": 1}}
     for name in ("global_solvable", "hybrid_solvable", "both_solvable", "hybrid_solvable_mini"):
-        assert not info[name]["built"] and info[name]["recipe"]["definition"] == name.removesuffix("_mini")
-        with pytest.raises(ValueError, match=rf"split '{name}' is defined \({name.removesuffix('_mini')}: .*\) "
+        definition = PAPER_SPLITS[name.removesuffix("_mini")][0]
+        assert not info[name]["built"] and info[name]["recipe"]["definition"] == definition
+        with pytest.raises(ValueError, match=rf"split '{name}' is defined \({definition}: .*\) "
                                              rf"but not built yet in .*; build it with raft-gym make-split {name} "):
             load_split(name, root=root)
     with pytest.raises(ValueError, match=r"unknown split 'nope'; .*; defined but not built: \[.*'hybrid_solvable'"):
         split_info("nope", root=root)
     bundled = defined_splits()
-    assert bundled["global_solvable"]["built"] and bundled["global_solvable"]["version"] == 1
-    assert bundled["global_solvable"]["definition"] == "global"
-    assert bundled["global_solvable"]["recipe"] == {"definition": "global_solvable", "version": 2}
+    for name in PAPER_SPLITS:
+        if bundled[name]["built"]:
+            assert bundled[name]["version"] == bundled[name]["recipe"]["version"]
+            assert bundled[name]["definition"] == bundled[name]["recipe"]["definition"]
     unbuilt = [n for n, d in bundled.items() if not d["built"]]
     if not unbuilt:
         pytest.skip("every recipe is built")
@@ -457,12 +497,13 @@ def test_cli_make_split_passes_the_definition(monkeypatch):
 
     monkeypatch.setattr(splits_module, "make_split", fake)
     with pytest.raises(SystemExit) as exc:
-        cli_main(["make-split", "both_solvable_mini", "--definition", "both_solvable", "--hybrid-time-limit", "2",
+        cli_main(["make-split", "both_solvable_mini", "--definition", "both", "--hybrid-time-limit", "2",
                   "--batch-size", "4", "--no-progress"])
     assert exc.value.code == 7
-    assert seen["definition"] == "both_solvable" and seen["hybrid_expert"] == {"planner": "rrtconnect",
+    assert seen["definition"] == "both" and seen["hybrid_expert"] == {"planner": "rrtconnect",
                                                                                "time_limit": 2.0}
     assert seen["batch_size"] == 4 and seen["version"] is None and seen["max_attempts"] is None
+    assert seen["args"][2] is None  # the seed: the recipe's
     with pytest.raises(SystemExit) as exc:
         cli_main(["make-split", "x", "--definition", "nope"])
     assert exc.value.code == 2
@@ -471,7 +512,7 @@ def test_cli_make_split_passes_the_definition(monkeypatch):
 def test_real_experts_both_solvable_slot(tmp_path):
     """The real experts on one tabletop slot: the stored problem is the slot's first sampled problem, its goal
     revised to the end of a hybrid demo that the global expert (planning to that configuration) solves."""
-    problems, record = build_split("t", {"tabletop": 1}, 0, definition="both_solvable", batch_size=1,
+    problems, record = build_split("t", {"tabletop": 1}, 0, definition="both", batch_size=1,
                                    max_attempts=3, work_dir=tmp_path, progress=False)
     (p,) = problems
     seeds = _stream("task_oriented", 0, record["build"]["attempts"])
