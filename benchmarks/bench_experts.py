@@ -47,7 +47,7 @@ def _summary(rows: list[dict], seconds: float) -> dict:
 def run(per_type: int, seed: int, families=SCENE_TYPES, problem_types=PROBLEM_TYPES, hybrid_only: bool = False,
         controller: dict | None = None) -> dict:
     torch.set_num_threads(1)
-    glob, verifier = GlobalExpert(), BulletVerifier()
+    glob, verifier = None if hybrid_only else GlobalExpert(), BulletVerifier()
     hybrid = HybridExpert(controller=FabricController(**(controller or {})))
     out = {}
     for family in families:
@@ -71,7 +71,9 @@ def run(per_type: int, seed: int, families=SCENE_TYPES, problem_types=PROBLEM_TY
             entry = {"global": _summary(g_rows, g_s), **entry,
                      "both": sum(a is not None and b is not None for a, b in zip(g_rows, h_rows))}
         out[family] = entry
-    glob.close(), hybrid.close(), verifier.close()
+    for expert in (glob, hybrid, verifier):
+        if expert is not None:
+            expert.close()
     return out
 
 

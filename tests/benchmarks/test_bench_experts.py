@@ -70,7 +70,11 @@ def test_unknown_family_and_bad_controller_rejected(bench, capsys):
         assert message in capsys.readouterr().err
 
 
-def test_hybrid_only_with_controller_settings(bench, capsys):
+def test_hybrid_only_with_controller_settings(bench, capsys, monkeypatch):
+    def no_global(*args, **kwargs):
+        raise AssertionError("--hybrid-only must not construct the global expert")
+
+    monkeypatch.setattr(bench, "GlobalExpert", no_global)
     results = bench.main(["--per-type", "1", "--families", "tabletop", "--problem-types", "neutral_start",
                           "--hybrid-only", "--controller", '{"scene_margin": 0.0}'])
     assert list(results["tabletop"]) == ["hybrid"]
