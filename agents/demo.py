@@ -101,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.references != "none":
         agents.update(build_agents(argparse.Namespace(checkpoint=None, regimes=args.regimes,
                                                       references=args.references, device=args.device,
-                                                      seed=args.seed, time_limit=1.0, expert_time_limit=2.0), parser))
+                                                      seed=args.seed, time_limit=1.0, expert_time_limit=2.0,
+                                                      hybrid_time_limit=5.0), parser))
     path, problems = split_problems(args.split, args.num_problems)
     records = evaluate(agents, args.split, device=args.device, seed=args.seed, progress=not args.quiet,
                        num_problems=args.num_problems)

@@ -20,8 +20,8 @@ waypoints bit-exactly, so the env scores exactly the planner's path (:mod:`agent
 reference plan is the no-motion plan (scored as a failure) with ``plan_found`` False.
 
 **Loop** (:func:`evaluate`). Per agent: one :class:`~raft_gym.envs.PlanningVectorEnv` over the split (its
-``verify`` mode, 50 waypoints), reset with ``seed`` at the first batch, then the split's first ``num_problems``
-problems in order, ``num_envs`` at a time (``problem_index`` reset option; the last batch is padded by wrapping
+``verify`` mode, 50 waypoints), reset with ``seed`` at the first batch, then the selected problems in order
+(:func:`select_problems`: every ``stride``-th, the first ``num_problems`` of those), ``num_envs`` at a time (``problem_index`` reset option; the last batch is padded by wrapping
 around and the padding dropped); ``agent.plan(obs)`` when the agent has it (else ``predict_action``) →
 ``env.step``. Every agent sees the same observations (same seed, same batches). Privileged agents
 (:class:`agents.baselines.PrivilegedAgent`) get the env's true problems.
@@ -152,15 +152,26 @@ class DenseHybridAgent(_DenseReference):
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
-def split_problems(split: str | os.PathLike, num_problems: int | None = None) -> tuple[Path, list[PlanningProblem]]:
-    """(problems file, its first ``num_problems`` problems (all when None)) of a bundled split name or file."""
+def select_problems(total: int, num_problems: int | None = None, stride: int = 1) -> list[int]:
+    """Indices of the evaluated problems of a split of ``total``: every ``stride``-th (0, stride, 2·stride, …;
+    bundled splits are ordered by family and type, so a stride samples them all), the first ``num_problems``
+    of those (all when None)."""
+    def bad(value) -> bool:
+        return isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1
+
+    if num_problems is not None and bad(num_problems):
+        raise ValueError(f"num_problems must be an int >= 1 or None, got {num_problems!r}")
+    if bad(stride):
+        raise ValueError(f"stride must be an int >= 1, got {stride!r}")
+    return list(range(0, total, int(stride)))[:num_problems]
+
+
+def split_problems(split: str | os.PathLike, num_problems: int | None = None, stride: int = 1
+                   ) -> tuple[Path, list[PlanningProblem]]:
+    """(problems file, the problems :func:`select_problems` picks from it) of a bundled split name or file."""
     path = common.resolve_split(split)
     problems = load_problems(path)
-    if num_problems is not None:
-        if isinstance(num_problems, bool) or not isinstance(num_problems, (int, np.integer)) or num_problems < 1:
-            raise ValueError(f"num_problems must be an int >= 1 or None, got {num_problems!r}")
-        problems = problems[:num_problems]
-    return path, problems
+    return path, [problems[i] for i in select_problems(len(problems), num_problems, stride)]
 
 
 def score_candidates(candidates, problem: PlanningProblem, verify: str = "bullet",
@@ -240,10 +251,10 @@ def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, v
 
 def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", num_envs: int = 8,
              device: str | torch.device = "cpu", seed: int = 0, verify: str = "bullet", num_anchors: int = 8,
-             progress: bool = True, num_problems: int | None = None, num_waypoints: int = DENSE_WAYPOINTS
-             ) -> list[dict]:
-    """Records (module doc) of every agent on the split's first ``num_problems`` problems, agents in the
-    mapping's order. ``num_anchors`` is the env's for agents that do not tell theirs (``agent.num_anchors`` or
+             progress: bool = True, num_problems: int | None = None, num_waypoints: int = DENSE_WAYPOINTS,
+             stride: int = 1) -> list[dict]:
+    """Records (module doc) of every agent on the split's problems that :func:`select_problems` picks
+    (``problem_index``: the index in the split), agents in the mapping's order. ``num_anchors`` is the env's for agents that do not tell theirs (``agent.num_anchors`` or
     their model's config); ``num_waypoints`` of the env's spline (and of the candidates' scoring; dense paths
     are reproduced exactly only with their own 50)."""
     from tqdm import tqdm
@@ -254,8 +265,10 @@ def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", nu
         raise ValueError(f"verify must be one of {common.VERIFY_MODES}, got {verify!r}")
     if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
         raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-    path, problems = split_problems(split, num_problems)
-    n, width = len(problems), min(int(num_envs), len(problems))
+    path = common.resolve_split(split)
+    problems = load_problems(path)
+    selected = select_problems(len(problems), num_problems, stride)
+    n, width = len(selected), min(int(num_envs), len(selected))
     verifier = common.SceneVerifier()
     records = []
     try:
@@ -266,7 +279,7 @@ def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", nu
             agent.reset(seed)
             try:
                 for start in tqdm(range(0, n, width), desc=name, leave=False, file=sys.stderr, disable=not progress):
-                    indices = [(start + k) % n for k in range(width)]
+                    indices = [selected[(start + k) % n] for k in range(width)]
                     obs, _ = env.reset(seed=seed if start == 0 else None, options={"problem_index": indices})
                     actions, plans, elapsed = _act(agent, obs, env)
                     if actions.shape != (width, count, 7):
@@ -443,7 +456,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--references", default=",".join(DEFAULT_REFERENCES),
                         help=f"reference planners ({', '.join(REFERENCES)}), or 'none'")
     parser.add_argument("--num-problems", type=int,
-                        help="evaluate the split's first N problems (None: all; bundled splits are ordered by family)")
+                        help="evaluate the first N selected problems (None: all; bundled splits are ordered by "
+                             "family, so use --stride for a sample of every family)")
+    parser.add_argument("--stride", type=int, default=1, help="select every K-th problem of the split")
     parser.add_argument("--json", help="write the metrics and per-problem records as JSON")
     parser.add_argument("--markdown", help="write the Markdown report (it is printed either way)")
     parser.add_argument("--save", help="write per-problem scenes, plans and metrics as HDF5 (FILE.h5)")
@@ -501,7 +516,7 @@ def _write(path: str, text: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("num_envs", "threads", "num_problems"):
+    for name in ("num_envs", "threads", "num_problems", "stride"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     try:
@@ -511,11 +526,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     agents = build_agents(args, parser)
-    path, problems = split_problems(args.split, args.num_problems)
+    path, selected = split_problems(args.split, args.num_problems, args.stride)
+    problems = load_problems(path)  # record["problem_index"] indexes the whole split
     records = evaluate(agents, args.split, args.num_envs, args.device, args.seed, args.verify,
-                       progress=not args.quiet, num_problems=args.num_problems)
+                       progress=not args.quiet, num_problems=args.num_problems, stride=args.stride)
     settings = {k: v for k, v in vars(args).items() if k not in ("json", "markdown", "save", "png", "quiet")}
-    title = f"Evaluation: split {args.split} ({len(problems)} problems, verify={args.verify}, seed {args.seed})"
+    title = f"Evaluation: split {args.split} ({len(selected)} problems, verify={args.verify}, seed {args.seed})"
     markdown = to_markdown(records, title)
     print(markdown)
     if args.markdown:

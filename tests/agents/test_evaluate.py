@@ -13,7 +13,7 @@ import torch
 from agents.baselines import RandomAnchorAgent, StraightLineIKAgent
 from agents.pointcloud_agent import PointCloudOMPLAgent
 from agents.evaluate import (DenseHybridAgent, build_agents, build_parser, evaluate, main, save_h5, score_candidates,
-                             split_problems, summarize_records, to_json, to_markdown)
+                             select_problems, split_problems, summarize_records, to_json, to_markdown)
 from raft_gym.envs import PlanningVectorEnv
 from raft_gym.geometry.clearance import min_clearance
 from raft_gym.geometry.spline import interpolate
@@ -127,6 +127,25 @@ def test_evaluate_rejects_bad_arguments(subset):
         evaluate({"s": StraightLineIKAgent()}, subset[0], num_envs=0)
     with pytest.raises(ValueError, match="shape"):
         evaluate({"w": TruncatedAgent()}, subset[0], progress=False, num_problems=1)
+
+
+def test_stride_selects_every_kth_problem_of_the_split(subset, capsys):
+    """select_problems worked by hand; evaluate with a stride scores exactly those problems, each record
+    keeping its index in the split; the CLI rejects a stride < 1."""
+    assert select_problems(10, stride=3) == [0, 3, 6, 9]
+    assert select_problems(10, 2, stride=3) == [0, 3]
+    assert select_problems(4) == [0, 1, 2, 3]
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="stride must be an int >= 1"):
+            select_problems(10, stride=bad)
+    path, problems = subset
+    records = evaluate({"s": StraightLineIKAgent()}, path, num_envs=2, verify="spheres", progress=False, stride=2)
+    assert [r["problem_index"] for r in records] == [0, 2, 4]
+    assert [r["scene_type"] for r in records] == [problems[i].scene_type for i in (0, 2, 4)]
+    assert [p.seed for p in split_problems(path, stride=2)[1]] == [problems[i].seed for i in (0, 2, 4)]
+    with pytest.raises(SystemExit):
+        main(["--split", str(path), "--references", "none", "--stride", "0"])
+    assert "--stride must be >= 1" in capsys.readouterr().err
 
 
 class TruncatedAgent(StraightLineIKAgent):
