@@ -23,8 +23,8 @@ at 50.22 % on Global-Solvable and the global planner at 78.44 % on Hybrid-Solvab
 held only problems that the other expert fails. The paper's prose ("… but not by the hybrid expert") reads as
 the exclusive classes, kept as definitions ``global_only`` / ``hybrid_only`` (not bundled: with our experts
 ``hybrid_only`` has no candidates at all for some families and types, README.md). Classified definitions
-(all but ``global``) keep problems whose outcome (:func:`classify_problems`, CLASSES; the hybrid expert runs
-first, on the sampled problem) is in ``ACCEPTED[definition]``; their builds run the global expert after a
+(all but ``global``) keep problems whose outcome (:mod:`raft_gym.data.classify`: the hybrid expert runs first,
+on the sampled problem) is in ``ACCEPTED[definition]``; their builds run the global expert after a
 hybrid failure only for ``global_only`` (otherwise the outcome "hybrid_failed" decides the slot). A hybrid demo
 that ends outside a pocket / drawer target volume counts as a hybrid failure. Each paper split has its own
 ``seed`` (RECIPES), so the three never share a sampled problem.
@@ -54,7 +54,6 @@ from __future__ import annotations
 import datetime
 import gzip
 import hashlib
-import inspect
 import json
 import os
 import queue
@@ -69,9 +68,10 @@ import numpy as np
 
 from raft_gym import __version__
 from raft_gym.data.generate import _init_worker, worker_pool, write_json_atomic
-from raft_gym.problems import (PROBLEM_TYPES, TARGET_CUBE, PlanningProblem, load_problems, matrix_to_quat,
-                               sample_problem, save_problems)
-from raft_gym.scene.primitives import Cuboid
+from raft_gym.data.classify import (CLASSES, DEFAULT_EXPERT, DEFAULT_HYBRID_EXPERT, LEGACY_CLASSES, Classification,
+                                    classify_problems, global_settings, hybrid_settings, make_global_expert,
+                                    make_hybrid_expert, revise_goal)
+from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, load_problems, sample_problem, save_problems
 from raft_gym.scene.scenes import SCENE_TYPES
 
 __all__ = ["SPLITS_DIR", "INDEX_NAME", "FULL_COUNTS", "MINI_COUNTS", "DEFINITIONS", "CLASSES", "ACCEPTED",
@@ -95,15 +95,9 @@ DEFINITIONS = {
     "hybrid_only": "the hybrid expert solves it (goal revised to the pose it reached) and the global expert fails "
                    "on the revised problem",
 }
-#: outcomes of :func:`classify_problems`: which expert solved it (hybrid first, the global expert on the revised
-#: problem after a hybrid success), "neither", "hybrid_failed" (the global expert not run after a hybrid failure,
-#: as builds of every definition but global_only classify) and "unsampled" (the sampler gave no problem)
-CLASSES = ("global_only", "hybrid_only", "both", "neither", "hybrid_failed", "unsampled")
 #: the outcomes a classified definition keeps
 ACCEPTED = {"hybrid": ("hybrid_only", "both"), "both": ("both",), "global_only": ("global_only",),
             "hybrid_only": ("hybrid_only",)}
-#: class names of logs written before the outcomes were renamed
-LEGACY_CLASSES = {"global_solvable": "global_only", "hybrid_solvable": "hybrid_only", "both_solvable": "both"}
 MAX_ATTEMPTS = 20  # problems tried per slot, rule "global"
 CLASS_MAX_ATTEMPTS = 1000  # problems tried per slot, classified definitions (the hybrid expert solves ≥ 39 % per
 #                            family and type, measured; README.md)
@@ -131,10 +125,6 @@ RECIPES = {
                                                              f"{DEFINITIONS[d]}")
        for name, (d, seed, version) in PAPER_SPLITS.items()},
 }
-#: GlobalExpert settings of the bundled splits (RRT-Connect within 10 s, as upstream's solvability check)
-DEFAULT_EXPERT = {"planner": "rrtconnect", "time_limit": 10.0}
-#: HybridExpert settings of the paper splits (task-space RRT-Connect within 5 s, upstream's AIT* budget)
-DEFAULT_HYBRID_EXPERT = {"planner": "rrtconnect", "time_limit": 5.0}
 HYBRID_BATCH = 8  # problems per batched hybrid-expert call
 
 
@@ -181,163 +171,15 @@ def _check_counts(counts) -> dict[str, int]:
     return out
 
 
-def _expert_settings(expert) -> dict:
-    """The constructor settings of a GlobalExpert (every ``__init__`` parameter but ``seed`` / ``device`` that it
-    keeps as an attribute of the same name), or of the one a dict of settings makes (defaults filled in)."""
-    from raft_gym.experts.global_expert import GlobalExpert
-
-    if isinstance(expert, Mapping):
-        expert = _make_expert(dict(expert))
-    names = [n for n in inspect.signature(GlobalExpert.__init__).parameters if n not in ("self", "seed", "device")]
-    return json.loads(json.dumps({n: getattr(expert, n) for n in names if hasattr(expert, n)}))
-
-
-def _hybrid_settings(hybrid) -> dict:
-    """The constructor settings of a HybridExpert (as :func:`_expert_settings`; ``bounds`` as lists, ``dtype``
-    by name, ``controller`` the FabricController's settings), or of the one a dict of settings makes."""
-    from raft_gym.experts.fabric_controller import FabricController
-    from raft_gym.experts.hybrid_expert import HybridExpert
-
-    if isinstance(hybrid, Mapping):
-        hybrid = _make_hybrid(dict(hybrid))
-    skip = ("self", "seed", "device", "controller", "dtype")
-    names = [n for n in inspect.signature(HybridExpert.__init__).parameters if n not in skip]
-    out = {n: np.asarray(getattr(hybrid, n)).tolist() if n == "bounds" else getattr(hybrid, n)
-           for n in names if hasattr(hybrid, n)}
-    if hasattr(hybrid, "dtype"):
-        out["dtype"] = str(hybrid.dtype).removeprefix("torch.")
-    controller = getattr(hybrid, "controller", None)
-    if isinstance(controller, FabricController):
-        cnames = [n for n in inspect.signature(FabricController.__init__).parameters if n not in ("self", "spheres")]
-        out["controller"] = {n: getattr(controller, n) for n in cnames}
-    return json.loads(json.dumps(out))
-
-
-def _make_hybrid(settings: dict):
-    """A HybridExpert from settings as :func:`_hybrid_settings` writes them (or HybridExpert keyword arguments)."""
-    import torch
-
-    from raft_gym.experts.fabric_controller import FabricController
-    from raft_gym.experts.hybrid_expert import HybridExpert
-
-    kwargs = dict(settings)
-    if isinstance(kwargs.get("controller"), Mapping):
-        kwargs["controller"] = FabricController(**kwargs["controller"])
-    if isinstance(kwargs.get("dtype"), str):
-        kwargs["dtype"] = getattr(torch, kwargs["dtype"])
-    return HybridExpert(**kwargs)
-
-
-# ---------------------------------------------------------------------------------------------- classes
-def revise_goal(problem: PlanningProblem, q_reached) -> PlanningProblem | None:
-    """Hindsight goal revision (spec §4.2): ``problem`` with goal_pose := FK(q_reached) (right_gripper) and
-    q_goal := q_reached; a 5 cm target cube centred on the old goal is recentred on the new one (its
-    orientation), a pocket / drawer target volume is kept and must contain the new goal position (None if it
-    does not: the demo missed the target region). Negative volumes are kept (the evaluator exempts a negative
-    volume that contains the target, so the region rule holds at the revised goal). ``info["hindsight"]``
-    records the goal's shift: ``position_shift`` (m) and ``orientation_shift_deg``."""
-    import torch
-
-    from raft_gym.robot import fk
-    from raft_gym.sim.verifier import orientation_error_deg
-
-    if not isinstance(problem, PlanningProblem):
-        raise ValueError(f"revise_goal needs a PlanningProblem, got {type(problem).__name__}")
-    q = np.asarray(q_reached, dtype=np.float64)
-    if q.shape != (7,) or not np.isfinite(q).all():
-        raise ValueError(f"q_reached must be a finite (7,) configuration, got shape {q.shape}")
-    pose = fk(torch.as_tensor(q)).numpy()
-    pose[3] = (0.0, 0.0, 0.0, 1.0)
-    old, volume = problem.goal_pose, problem.target_volume
-    if (isinstance(volume, Cuboid) and np.allclose(volume.dims, TARGET_CUBE, rtol=0, atol=1e-12)
-            and np.allclose(volume.center, old[:3, 3], rtol=0, atol=1e-9)):
-        volume = Cuboid(pose[:3, 3], [TARGET_CUBE] * 3, matrix_to_quat(pose[:3, :3]))
-    elif volume.sdf(pose[:3, 3]) > 0:
-        return None
-    shift = {"position_shift": float(np.linalg.norm(pose[:3, 3] - old[:3, 3])),
-             "orientation_shift_deg": float(orientation_error_deg(pose[:3, :3], old[:3, :3]))}
-    return PlanningProblem(scene_type=problem.scene_type, problem_type=problem.problem_type, seed=problem.seed,
-                           obstacles=problem.obstacles, q_start=problem.q_start, goal_pose=pose,
-                           target_volume=volume, negative_volumes=problem.negative_volumes, q_goal=q,
-                           scene=problem.scene, info={**problem.info, "hindsight": shift})
-
-
-@dataclass
-class Classification:
-    """Outcome of :func:`classify_problems` for one problem: ``outcome`` in CLASSES; ``problem`` the problem a
-    split stores (the revised one after a hybrid success, else the given one);
-    ``q_reached`` the hybrid demo's last configuration (None when it failed); ``hybrid_reason`` /
-    ``global_reason`` why each expert failed (None: it succeeded; global: on ``problem``); ``seconds`` of CPU."""
-
-    outcome: str
-    problem: PlanningProblem
-    q_reached: np.ndarray | None
-    hybrid_reason: str | None
-    global_reason: str | None
-    seconds: float
-
-
-def classify_problems(problems: Sequence[PlanningProblem], global_expert=None, hybrid_expert=None,
-                      seeds: Sequence[int] | None = None, global_after_failure: bool = True) -> list[Classification]:
-    """Classify problems into CLASSES (module docstring): the hybrid expert on all problems in one
-    ``solve_batch`` call, then per problem the global expert on the revised problem (hybrid success) or on the
-    problem itself (hybrid failure; with ``global_after_failure`` False it is not run and the outcome is
-    "hybrid_failed", enough for every definition but ``global_only``). ``global_expert`` / ``hybrid_expert``:
-    objects with GlobalExpert's ``plan`` + ``last_result`` and HybridExpert's ``solve_batch``, dicts of their
-    settings, or None (the defaults DEFAULT_EXPERT / DEFAULT_HYBRID_EXPERT). ``seeds``: the experts' seeds
-    (default: each problem's seed)."""
-    problems = list(problems)
-    bad = [i for i, p in enumerate(problems) if not isinstance(p, PlanningProblem)]
-    if bad:
-        raise ValueError(f"classify_problems needs PlanningProblem items; items {bad[:5]} are not")
-    if not problems:
-        return []
-    seeds = [p.seed for p in problems] if seeds is None else [int(s) for s in seeds]
-    if len(seeds) != len(problems):
-        raise ValueError(f"got {len(seeds)} seeds for {len(problems)} problems")
-    glob, hyb = global_expert, hybrid_expert
-    if glob is None or isinstance(glob, Mapping):
-        glob = _make_expert(dict(DEFAULT_EXPERT if glob is None else glob))
-    if hyb is None or isinstance(hyb, Mapping):
-        hyb = _make_hybrid(dict(DEFAULT_HYBRID_EXPERT if hyb is None else hyb))
-    t = time.process_time()
-    results = hyb.solve_batch(problems, seeds)
-    share = (time.process_time() - t) / len(problems)
-    out = []
-    for problem, seed, h in zip(problems, seeds, results):
-        t = time.process_time()
-        revised, hybrid_reason = None, None
-        if not h.success:
-            hybrid_reason = h.reason or "failed"
-        else:
-            revised = revise_goal(problem, h.trajectory[-1])
-            if revised is None:
-                hybrid_reason = "the reached pose is outside the target volume"
-        if revised is None and not global_after_failure:
-            out.append(Classification("hybrid_failed", problem, None, hybrid_reason, None,
-                                      share + time.process_time() - t))
-            continue
-        target = problem if revised is None else revised
-        solved = glob.plan(target, seed=seed) is not None
-        global_reason = None if solved else (glob.last_result.reason or "failed")
-        if revised is None:
-            outcome = "global_only" if solved else "neither"
-        else:
-            outcome = "both" if solved else "hybrid_only"
-        out.append(Classification(outcome, target, None if revised is None else np.array(h.trajectory[-1]),
-                                  hybrid_reason, global_reason, share + time.process_time() - t))
-    return out
-
-
 # ---------------------------------------------------------------------------------------------- building
 _EXPERTS: dict = {}
 
 
-def _init_split_worker(settings: dict, hybrid_settings: dict | None = None) -> None:
+def _init_split_worker(settings: dict, hybrid: dict | None = None) -> None:
     _init_worker(None)
-    _EXPERTS["expert"] = _make_expert(settings)
-    if hybrid_settings is not None:
-        _EXPERTS["hybrid"] = _make_hybrid(hybrid_settings)
+    _EXPERTS["expert"] = make_global_expert(settings)
+    if hybrid is not None:
+        _EXPERTS["hybrid"] = make_hybrid_expert(hybrid)
 
 
 def _slot(args) -> dict:
@@ -467,14 +309,14 @@ def build_split(name: str, counts: Mapping[str, int] | None = None, seed: int | 
         seed = RECIPES.get(name, {}).get("seed", 0)
     seed, workers = _check_int("seed", seed, 0), _check_int("workers", workers, 1)
     max_attempts, batch_size = _check_int("max_attempts", max_attempts, 1), _check_int("batch_size", batch_size, 1)
-    settings = _expert_settings(DEFAULT_EXPERT if expert is None else expert)
+    settings = global_settings(DEFAULT_EXPERT if expert is None else expert)
     if expert is None or isinstance(expert, Mapping):
-        expert = None if workers > 1 else _make_expert(settings)
+        expert = None if workers > 1 else make_global_expert(settings)
     hybrid = None
     if definition != "global":
-        hybrid = _hybrid_settings(DEFAULT_HYBRID_EXPERT if hybrid_expert is None else hybrid_expert)
+        hybrid = hybrid_settings(DEFAULT_HYBRID_EXPERT if hybrid_expert is None else hybrid_expert)
         if hybrid_expert is None or isinstance(hybrid_expert, Mapping):
-            hybrid_expert = None if workers > 1 else _make_hybrid(hybrid)
+            hybrid_expert = None if workers > 1 else make_hybrid_expert(hybrid)
     slots = [(scene, kind, j) for scene, n in counts.items() for kind, m in type_counts(n).items() for j in range(m)]
     run = _SlotRun(name, slots, seed, max_attempts, workers, progress)
     t0 = time.perf_counter()
@@ -732,12 +574,6 @@ def _replay(entry: dict) -> dict:
         raise RuntimeError(f"the class log's problem {entry['key']} does not replay to the logged problem (sha256 "
                            f"{entry['sha256']}): the sampler changed since it was logged; use a fresh work_dir")
     return d
-
-
-def _make_expert(settings: dict):
-    from raft_gym.experts.global_expert import GlobalExpert
-
-    return GlobalExpert(**settings)
 
 
 def _record(name, counts, seed, settings, max_attempts, items, wall_s, workers) -> dict:
