@@ -81,7 +81,8 @@ from raft_gym.metrics import MetricsTable, summarize
 from raft_gym.problems import PlanningProblem, load_problems
 from raft_gym.scene.primitives import Cuboid, Cylinder
 
-__all__ = ["REGIMES", "REFERENCES", "DenseExpertAgent", "split_problems", "score_candidates", "evaluate",
+__all__ = ["REGIMES", "REFERENCES", "DEFAULT_REFERENCES", "DenseExpertAgent", "DenseHybridAgent", "select_problems",
+           "split_problems", "score_candidates", "evaluate",
            "summarize_records", "to_markdown", "to_json", "save_h5", "build_parser", "main"]
 
 REGIMES = ("1x1", "Kx1", "1x5", "Kx5")
@@ -168,7 +169,8 @@ def select_problems(total: int, num_problems: int | None = None, stride: int = 1
 
 def split_problems(split: str | os.PathLike, num_problems: int | None = None, stride: int = 1
                    ) -> tuple[Path, list[PlanningProblem]]:
-    """(problems file, the problems :func:`select_problems` picks from it) of a bundled split name or file."""
+    """(problems file, the problems :func:`select_problems` picks from it) of a bundled split name or file; with
+    a ``stride`` > 1 item i is NOT the split's problem i (a record's ``problem_index`` is)."""
     path = common.resolve_split(split)
     problems = load_problems(path)
     return path, [problems[i] for i in select_problems(len(problems), num_problems, stride)]
@@ -520,14 +522,14 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     try:
-        common.resolve_split(args.split)
+        path = common.resolve_split(args.split)
     except ValueError as e:
         parser.error(str(e))
     if args.threads:
         torch.set_num_threads(args.threads)
     agents = build_agents(args, parser)
-    path, selected = split_problems(args.split, args.num_problems, args.stride)
     problems = load_problems(path)  # record["problem_index"] indexes the whole split
+    selected = select_problems(len(problems), args.num_problems, args.stride)
     records = evaluate(agents, args.split, args.num_envs, args.device, args.seed, args.verify,
                        progress=not args.quiet, num_problems=args.num_problems, stride=args.stride)
     settings = {k: v for k, v in vars(args).items() if k not in ("json", "markdown", "save", "png", "quiet")}

@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
                                        "hybrid_only: the exclusive classes), stored as gzip JSON and registered "
                                        "(version, sha256) in the splits index.")
     split.add_argument("name", help="split name (the recipes, e.g. mini, global_solvable, hybrid_solvable, "
-                                    "both_solvable, <those>_mini, have default counts, definition and version)")
+                                    "both_solvable, <those>_mini, have default counts, definition, seed and version)")
     split.add_argument("--definition", default=None, choices=tuple(DEFINITIONS),
                        help="default: the recipe's, else global")
     split.add_argument("--counts", type=_parse_counts, default=None, help="e.g. tabletop=600,cubby=300,...")

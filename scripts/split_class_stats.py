@@ -20,25 +20,28 @@ import math
 from collections import Counter, defaultdict
 from pathlib import Path
 
-from raft_gym.data.splits import ACCEPTED, FULL_COUNTS, LEGACY_CLASSES, type_counts
+from raft_gym.data.splits import ACCEPTED, CLASSES, FULL_COUNTS, LEGACY_CLASSES, type_counts
 from raft_gym.problems import PROBLEM_TYPES
 
-OUTCOMES = ("global_only", "hybrid_only", "both", "neither", "hybrid_failed")
+OUTCOMES = tuple(c for c in CLASSES if c != "unsampled")
 
 
 def read_log(work_dir: Path) -> list[dict]:
+    """Every classified problem of the work dir's logs, the last line of a key in its log (as the builds read
+    it: a global_only build appends the completed entry of a "hybrid_failed" one)."""
     files = sorted(work_dir.glob("split-classes-*.jsonl"))
     if not files:
         raise SystemExit(f"{work_dir}: no split-classes-*.jsonl (a make-split --work-dir of a paper split)")
-    rows = []
+    rows = {}
     for f in files:
         for n, line in enumerate(f.read_text().splitlines(), 1):
             if line.strip():
                 try:
-                    rows.append(json.loads(line))
+                    row = json.loads(line)
                 except json.JSONDecodeError as err:
                     raise SystemExit(f"{f}:{n}: not a JSON line ({err})") from None
-    return rows
+                rows[f.name, tuple(row["key"])] = row
+    return list(rows.values())
 
 
 def stats(rows: list[dict]) -> dict:
@@ -71,7 +74,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     out = stats(read_log(args.work_dir))
     print("| family | type | classified | " + " | ".join(OUTCOMES) + " | hybrid success | CPU s / problem |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|" + "---|" * (5 + len(OUTCOMES)))
     for family in FULL_COUNTS:
         for kind in PROBLEM_TYPES:
             g = out["groups"].get((family, kind))

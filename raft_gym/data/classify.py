@@ -31,7 +31,7 @@ __all__ = ["CLASSES", "LEGACY_CLASSES", "DEFAULT_EXPERT", "DEFAULT_HYBRID_EXPERT
 #: problem after a hybrid success), "neither", "hybrid_failed" (the global expert not run after a hybrid failure,
 #: as builds of every definition but global_only classify) and "unsampled" (the sampler gave no problem)
 CLASSES = ("global_only", "hybrid_only", "both", "neither", "hybrid_failed", "unsampled")
-#: class names of logs written before the outcomes were renamed
+#: class names of logs (and definition names of registry records) written before the outcomes were renamed
 LEGACY_CLASSES = {"global_solvable": "global_only", "hybrid_solvable": "hybrid_only", "both_solvable": "both"}
 #: GlobalExpert settings of the bundled splits (RRT-Connect within 10 s, as upstream's solvability check)
 DEFAULT_EXPERT = {"planner": "rrtconnect", "time_limit": 10.0}
@@ -142,14 +142,16 @@ class Classification:
 
 
 def classify_problems(problems: Sequence[PlanningProblem], global_expert=None, hybrid_expert=None,
-                      seeds: Sequence[int] | None = None, global_after_failure: bool = True) -> list[Classification]:
+                      seeds: Sequence[int] | None = None, global_after_failure: bool = True,
+                      hybrid_failures: Sequence[str | None] | None = None) -> list[Classification]:
     """Classify problems into CLASSES (module docstring): the hybrid expert on all problems in one
     ``solve_batch`` call, then per problem the global expert on the revised problem (hybrid success) or on the
     problem itself (hybrid failure; with ``global_after_failure`` False it is not run and the outcome is
     "hybrid_failed", enough for every definition but ``global_only``). ``global_expert`` / ``hybrid_expert``:
     objects with GlobalExpert's ``plan`` + ``last_result`` and HybridExpert's ``solve_batch``, dicts of their
     settings, or None (the defaults DEFAULT_EXPERT / DEFAULT_HYBRID_EXPERT). ``seeds``: the experts' seeds
-    (default: each problem's seed)."""
+    (default: each problem's seed). ``hybrid_failures``: per problem the reason of a hybrid failure already
+    known (from a "hybrid_failed" log entry; the hybrid expert is not run again), or None."""
     problems = list(problems)
     bad = [i for i, p in enumerate(problems) if not isinstance(p, PlanningProblem)]
     if bad:
@@ -157,21 +159,27 @@ def classify_problems(problems: Sequence[PlanningProblem], global_expert=None, h
     if not problems:
         return []
     seeds = [p.seed for p in problems] if seeds is None else [int(s) for s in seeds]
-    if len(seeds) != len(problems):
-        raise ValueError(f"got {len(seeds)} seeds for {len(problems)} problems")
+    known = [None] * len(problems) if hybrid_failures is None else list(hybrid_failures)
+    if len(seeds) != len(problems) or len(known) != len(problems):
+        raise ValueError(f"got {len(seeds)} seeds and {len(known)} hybrid failures for {len(problems)} problems")
     glob, hyb = global_expert, hybrid_expert
     if glob is None or isinstance(glob, Mapping):
         glob = make_global_expert(dict(DEFAULT_EXPERT if glob is None else glob))
     if hyb is None or isinstance(hyb, Mapping):
         hyb = make_hybrid_expert(dict(DEFAULT_HYBRID_EXPERT if hyb is None else hyb))
-    t = time.process_time()
-    results = hyb.solve_batch(problems, seeds)
-    share = (time.process_time() - t) / len(problems)
+    todo, results, share = [i for i, reason in enumerate(known) if reason is None], [None] * len(problems), 0.0
+    if todo:
+        t = time.process_time()
+        for i, h in zip(todo, hyb.solve_batch([problems[i] for i in todo], [seeds[i] for i in todo])):
+            results[i] = h
+        share = (time.process_time() - t) / len(todo)
     out = []
-    for problem, seed, h in zip(problems, seeds, results):
+    for problem, seed, h, reason in zip(problems, seeds, results, known):
         t = time.process_time()
         revised, hybrid_reason = None, None
-        if not h.success:
+        if h is None:
+            hybrid_reason = reason
+        elif not h.success:
             hybrid_reason = h.reason or "failed"
         else:
             revised = revise_goal(problem, h.trajectory[-1])
@@ -189,5 +197,5 @@ def classify_problems(problems: Sequence[PlanningProblem], global_expert=None, h
         else:
             outcome = "both" if solved else "hybrid_only"
         out.append(Classification(outcome, target, None if revised is None else np.array(h.trajectory[-1]),
-                                  hybrid_reason, global_reason, share + time.process_time() - t))
+                                  hybrid_reason, global_reason, (h is not None) * share + time.process_time() - t))
     return out

@@ -206,22 +206,25 @@ def _slot(args) -> dict:
 
 
 def _classify_batch(args) -> list[dict]:
-    """Sample and classify the problems ``args["items"]`` ([scene, kind, problem seed] each; the global expert
-    after a hybrid failure iff ``args["global_after_failure"]``) → class-log entries {key, class, q_reached,
-    hybrid, global, seconds, sha256} plus ``problem`` (the dict a split stores)."""
+    """Sample and classify the problems ``args["items"]`` ([scene, kind, problem seed] each, + [hybrid failure
+    reason, its CPU seconds] where a "hybrid_failed" entry is completed; the global expert after a hybrid
+    failure iff ``args["global_after_failure"]``) → class-log entries {key, class, q_reached, hybrid, global,
+    seconds, sha256} plus ``problem`` (the dict a split stores)."""
     glob = args.get("expert") or _EXPERTS["expert"]
     hyb = args.get("hybrid") or _EXPERTS["hybrid"]
-    entries, sampled = [], []
-    for scene, kind, seed in args["items"]:
+    entries, sampled, failures = [], [], []
+    for scene, kind, seed, *known in args["items"]:
         t = time.process_time()
         try:
             sampled.append((len(entries), sample_problem(scene, kind, seed)))
+            failures.append(known[0] if known else None)
         except RuntimeError:
             pass
         entries.append({"key": [scene, kind, seed], "class": "unsampled", "q_reached": None, "hybrid": None,
-                        "global": None, "seconds": time.process_time() - t, "sha256": None, "problem": None})
+                        "global": None, "seconds": time.process_time() - t + (known[1] if known else 0.0),
+                        "sha256": None, "problem": None})
     if sampled:
-        classified = classify_problems([p for _, p in sampled], glob, hyb,
+        classified = classify_problems([p for _, p in sampled], glob, hyb, hybrid_failures=failures,
                                        global_after_failure=args["global_after_failure"])
         for (i, _), c in zip(sampled, classified):
             d = c.problem.to_dict()
@@ -275,17 +278,17 @@ def build_split(name: str, counts: Mapping[str, int] | None = None, seed: int | 
     """Build split ``name`` (module docstring) → (problems, registry record without file / version / sha256).
 
     ``counts``, ``seed`` and ``definition`` default: the recipe of ``name`` (RECIPES); without a recipe
-    ``counts`` is required, ``seed`` is 0 and ``definition`` is "global". ``expert``: a GlobalExpert, a dict of its settings, or None
-    (DEFAULT_EXPERT); ``hybrid_expert`` likewise (HybridExpert, DEFAULT_HYBRID_EXPERT; the three classes
-    only). With ``workers`` > 1 each worker builds its own experts from the settings. ``max_attempts``
-    problems per slot (default: the recipe's, else MAX_ATTEMPTS for "global", CLASS_MAX_ATTEMPTS for the
-    classes); ``batch_size``
-    problems per batched hybrid call. ``work_dir``: where finished slots ("global") or classified problems
-    (the classes) are logged as they complete, so that a killed build resumes (the log is keyed by the
-    experts' settings, and for "global" the seed, so builds of other names or counts with those share it).
-    A slot whose ``max_attempts`` attempts all fail raises RuntimeError: for "global" after all slots are
-    done; for the classes at once (the split cannot be completed; the message gives the class's observed
-    fraction per family and type), slots being filled family by family, slot index then type within one.
+    ``counts`` is required, ``seed`` is 0 and ``definition`` is "global". ``expert``: a GlobalExpert, a dict of
+    its settings, or None (DEFAULT_EXPERT); ``hybrid_expert`` likewise (HybridExpert, DEFAULT_HYBRID_EXPERT;
+    the classified definitions only). With ``workers`` > 1 each worker builds its own experts from the
+    settings. ``max_attempts`` problems per slot (default: the recipe's, else MAX_ATTEMPTS for "global",
+    CLASS_MAX_ATTEMPTS for the classified definitions); ``batch_size`` problems per batched hybrid call.
+    ``work_dir``: where finished slots ("global") or classified problems (the others) are logged as they
+    complete, so that a killed build resumes (the log is keyed by the experts' settings, and for "global" the
+    seed, so builds of other names or counts with those share it). A slot whose ``max_attempts`` attempts all
+    fail raises RuntimeError: for "global" after all slots are done; for the classified definitions at once
+    (the split cannot be completed; the message gives the definition's observed fraction per family and
+    type), slots being filled family by family, slot index then type within one.
     Logged slots / classifications are kept for a rerun with a higher ``max_attempts``.
     """
     if not isinstance(name, str) or not name or not name.replace("_", "").replace("-", "").isalnum():
@@ -470,7 +473,8 @@ class _Streams:
                     self.submitted[slot] += 1
                     if self.usable(key) is None and key not in self.inflight:
                         self.inflight[key] = slot
-                        out.append(list(key))
+                        prior = self.classes.get(key)  # a "hybrid_failed" entry: only the global expert runs
+                        out.append([*key, prior["hybrid"] or "failed", prior["seconds"]] if prior else list(key))
                         added = True
                         break
             if not added or len(out) == size:
@@ -480,7 +484,7 @@ class _Streams:
 
 def _build_classified(run: _SlotRun, definition: str, settings: dict, hybrid: dict, expert, hybrid_expert,
                       batch_size: int, work_dir) -> list[dict]:
-    """Slots of a paper class: problems classified in batches (one task each), logged per problem."""
+    """Slots of a classified definition: problems classified in batches (one task each), logged per problem."""
     log_path = _work_log(work_dir, "classes", [settings, hybrid])
     classes = {tuple(e["key"]): {**e, "class": LEGACY_CLASSES.get(e["class"], e["class"])}
                for e in _read_jsonl(log_path)}
@@ -682,9 +686,17 @@ def defined_splits(root: str | os.PathLike | None = None) -> dict[str, dict]:
     for name in sorted(set(RECIPES) | set(registered)):
         entry, recipe = registered.get(name) if name in built else None, RECIPES.get(name)
         out[name] = {"built": entry is not None, "version": None if entry is None else entry["version"],
-                     "definition": entry.get("definition", "global") if entry is not None else recipe["definition"],
+                     "definition": _definition(entry) if entry is not None else recipe["definition"],
                      "recipe": None if recipe is None else {k: recipe[k] for k in ("definition", "version")}}
     return out
+
+
+def _definition(entry: dict) -> str:
+    """A registry record's definition: "global" for records written before definitions existed, the new name
+    for records written under the old ones (global_solvable / hybrid_solvable / both_solvable: the exclusive
+    classes and both, LEGACY_CLASSES)."""
+    definition = entry.get("definition", "global")
+    return LEGACY_CLASSES.get(definition, definition)
 
 
 def _build_command(name: str) -> str:
@@ -705,7 +717,7 @@ def split_info(name: str, root: str | os.PathLike | None = None) -> dict:
         unbuilt = [n for n, d in defined_splits(root).items() if not d["built"]]
         raise ValueError(f"unknown split {name!r}; available splits: {available_splits(root)}; defined but not "
                          f"built: {unbuilt}")
-    return {"definition": "global", **entry}
+    return {**entry, "definition": _definition(entry)}
 
 
 _VERIFIED: dict = {}

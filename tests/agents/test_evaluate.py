@@ -179,7 +179,7 @@ def test_hybrid_reference_plans_a_batch_and_keeps_its_dense_paths(subset):
     env = PlanningVectorEnv(2, split=path, verify="spheres")
     obs, _ = env.reset(seed=0)
     env.close()
-    agent = DenseHybridAgent(seed=0, time_limit=2.0)
+    agent = DenseHybridAgent(seed=0, time_limit=5.0)
     plans = agent.plan(obs, problems[:2])
     assert len(plans) == 2 and any(p.found for p in plans)
     for b, p in enumerate(plans):

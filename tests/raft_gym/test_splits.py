@@ -197,6 +197,7 @@ def test_bundled_paper_splits_follow_their_definitions_and_are_disjoint():
     problem as the definition says (revised to an in-limits, self-collision-free reached configuration for
     hybrid / both, as sampled for global), the env loads them by name, and no sampled problem is in two paper
     splits (a mini shares its split's)."""
+    assert len({seed for _, seed, _ in PAPER_SPLITS.values()}) == len(PAPER_SPLITS)  # own seed streams each
     built = _built_paper_splits()
     if not built:
         pytest.skip("no paper split is built (raft-gym make-split both_solvable_mini)")
@@ -366,8 +367,9 @@ def test_classified_splits_follow_their_definitions(fake_sampler, tmp_path):
 
 def test_hybrid_failures_skip_the_global_expert_unless_global_only_needs_it(fake_sampler, tmp_path):
     """Builds of hybrid / both log a hybrid failure as "hybrid_failed" without running the global expert; a
-    later global_only build in the same work dir classifies exactly those problems again, and its problems are
-    those of a build from scratch."""
+    later global_only build in the same work dir completes those entries with the global expert alone (the
+    hybrid expert runs on no logged problem), keeping the logged hybrid reason, and its problems are those of
+    a build from scratch."""
     counts = {"tabletop": 3}
     glob, hyb = _ScriptedGlobal(), _ScriptedHybrid()
     build_split("b", counts, 0, glob, definition="both", hybrid_expert=hyb, max_attempts=60, work_dir=tmp_path,
@@ -378,11 +380,15 @@ def test_hybrid_failures_skip_the_global_expert_unless_global_only_needs_it(fake
     failed = {e["key"][2] for e in entries if e["class"] == "hybrid_failed"}
     assert failed and all(_outcome(seed) in (0, 3) for seed in failed) and all(
         e["global"] is None for e in entries if e["class"] == "hybrid_failed")
-    hyb2 = _ScriptedHybrid()
-    problems, _ = build_split("g", counts, 0, _ScriptedGlobal(), definition="global_only", hybrid_expert=hyb2,
+    hyb2, glob2 = _ScriptedHybrid(), _ScriptedGlobal()
+    problems, _ = build_split("g", counts, 0, glob2, definition="global_only", hybrid_expert=hyb2,
                               max_attempts=60, work_dir=tmp_path, progress=False)
-    again = {s for b in hyb2.batches for s in b}
-    assert again & failed and not again & {e["key"][2] for e in entries if e["class"] != "hybrid_failed"}
+    assert not {s for b in hyb2.batches for s in b} & {e["key"][2] for e in entries}
+    completed = {p.seed for p in glob2.calls} & failed
+    assert completed
+    latest = {e["key"][2]: e for e in map(json.loads, log.read_text().splitlines())}
+    for seed in completed:
+        assert latest[seed]["class"] in ("global_only", "neither") and latest[seed]["hybrid"] == "scripted miss"
     fresh, _ = build_split("g", counts, 0, _ScriptedGlobal(), definition="global_only",
                            hybrid_expert=_ScriptedHybrid(), max_attempts=60, work_dir=tmp_path / "fresh",
                            progress=False)
@@ -475,6 +481,15 @@ def test_unbuilt_recipes_name_their_build_command(tmp_path):
     assert unbuilt[0] in BUNDLED_SPLITS and unbuilt[0] not in list(BUNDLED_SPLITS)
     with pytest.raises(ValueError, match=rf"split '{unbuilt[0]}' is defined .* make-split {unbuilt[0]}"):
         gym.make("RaftGym/FrankaPlanning-v0", split=unbuilt[0])
+
+
+def test_records_of_old_definition_names_read_as_the_new(mini, tmp_path):
+    """A registry written before the rename: "global_solvable" meant the exclusive class, "both_solvable" both."""
+    for name, old, new in (("a", "global_solvable", "global_only"), ("b", "hybrid_solvable", "hybrid_only"),
+                           ("c", "both_solvable", "both"), ("d", None, "global")):
+        write_split(name, mini[:1], {"num_problems": 1, **({"definition": old} if old else {})}, root=tmp_path)
+        assert split_info(name, root=tmp_path)["definition"] == new
+        assert defined_splits(tmp_path)[name]["definition"] == new
 
 
 def test_versions_only_go_up(mini, tmp_path):

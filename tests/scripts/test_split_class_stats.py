@@ -22,6 +22,8 @@ def test_counts_and_hand_worked_estimate(script, tmp_path, capsys):
             for f in SCENE_TYPES for t in PROBLEM_TYPES
             for s, (c, sec) in enumerate((("both", 1.0), ("global_solvable", 3.0)))]
     rows.append({"key": ["tabletop", "task_oriented", 99], "class": "unsampled", "seconds": 0.0})  # ignored
+    # a "hybrid_failed" entry completed later by a global_only build: only its last line counts
+    rows.insert(0, {"key": ["tabletop", "task_oriented", 1], "class": "hybrid_failed", "seconds": 9.0})
     write_log(tmp_path, rows)
     out = script.main([str(tmp_path)])
     g = out["groups"][("tabletop", "task_oriented")]
@@ -33,6 +35,8 @@ def test_counts_and_hand_worked_estimate(script, tmp_path, capsys):
     assert out["hours"]["hybrid"] == pytest.approx(2.0)
     assert math.isinf(out["hours"]["hybrid_only"])
     printed = capsys.readouterr().out
+    header, rule = printed.splitlines()[:2]
+    assert rule == "|" + "---|" * (header.count("|") - 1)
     assert "| tabletop | task_oriented | 2 | 1 (50 %) | 0 (0 %) | 1 (50 %) | 0 (0 %) | 0 (0 %) | 50 % | 2.00 |" in printed
     assert "hybrid_only: some (family, type) never gave its outcomes" in printed
 
