@@ -197,5 +197,5 @@ def classify_problems(problems: Sequence[PlanningProblem], global_expert=None, h
         else:
             outcome = "both" if solved else "hybrid_only"
         out.append(Classification(outcome, target, None if revised is None else np.array(h.trajectory[-1]),
-                                  hybrid_reason, global_reason, (h is not None) * share + time.process_time() - t))
+                                  hybrid_reason, global_reason, (0.0 if h is None else share) + time.process_time() - t))
     return out
