@@ -88,7 +88,8 @@ class PlanningEnv(gym.Env):
 
     * `scene="mixed"`: "tabletop", "cubby", "merged_cubby", "dresser" or "mixed".
     * `problem_type="mixed"`: "task_oriented", "neutral_start", "neutral_goal" or "mixed".
-    * `split=None`: None (procedural sampling), a bundled split name (`"mini"`, `"global_solvable"`: see
+    * `split=None`: None (procedural sampling), a bundled split name (`"mini"`, the paper's `"global_solvable"`,
+      `"hybrid_solvable"`, `"both_solvable"` and their `*_mini`: see
       :func:`raft_gym.data.splits.available_splits`; the checksum is verified) or a problems file written by
       :func:`raft_gym.problems.save_problems`; filtered to `scene` / `problem_type` unless "mixed".
     * `problem_order="sequential"`: "sequential" or "random" (split only).
