@@ -1,18 +1,17 @@
-"""Collision spheres of the Panda: scene clearance geometry and the sphere self-collision checker.
+"""Collision spheres of the Panda: scene clearance geometry and MπNets' sphere self-collision checker.
 
-Both sphere sets are our own fits (``scripts/fit_collision_spheres.py``, link name → [[x, y, z, r], ...] in
-the link frame) to pybullet's collision shape of ``panda.urdf``: one convex hull per link plus bullet's
-1 mm margin, fingers at FINGER_OPENING.
+* ``data/collision_spheres.json`` (scene set, :func:`load_collision_spheres`): our own fit
+  (``scripts/fit_collision_spheres.py``, link name → [[x, y, z, r], ...] in the link frame) to pybullet's
+  collision shape of ``panda.urdf`` (one convex hull per link plus bullet's 1 mm margin, fingers at
+  FINGER_OPENING). It is conservative: every point of that shape lies inside a sphere of its link, so spheres
+  free ⇒ pybullet free. It gives the reward's signed clearance and the fast screens; it decides nothing.
+* ``data/mpinets_self_collision_spheres.json`` (self set, :func:`load_self_collision_spheres`): the 56 spheres
+  of MπNets' self-collision checker (benchmark spec §7.2; robofin ``SELF_COLLISION_SPHERES``, from NVlabs
+  STORM's ``franka_real_robot.yml``), part of MπNets' validity rule (:mod:`raft_gym.sim.verifier`).
 
-* ``data/collision_spheres.json`` (scene set, :func:`load_collision_spheres`) is conservative: every
-  point of that shape lies inside a sphere of its link, so spheres free ⇒ pybullet free.
-* ``data/self_collision_spheres.json`` (self set, :func:`load_self_collision_spheres`) approximates the
-  shape from both sides (least symmetric-difference volume). The conservative set cannot serve here:
-  it over-covers by up to ~3 cm and link6–hand are only 2.8 cm apart in every configuration.
-
-Self collision (benchmark spec §7.2): links are ordered link0..link7, hand (the fingers belong with the
-hand; link8 has no geometry, so link7–hand count as adjacent); pairs of spheres on the same or adjacent
-links are skipped, and a configuration self-collides iff some other pair has ‖c_i − c_j‖ < r_i + r_j.
+Self collision (spec §7.2): links are ordered link0..link7, hand (the fingers belong with the hand; link8 has
+no geometry, so link7–hand count as adjacent); pairs of spheres on the same or adjacent links are skipped, and
+a configuration self-collides iff some other pair has ‖c_i − c_j‖ < r_i + r_j.
 """
 from __future__ import annotations
 
@@ -29,7 +28,7 @@ __all__ = ["SphereModel", "load_collision_spheres", "load_self_collision_spheres
            "SPHERES_PATH", "SELF_SPHERES_PATH", "SELF_COLLISION_ORDER"]
 
 SPHERES_PATH = Path(__file__).with_name("data") / "collision_spheres.json"
-SELF_SPHERES_PATH = Path(__file__).with_name("data") / "self_collision_spheres.json"
+SELF_SPHERES_PATH = Path(__file__).with_name("data") / "mpinets_self_collision_spheres.json"
 BASE_LINK = "panda_link0"
 #: Self-collision order of the links; a link absent here (fingers) takes the index of the hand.
 SELF_COLLISION_ORDER = ("panda_link0", "panda_link1", "panda_link2", "panda_link3", "panda_link4",
@@ -199,10 +198,10 @@ def load_collision_spheres(path: str | Path = SPHERES_PATH) -> SphereModel:
 
 
 def load_self_collision_spheres() -> SphereModel:
-    """The bundled self-collision SphereModel (two-sided fit), parsed once and cached."""
+    """MπNets' self-collision SphereModel (spec §7.2), parsed once and cached."""
     return load_collision_spheres(SELF_SPHERES_PATH)
 
 
 def self_collision(q: torch.Tensor, spheres: SphereModel | None = None) -> torch.Tensor:
-    """(...,) bool: the self-collision spheres (default set) overlap on non-adjacent links at q (..., 7)."""
+    """(...,) bool: MπNets' self-collision spheres (or ``spheres``) overlap on non-adjacent links at q (..., 7)."""
     return (load_self_collision_spheres() if spheres is None else spheres).self_collision(q)
