@@ -1,35 +1,41 @@
-"""The physics verifier: pybullet collision checks of Franka trajectories and the MπNets success rule.
+"""MπNets' validity rule: THE one place that decides whether a Franka configuration or trajectory is valid.
 
-One :class:`BulletVerifier` owns one pybullet DIRECT client (no GUI, nothing shared between instances). It
-loads pybullet_data's ``franka_panda/panda.urdf`` with a fixed base, its collision meshes (bullet makes a
-convex hull of each link's mesh, with bullet's 1 mm hull margin) and the fingers held at 0.025 m, plus the
-scene's cuboids (GEOM_BOX) and cylinders (GEOM_CYLINDER, axis = local z) as static bodies.
+:class:`BulletVerifier` states the rule of MπNets' evaluator (benchmark spec §6.2–§6.3, ``mpinets/metrics.py``)
+and nothing else in the project decides validity. Per configuration q:
 
-Semantics (benchmark spec §6.2, robofin v0.0.1 ``BulletRobot.in_collision``):
+* **scene collision** ⇔ the low-detail bullet Franka (pybullet_data ``panda.urdf``, one hull per link) AND the
+  high-detail one (:mod:`raft_gym.robot.hd_model`, a convex decomposition) both penetrate an obstacle (only
+  penetration counts; the fixed base never touches static primitives) — :class:`raft_gym.sim.bullet_world.BulletWorld`;
+* **self collision** ⇔ high-detail bullet self contacts (the §6.2 link filter) OR the 56-sphere checker of
+  §7.2 (:func:`raft_gym.robot.spheres.self_collision`: same or adjacent links skipped, collision iff
+  ‖c_i − c_j‖ < r_i + r_j);
+* **joint-limit violation** ⇔ outside the published limits ± 1e−5 (:func:`raft_gym.robot.within_limits`).
 
-* scene collision: a contact point between a robot link and an obstacle with contact distance < 0
-  (penetration only; bullet reports points up to its contact threshold, positive ones are gaps). The robot's
-  hulls carry the 1 mm margin, so a true gap under 1 mm already reads as contact (measured: +2 mm → free,
-  −4 mm → 5 mm deep). The fixed base ``panda_link0`` never counts (a static–static pair in bullet; filtered
-  here as well).
-* self collision: robot–robot contacts with distance < 0 after the filter: ignore pairs whose pybullet link
-  indices differ by ≤ 1, the pair (link7, hand) = (6, 8), and any index > 8 (fingers, grasp frame).
-  Link indices are pybullet's joint indices (base = −1, link1 = 0 … link7 = 6, link8 = 7, hand = 8,
-  fingers = 9, 10, grasptarget = 11). ``panda_link8`` is a massless fixed frame with no geometry that still
-  takes index 7, so link7 and the hand differ by 2 and would not be skipped as neighbours; they always
-  touch, hence the explicit (6, 8) pair. This is exactly robofin's indexing, so the filter matches the
-  benchmark. (Dropping link8 from the numbering would change no other decision.) Bullet's
-  URDF_USE_SELF_COLLISION already skips parent–child pairs; the |Δindex| ≤ 1 rule is kept for fidelity.
-* joint limits: the *published* limits ± 1e−5 (``raft_gym.robot.within_limits``).
-* clearance: ``getClosestPoints`` signed distance between the robot (base excluded) and each obstacle,
-  min over obstacles and configurations, capped at ``clearance_cap`` (1 m by default; the value reported
-  when nothing is nearer, or the scene is empty). Bullet's hull margin makes it ≈ the true gap − 1 mm.
+A trajectory has a physical violation if any stored waypoint has one of the three. **success** = position
+error < 1 cm AND orientation error < 15° AND the region check (final position inside the target volume, not
+inside a negative volume that does not itself contain the target position) AND no physical violation — at
+the stored waypoints, as MπNets scores. **success_dense** adds the same rule between waypoints: the motion
+between consecutive waypoints is the straight joint-space segment (what a position controller tracking the
+waypoints does), checked at every ``DENSE_RESOLUTION`` rad of the largest joint step (0.01 rad moves no point
+of the arm more than ≈ 1 cm, the robot's reach times the step, and is 5× finer than the 3° MπNets' own
+expert smoothing checks at).
 
-Deviations from the MπNets evaluator (documented choices): one bullet model (pybullet_data's meshes)
-instead of the AND of the low- and high-detail robofin models and Lula; self collision is the bullet check
-only (not OR-ed with the sphere checker of spec §7.2); ``collision`` counts robot–scene contacts only
-(MπNets' env-collision also counted filtered bullet self contacts; physical violation and success are the
-same either way).
+MπNets' *generator* is stricter than its evaluator: a sampled start / goal and every expert waypoint has no
+low-detail bullet contact at all (scene or filtered self), and no sphere self collision (spec §2.2, §3.1).
+:meth:`BulletVerifier.generator_valid` is that rule AND the evaluator's (so nothing generated is invalid
+under the rule it is judged by); :attr:`TrajectoryCheck.generator_violation` is its trajectory form.
+
+Cheap checks come first with early exit: limits (vectorised), the spheres (one batched torch pass), the
+low-detail model, and the high-detail model only where it can change the answer (it is needed for self
+contacts unless the spheres already flag one, and for the scene only where the low-detail model penetrates).
+``collision_depth`` is the high-detail penetration depth where a configuration is in scene collision (the
+evaluator's depth); ``min_clearance`` the low-detail ``getClosestPoints`` distance (bullet's 1 mm hull margin
+makes it ≈ the true gap − 1 mm).
+
+``collision`` counts robot–scene collisions only (MπNets' env-collision also counted filtered bullet self
+contacts; physical violation and success are the same either way). Lula's fabric collision test, the third
+AND-term of the evaluator when Isaac Sim is importable, is not available (spec §6.2: without it the
+evaluator uses the two bullet checks, as here).
 """
 from __future__ import annotations
 
@@ -40,39 +46,57 @@ import numpy as np
 import torch
 
 from raft_gym.metrics import sparc
-from raft_gym.robot import FINGER_OPENING, URDF_PATH, fk, within_limits
+from raft_gym.robot import URDF_PATH, fk, within_limits
+from raft_gym.robot.spheres import self_collision as sphere_self_collision
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
 from raft_gym.scene.primitives import quat_to_rotation as quat_wxyz_to_matrix
+from raft_gym.sim.bullet_world import BulletWorld
 
-__all__ = ["BulletVerifier", "TrajectoryCheck", "primitive_sdf", "orientation_error_deg", "quat_wxyz_to_matrix"]
+__all__ = ["BulletVerifier", "TrajectoryCheck", "ConfigFlags", "DENSE_RESOLUTION", "primitive_sdf",
+           "orientation_error_deg", "quat_wxyz_to_matrix"]
 
-_BASE_LINK = -1
-_LINK7, _HAND = 6, 8
-_MAX_ARM_LINK = 8  # hand; larger indices are fingers and frames
-_ARM_JOINTS = list(range(7))
-_FINGER_JOINTS = (9, 10)
-_MAX_CREATED_BODIES = 20_000  # bullet keeps ~5 KB per removed body + shape (measured); rebuild past this
+DENSE_RESOLUTION = 0.01  # rad: max joint step of the dense check between waypoints
+
+
+@dataclass(frozen=True)
+class ConfigFlags:
+    """Per-configuration verdicts of N configurations, each (N,): ``scene`` (low AND high detail penetrate),
+    ``self`` (high-detail self contact OR spheres), ``limits`` (published limits ± 1e−5 violated), ``depth``
+    (m, high-detail penetration where ``scene``, else 0), ``low_contact`` (any low-detail scene penetration or
+    filtered self contact: the generator's extra test)."""
+
+    scene: np.ndarray
+    self: np.ndarray
+    limits: np.ndarray
+    depth: np.ndarray
+    low_contact: np.ndarray
+
+    @property
+    def violation(self) -> np.ndarray:
+        return self.scene | self.self | self.limits
 
 
 @dataclass(frozen=True)
 class TrajectoryCheck:
-    """Per-configuration collision flags of a trajectory of H waypoints.
+    """Per-waypoint verdicts of a trajectory of H waypoints (:class:`ConfigFlags` as (H,) arrays).
 
-    ``scene_collision``, ``self_collision``, ``joint_limit_violation`` (H,) bool and ``collision_depth`` (H,)
-    metres (max penetration, 0 when free). When a ``resolution`` was given, the ``segment_*`` arrays (H−1,)
-    report the configurations interpolated strictly between waypoints h and h+1 (linear in joint space,
-    max joint step ≤ resolution); otherwise they are None. Joint limits need no segment check: the
-    limits are a box, so segments between valid waypoints stay valid.
+    ``scene_collision``, ``self_collision``, ``joint_limit_violation``, ``low_detail_contact`` (H,) bool and
+    ``collision_depth`` (H,) metres. When a ``resolution`` was given, the ``segment_*`` arrays (H−1,) report
+    the configurations interpolated strictly between waypoints h and h+1 (linear in joint space, max joint
+    step ≤ resolution); otherwise they are None. Joint limits need no segment check: the limits are a box,
+    so segments between valid waypoints stay valid.
     """
 
     scene_collision: np.ndarray
     self_collision: np.ndarray
     joint_limit_violation: np.ndarray
     collision_depth: np.ndarray
+    low_detail_contact: np.ndarray
     resolution: float | None = None
     segment_scene_collision: np.ndarray | None = None
     segment_self_collision: np.ndarray | None = None
     segment_collision_depth: np.ndarray | None = None
+    segment_low_detail_contact: np.ndarray | None = None
 
     def _any(self, waypoints: np.ndarray, segments: np.ndarray | None) -> bool:
         return bool(waypoints.any() or (segments is not None and segments.any()))
@@ -91,7 +115,13 @@ class TrajectoryCheck:
 
     @property
     def physical_violation(self) -> bool:
+        """A violation of MπNets' evaluator rule (at the waypoints and, if checked, between them)."""
         return self.in_collision or self.in_self_collision or self.violates_joint_limits
+
+    @property
+    def generator_violation(self) -> bool:
+        """A violation of the generator's rule: the evaluator's, or any low-detail bullet contact."""
+        return self.physical_violation or self._any(self.low_detail_contact, self.segment_low_detail_contact)
 
     @property
     def max_collision_depth(self) -> float:
@@ -154,8 +184,9 @@ def _target_matrix(target_pose) -> np.ndarray:
     return mat
 
 
-def _interpolate_segments(q: np.ndarray, resolution: float) -> tuple[np.ndarray, np.ndarray]:
-    """Configurations strictly inside each segment (max joint step ≤ resolution) and their segment index."""
+def interpolate_segments(q: np.ndarray, resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """Configurations strictly inside each segment of q (H, 7) (max joint step ≤ resolution) and their segment
+    index h (the segment q[h] → q[h + 1])."""
     steps = np.ceil(np.abs(np.diff(q, axis=0)).max(axis=1) / resolution).astype(int)
     configs, owner = [], []
     for h, n in enumerate(steps):
@@ -168,8 +199,18 @@ def _interpolate_segments(q: np.ndarray, resolution: float) -> tuple[np.ndarray,
     return np.concatenate(configs), np.concatenate(owner)
 
 
+def _check_resolution(resolution) -> float:
+    if not (isinstance(resolution, (int, float)) and np.isfinite(resolution) and resolution > 0):
+        raise ValueError(f"resolution must be a positive number of radians, got {resolution!r}")
+    return float(resolution)
+
+
 class BulletVerifier:
-    """pybullet collision verifier of Franka trajectories against a static primitive scene.
+    """MπNets' validity rule (module docstring) for Franka configurations and trajectories in one scene.
+
+    Holds two pybullet worlds (low- and high-detail Franka, the same scene in both). A missing or corrupt
+    high-detail model raises :class:`raft_gym.robot.hd_model.HighDetailModelError` (one line saying how to
+    rebuild it).
 
     >>> with BulletVerifier() as v:
     ...     v.set_scene([Cuboid([0.5, 0, 0.2], [0.1, 0.1, 0.4])])
@@ -177,33 +218,21 @@ class BulletVerifier:
     """
 
     def __init__(self, obstacles: Sequence[Cuboid | Cylinder] | Primitives = ()):
-        import pybullet
+        from raft_gym.robot.hd_model import require_hd_model
 
-        self._p = pybullet
-        self._client = pybullet.connect(pybullet.DIRECT)
-        self._obstacles: list[Cuboid | Cylinder] = []
-        self._bodies: list[tuple[tuple, int]] = []  # (shape key, body id), aligned with self._obstacles
-        self._load_world()
+        hd_urdf = require_hd_model()
+        self._low = BulletWorld(URDF_PATH)
+        self._high = BulletWorld(hd_urdf)
+        self._open = True
         self.set_scene(obstacles)
 
     # ------------------------------------------------------------------ lifetime
-    def _load_world(self) -> None:
-        p, c = self._p, self._client
-        p.resetSimulation(physicsClientId=c)
-        self._robot = p.loadURDF(str(URDF_PATH), useFixedBase=True, flags=p.URDF_USE_SELF_COLLISION,
-                                 physicsClientId=c)
-        for j in _FINGER_JOINTS:
-            p.resetJointState(self._robot, j, FINGER_OPENING, physicsClientId=c)
-        self._created = 0
-
     def close(self) -> None:
-        """Disconnect the pybullet client (idempotent)."""
-        if getattr(self, "_client", None) is not None:
-            try:
-                self._p.disconnect(physicsClientId=self._client)
-            except Exception:  # noqa: BLE001  (already gone at interpreter shutdown)
-                pass
-            self._client = None
+        """Disconnect both pybullet clients (idempotent)."""
+        for world in (getattr(self, "_low", None), getattr(self, "_high", None)):
+            if world is not None:
+                world.close()
+        self._open = False
 
     def __enter__(self) -> "BulletVerifier":
         return self
@@ -215,212 +244,170 @@ class BulletVerifier:
         self.close()
 
     def _require_open(self) -> None:
-        if self._client is None:
+        if not self._open:
             raise ValueError("this BulletVerifier is closed")
 
     @property
     def client_id(self) -> int:
-        """The pybullet physics client of this verifier (for read-only use, e.g. rendering)."""
+        """The low-detail world's pybullet client (for read-only use, e.g. rendering)."""
         self._require_open()
-        return self._client
+        return self._low.client
 
     @property
     def robot_id(self) -> int:
-        return self._robot
+        """The low-detail robot's body id in :attr:`client_id`."""
+        return self._low.robot
 
     # ------------------------------------------------------------------ scene
     @property
     def obstacles(self) -> list[Cuboid | Cylinder]:
         """The current scene's non-zero-volume primitives, in the order given."""
-        return list(self._obstacles)
+        return self._low.obstacles
 
     @property
     def body_ids(self) -> list[int]:
-        """pybullet body ids of the current obstacles (aligned with :attr:`obstacles`)."""
-        return [b for _, b in self._bodies]
-
-    @staticmethod
-    def _shape_key(o: Cuboid | Cylinder) -> tuple:
-        if isinstance(o, Cuboid):
-            return ("box", *np.round(o.dims, 12).tolist())
-        return ("cylinder", round(o.radius, 12), round(o.height, 12))
-
-    def _create_body(self, o: Cuboid | Cylinder) -> int:
-        p, c = self._p, self._client
-        if isinstance(o, Cuboid):
-            shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=(o.dims / 2).tolist(), physicsClientId=c)
-        else:
-            shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=o.radius, height=o.height, physicsClientId=c)
-        self._created += 1
-        return p.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape, physicsClientId=c)
+        """pybullet body ids of the current obstacles in :attr:`client_id` (aligned with :attr:`obstacles`)."""
+        return self._low.body_ids
 
     def set_scene(self, obstacles: Sequence[Cuboid | Cylinder] | Primitives) -> None:
-        """Replace the scene. Zero-volume primitives are skipped.
+        """Replace the scene of both worlds. Zero-volume primitives are skipped."""
+        self._require_open()
+        self._low.set_scene(obstacles)
+        self._high.set_scene(obstacles)
 
-        Bodies of the previous scene whose shape (box dims / cylinder radius and height) recurs are moved
-        instead of rebuilt; the rest are removed. Bullet keeps removed bodies' memory, so after
-        ``_MAX_CREATED_BODIES`` creations the world is rebuilt (robot reloaded) to bound it.
+    # ------------------------------------------------------------------ per-configuration rule
+    def config_flags(self, q, early_exit: bool = False, generator: bool = False) -> ConfigFlags:
+        """The rule's verdicts for configurations q (7,) / (N, 7) (:class:`ConfigFlags`).
+
+        With ``early_exit`` the pass stops at the first configuration that violates the rule (with
+        ``generator``: the generator's rule); flags of the configurations after it are then False.
         """
         self._require_open()
-        if isinstance(obstacles, Primitives):
-            if obstacles.batch_ndim != 0:
-                raise ValueError(f"set_scene needs one scene, got Primitives of batch shape "
-                                 f"{tuple(obstacles.batch_shape)}; index the batch first")
-            obstacles = obstacles.to_obstacles()
-        bad = [type(o).__name__ for o in obstacles if not isinstance(o, (Cuboid, Cylinder))]
-        if bad:
-            raise ValueError(f"obstacles must be Cuboid or Cylinder, got {sorted(set(bad))}")
-        new = [o for o in obstacles if not o.is_zero_volume]
-        p, c = self._p, self._client
-        free: dict[tuple, list[int]] = {}
-        for key, body in self._bodies:
-            free.setdefault(key, []).append(body)
-        missing = sum(1 for o in new if not free.get(self._shape_key(o)))
-        if self._created + missing > _MAX_CREATED_BODIES:
-            self._load_world()
-            free = {}
-        bodies = []
-        for o in new:
-            key = self._shape_key(o)
-            pool = free.get(key)
-            body = pool.pop() if pool else self._create_body(o)
-            w, x, y, z = o.quat
-            p.resetBasePositionAndOrientation(body, o.center.tolist(), [x, y, z, w], physicsClientId=c)
-            bodies.append((key, body))
-        for pool in free.values():
-            for body in pool:
-                p.removeBody(body, physicsClientId=c)
-        self._obstacles, self._bodies = new, bodies
+        qs = _as_configs(q)
+        n = len(qs)
+        limits = ~within_limits(torch.as_tensor(qs)).numpy()
+        spheres = sphere_self_collision(torch.as_tensor(qs)).numpy()
+        scene, selfc, low = np.zeros(n, bool), spheres.copy(), np.zeros(n, bool)
+        depth = np.zeros(n)
+        if early_exit and (limits.any() or spheres.any()):
+            first = int(np.flatnonzero(limits | spheres)[0])
+            keep = np.arange(n) <= first
+            return ConfigFlags(scene, selfc & keep, limits & keep, depth, low)
+        for i, x in enumerate(qs):
+            _, low_hit, low_self = self._low.contacts(x)
+            low[i] = low_hit or bool(low_self)
+            if early_exit and generator and low[i]:
+                break
+            if low_hit or not spheres[i]:
+                high_depth, high_hit, high_self = self._high.contacts(x)
+                scene[i] = low_hit and high_hit
+                depth[i] = high_depth if scene[i] else 0.0
+                selfc[i] = spheres[i] or bool(high_self)
+            if early_exit and (scene[i] or selfc[i]):
+                break
+        return ConfigFlags(scene, selfc, limits, depth, low)
 
-    # ------------------------------------------------------------------ per-configuration queries
-    def _set_q(self, q: np.ndarray) -> None:
-        self._p.resetJointStatesMultiDof(self._robot, _ARM_JOINTS, [[x] for x in q.tolist()],
-                                         physicsClientId=self._client)
+    def valid(self, q, generator: bool = False) -> np.ndarray:
+        """(N,) bool: configuration n of q (7,) / (N, 7) is valid under the rule (or the generator's rule)."""
+        flags = self.config_flags(q)
+        bad = flags.violation | flags.low_contact if generator else flags.violation
+        return ~bad
 
-    def _contacts(self, q: np.ndarray) -> tuple[float, bool, set[tuple[int, int]]]:
-        """(max scene penetration depth m, any scene penetration, raw self-contact link pairs) at q."""
-        p, c = self._p, self._client
-        self._set_q(q)
-        p.performCollisionDetection(physicsClientId=c)
-        depth, hit, self_pairs = 0.0, False, set()
-        for pt in p.getContactPoints(bodyA=self._robot, physicsClientId=c):
-            dist = pt[8]
-            if dist >= 0:
-                continue
-            if pt[2] == self._robot:
-                self_pairs.add((min(pt[3], pt[4]), max(pt[3], pt[4])))
-            elif pt[3] != _BASE_LINK:
-                hit, depth = True, max(depth, -dist)
-        return depth, hit, self_pairs
+    def all_valid(self, q, generator: bool = False) -> bool:
+        """Every configuration of q is valid (stops at the first that is not)."""
+        flags = self.config_flags(q, early_exit=True, generator=generator)
+        bad = flags.violation | flags.low_contact if generator else flags.violation
+        return not bad.any()
 
-    @staticmethod
-    def _filter_self(pairs: set[tuple[int, int]]) -> set[tuple[int, int]]:
-        return {(a, b) for a, b in pairs
-                if b - a > 1 and (a, b) != (_LINK7, _HAND) and b <= _MAX_ARM_LINK}
+    def generator_valid(self, q) -> np.ndarray:
+        """(N,) bool: valid under the evaluator's rule AND free of any low-detail bullet contact (spec §2.2)."""
+        return self.valid(q, generator=True)
 
-    def _link_name(self, index: int) -> str:
-        if index == _BASE_LINK:
-            return self._p.getBodyInfo(self._robot, physicsClientId=self._client)[0].decode()
-        return self._p.getJointInfo(self._robot, index, physicsClientId=self._client)[12].decode()
+    def scene_collision(self, q) -> bool:
+        """True if any configuration of q (7,) / (H, 7) is in scene collision under the rule."""
+        return bool(self.config_flags(q).scene.any())
 
-    def self_contact_pairs(self, q, filtered: bool = True) -> set[tuple[str, str]]:
-        """Link-name pairs in penetrating self contact at one configuration (7,), before or after the filter."""
+    def self_collision(self, q) -> bool:
+        """True if any configuration of q (7,) / (H, 7) self-collides under the rule."""
+        return bool(self.config_flags(q).self.any())
+
+    def collision_depth(self, q) -> float:
+        """Max high-detail penetration depth (m) over the configurations of q in scene collision; 0 if none."""
+        return float(self.config_flags(q).depth.max(initial=0.0))
+
+    def self_contact_pairs(self, q, model: str = "low") -> set[tuple[str, str]]:
+        """Link-name pairs in filtered penetrating self contact of the ``"low"`` / ``"high"`` detail model at
+        one configuration (7,)."""
         self._require_open()
         qs = _as_configs(q)
         if qs.shape[0] != 1:
             raise ValueError(f"self_contact_pairs takes one configuration (7,), got {qs.shape[0]}")
-        pairs = self._contacts(qs[0])[2]
-        if filtered:
-            pairs = self._filter_self(pairs)
-        return {(self._link_name(a), self._link_name(b)) for a, b in sorted(pairs)}
-
-    def _flags(self, qs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(scene collision (N,), self collision (N,), depth (N,)) for configurations (N, 7)."""
-        scene = np.zeros(len(qs), dtype=bool)
-        selfc = np.zeros(len(qs), dtype=bool)
-        depth = np.zeros(len(qs))
-        for i, q in enumerate(qs):
-            depth[i], scene[i], pairs = self._contacts(q)
-            selfc[i] = bool(self._filter_self(pairs))
-        return scene, selfc, depth
-
-    def scene_collision(self, q) -> bool:
-        """True if any configuration of q (7,) / (H, 7) penetrates an obstacle (base link excluded)."""
-        self._require_open()
-        return any(self._contacts(x)[1] for x in _as_configs(q))
-
-    def self_collision(self, q) -> bool:
-        """True if any configuration of q (7,) / (H, 7) has a filtered penetrating self contact."""
-        self._require_open()
-        return any(self._filter_self(self._contacts(x)[2]) for x in _as_configs(q))
-
-    def collision_depth(self, q) -> float:
-        """Max robot–obstacle penetration depth (m) over the configurations of q; 0 if none."""
-        self._require_open()
-        return max(self._contacts(x)[0] for x in _as_configs(q))
+        if model not in ("low", "high"):
+            raise ValueError(f"model must be 'low' or 'high', got {model!r}")
+        world = self._low if model == "low" else self._high
+        return {(world.link_name(a), world.link_name(b)) for a, b in sorted(world.contacts(qs[0])[2])}
 
     def min_clearance(self, q, cap: float = 1.0) -> float:
-        """Min signed distance (m) robot (base excluded) ↔ obstacles over configurations, capped at ``cap``."""
+        """Min signed distance (m) robot (base excluded) ↔ obstacles over configurations, capped at ``cap``
+        (low-detail model)."""
         self._require_open()
         if not cap > 0:
             raise ValueError(f"clearance cap must be > 0, got {cap}")
-        p, c = self._p, self._client
-        best = float(cap)
-        for x in _as_configs(q):
-            self._set_q(x)
-            for body in self.body_ids:
-                # only pairs nearer than the best so far can lower it: bullet prunes the rest by AABB
-                for pt in p.getClosestPoints(self._robot, body, max(best, 0.0), physicsClientId=c):
-                    if pt[3] != _BASE_LINK:
-                        best = min(best, pt[8])
-        return best
+        return self._low.min_clearance(_as_configs(q), float(cap))
 
     # ------------------------------------------------------------------ trajectories
     def check_trajectory(self, traj, resolution: float | None = None) -> TrajectoryCheck:
-        """Per-waypoint flags of traj (H, 7); with ``resolution`` (rad) also the interpolated segments."""
-        self._require_open()
+        """Per-waypoint verdicts of traj (H, 7); with ``resolution`` (rad) also the interpolated segments."""
         q = _as_configs(traj, "traj")
-        scene, selfc, depth = self._flags(q)
-        limits = ~within_limits(torch.as_tensor(q)).numpy()
+        w = self.config_flags(q)
         if resolution is None:
-            return TrajectoryCheck(scene, selfc, limits, depth)
-        if not (np.isfinite(resolution) and resolution > 0):
-            raise ValueError(f"resolution must be a positive number of radians, got {resolution}")
-        inner, owner = _interpolate_segments(q, float(resolution))
-        s_scene, s_self, s_depth = self._flags(inner)
+            return TrajectoryCheck(w.scene, w.self, w.limits, w.depth, w.low_contact)
+        inner, owner = interpolate_segments(q, _check_resolution(resolution))
+        s = self.config_flags(inner)
         n_seg = len(q) - 1
-        seg_scene, seg_self, seg_depth = np.zeros(n_seg, bool), np.zeros(n_seg, bool), np.zeros(n_seg)
-        np.logical_or.at(seg_scene, owner, s_scene)
-        np.logical_or.at(seg_self, owner, s_self)
-        np.maximum.at(seg_depth, owner, s_depth)
-        return TrajectoryCheck(scene, selfc, limits, depth, float(resolution), seg_scene, seg_self, seg_depth)
+        seg_scene, seg_self, seg_low, seg_depth = (np.zeros(n_seg, bool), np.zeros(n_seg, bool),
+                                                   np.zeros(n_seg, bool), np.zeros(n_seg))
+        np.logical_or.at(seg_scene, owner, s.scene)
+        np.logical_or.at(seg_self, owner, s.self)
+        np.logical_or.at(seg_low, owner, s.low_contact)
+        np.maximum.at(seg_depth, owner, s.depth)
+        return TrajectoryCheck(w.scene, w.self, w.limits, w.depth, w.low_contact, float(resolution),
+                               seg_scene, seg_self, seg_depth, seg_low)
+
+    def dense_valid(self, traj, resolution: float = DENSE_RESOLUTION) -> bool:
+        """No rule violation at the waypoints of traj (H, 7) nor between them at ``resolution`` (early exit)."""
+        q = _as_configs(traj, "traj")
+        inner, _ = interpolate_segments(q, _check_resolution(resolution))
+        return self.all_valid(q) and (len(inner) == 0 or self.all_valid(inner))
 
     def evaluate(self, traj, target_pose, target_volume: Cuboid | Cylinder | None = None,
-                 negative_volumes: Sequence[Cuboid | Cylinder] = (), *, resolution: float | None = None,
-                 dt: float = 0.08, clearance_cap: float = 1.0) -> dict[str, np.generic]:
+                 negative_volumes: Sequence[Cuboid | Cylinder] = (), *,
+                 dense_resolution: float = DENSE_RESOLUTION, dt: float = 0.08,
+                 clearance_cap: float = 1.0) -> dict[str, np.generic]:
         """Score a trajectory (H, 7) against a target pose of ``right_gripper`` (benchmark spec §6.3).
 
         Returns numpy scalars: ``success`` (position < 1 cm AND orientation < 15° AND region check AND no
-        physical violation), ``success_robometrics`` (position < 1 cm AND no physical violation),
-        ``collision``, ``self_collision``, ``joint_limit_violation``, ``physical_violation``,
-        ``collision_depth`` (m), ``min_clearance`` (m, over waypoints and, with ``resolution``, the
-        interpolated configurations), ``position_error`` (m), ``orientation_error`` (deg, [0, 180]),
-        ``in_target_volume`` (True without a target volume), ``in_negative_volume`` (final position inside a
-        negative volume that does not itself contain the target position), ``ee_path_length`` (m, Σ‖Δp‖),
-        ``orientation_path_length`` (deg, Σ angle between consecutive orientations), ``joint_sparc`` and
-        ``ee_sparc`` (SPARC of ‖Δq‖/dt and ‖Δp‖/dt at fs = 1/dt), ``num_waypoints``.
+        physical violation at the waypoints), ``success_dense`` (``success`` AND no violation between the
+        waypoints at ``dense_resolution`` rad), ``success_robometrics`` (position < 1 cm AND no physical
+        violation), ``collision``, ``self_collision``, ``joint_limit_violation``, ``physical_violation``,
+        ``collision_depth`` (m), ``min_clearance`` (m, over the waypoints), ``position_error`` (m),
+        ``orientation_error`` (deg, [0, 180]), ``in_target_volume`` (True without a target volume),
+        ``in_negative_volume`` (final position inside a negative volume that does not itself contain the
+        target position), ``ee_path_length`` (m, Σ‖Δp‖), ``orientation_path_length`` (deg, Σ angle between
+        consecutive orientations), ``joint_sparc`` and ``ee_sparc`` (SPARC of ‖Δq‖/dt and ‖Δp‖/dt at
+        fs = 1/dt), ``num_waypoints``.
         """
         self._require_open()
         q = _as_configs(traj, "traj")
         target = _target_matrix(target_pose)
+        _check_resolution(dense_resolution)
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be > 0 seconds, got {dt}")
         volumes = [] if target_volume is None else [target_volume]
         for v in [*volumes, *negative_volumes]:
             if not isinstance(v, (Cuboid, Cylinder)):
                 raise ValueError(f"target / negative volumes must be Cuboid or Cylinder, got {type(v).__name__}")
-        check = self.check_trajectory(q, resolution)
-        clearance_configs = q if resolution is None else np.concatenate([q, _interpolate_segments(q, resolution)[0]])
+        check = self.check_trajectory(q)
         poses = fk(torch.as_tensor(q)).numpy()
         pos, rot = poses[:, :3, 3], poses[:, :3, :3]
         position_error = float(np.linalg.norm(pos[-1] - target[:3, 3]))
@@ -430,19 +417,22 @@ class BulletVerifier:
                           if primitive_sdf(v, target[:3, 3]) > 0)
         violation = check.physical_violation
         close = position_error < 0.01
+        success = close and orientation_error < 15.0 and in_target and not in_negative and not violation
+        inner, _ = interpolate_segments(q, dense_resolution)
+        dense = success and (len(inner) == 0 or self.all_valid(inner))
         joint_speed = np.linalg.norm(np.diff(q, axis=0), axis=1) / dt
         ee_steps = np.linalg.norm(np.diff(pos, axis=0), axis=1)
         rot_steps = orientation_error_deg(rot[1:], rot[:-1]) if len(q) > 1 else np.zeros(0)
         return {
-            "success": np.bool_(close and orientation_error < 15.0 and in_target and not in_negative
-                                and not violation),
+            "success": np.bool_(success),
+            "success_dense": np.bool_(dense),
             "success_robometrics": np.bool_(close and not violation),
             "collision": np.bool_(check.in_collision),
             "self_collision": np.bool_(check.in_self_collision),
             "joint_limit_violation": np.bool_(check.violates_joint_limits),
             "physical_violation": np.bool_(violation),
             "collision_depth": np.float64(check.max_collision_depth),
-            "min_clearance": np.float64(self.min_clearance(clearance_configs, clearance_cap)),
+            "min_clearance": np.float64(self.min_clearance(q, clearance_cap)),
             "position_error": np.float64(position_error),
             "orientation_error": np.float64(orientation_error),
             "in_target_volume": np.bool_(in_target),
