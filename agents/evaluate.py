@@ -178,10 +178,11 @@ def split_problems(split: str | os.PathLike, num_problems: int | None = None, st
 
 def score_candidates(candidates, problem: PlanningProblem, verify: str = "bullet",
                      verifier: common.SceneVerifier | None = None, num_waypoints: int = DENSE_WAYPOINTS,
-                     device: str | torch.device = "cpu") -> dict[str, np.ndarray]:
-    """The env's scores (:func:`raft_gym.envs.common.score`, INFO_DTYPES keys, each (M,)) of candidate anchor
-    sequences (M, N, 7) of one problem, each pinned to q_start and splined to ``num_waypoints``, plus
-    ``feasible`` (M,) = no scene collision, self collision or joint-limit violation. PRIVILEGED (true scene)."""
+                     device: str | torch.device = "cpu") -> np.ndarray:
+    """(M,) bool ``feasible`` of candidate anchor sequences (M, N, 7) of one problem, each pinned to q_start and
+    splined to ``num_waypoints``: no scene collision, self collision or joint-limit violation — MπNets' rule
+    at the waypoints (``verify="bullet"``, early exit at the first violation) or the env's sphere scores
+    (``"spheres"``). PRIVILEGED (true scene)."""
     cands = common.check_actions(candidates, np.shape(candidates))
     if cands.ndim != 3 or cands.shape[0] < 1 or cands.shape[2] != 7:
         raise ValueError(f"candidates must have shape (M, N, 7), M >= 1, got {cands.shape}")
@@ -189,11 +190,11 @@ def score_candidates(candidates, problem: PlanningProblem, verify: str = "bullet
     for i in range(len(cands)):
         batch.set(i, problem)
     traj, _ = common.trajectories(cands, batch.tensors()["q_start"], num_waypoints)
-    if verify == "bullet" and verifier is None:
-        verifier = common.SceneVerifier()
-    out = common.score(traj, batch, verify, verifier)
-    out["feasible"] = ~(out["collision"] | out["self_collision"] | out["joint_limit_violation"])
-    return out
+    if verify == "bullet":
+        rule = (verifier or common.SceneVerifier()).get(problem)
+        return np.array([rule.all_valid(t) for t in traj.cpu().numpy()])
+    out = common.score(traj, batch, verify)
+    return ~(out["collision"] | out["self_collision"] | out["joint_limit_violation"])
 
 
 def _numpy(x) -> np.ndarray:
@@ -237,8 +238,7 @@ def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, v
         # no IK goal: the planner's candidates loop back to q_start; the problem counts as one infeasible candidate
         out.update(plan_found=False, num_candidates=1, num_feasible_candidates=0)
     elif candidates is not None:
-        feasible = score_candidates(_numpy(candidates), problem, verify, verifier, num_waypoints,
-                                    device)["feasible"]
+        feasible = score_candidates(_numpy(candidates), problem, verify, verifier, num_waypoints, device)
         out.update(num_candidates=len(feasible), num_feasible_candidates=int(feasible.sum()))
         chosen = getattr(plan, "chosen", None)
         if chosen is not None:
@@ -343,13 +343,15 @@ def to_markdown(records: Sequence[Mapping], title: str = "Evaluation") -> str:
     tables = summarize_records(records)
     by_agent = _by_agent(records)
     lines = [f"# {title}", "", "## Overall", "",
-             "| agent | problems | success % [95 % CI] | feasibility % [95 % CI] | candidates | success (robometrics) % "
-             "| env collision % | self collision % | joint-limit % | position error mean (cm) | time / problem (ms) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| agent | problems | success % [95 % CI] | success (dense) % [95 % CI] | feasibility % [95 % CI] | "
+             "candidates | success (robometrics) % | env collision % | self collision % | joint-limit % "
+             "| position error mean (cm) | time / problem (ms) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, table in tables.items():
         g = table.groups["overall"]
         ms = 1e3 * float(np.mean([r["time"] for r in by_agent[name]]))
-        lines.append(f"| {name} | {g['num_problems']} | {_cell(g, 'success_pct')} | {_cell(g, 'feasibility_pct')} | "
+        lines.append(f"| {name} | {g['num_problems']} | {_cell(g, 'success_pct')} | {_cell(g, 'success_dense_pct')} | "
+                     f"{_cell(g, 'feasibility_pct')} | "
                      f"{g['num_candidates']} | {g['success_robometrics_pct']:.1f} | {g['env_collision_pct']:.1f} | "
                      f"{g['self_collision_pct']:.1f} | {g['joint_limit_violation_pct']:.1f} | "
                      f"{g['position_error_mean_cm']:.2f} | {ms:.1f} |")

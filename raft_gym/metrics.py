@@ -3,7 +3,7 @@
 A record is a mapping, typically :meth:`raft_gym.sim.BulletVerifier.evaluate`'s dict plus ``scene_type`` and
 ``problem_type``. Required keys: ``success``, ``collision``, ``self_collision``, ``joint_limit_violation``,
 ``position_error`` (m), ``orientation_error`` (deg). Optional keys (each statistic uses the records that carry
-it): ``physical_violation``, ``success_robometrics``, ``collision_depth`` (m), ``ee_path_length`` (m),
+it): ``physical_violation``, ``success_dense``, ``success_robometrics``, ``collision_depth`` (m), ``ee_path_length`` (m),
 ``orientation_path_length`` (deg), ``joint_sparc``, ``ee_sparc``, ``time`` (s), ``num_candidates`` /
 ``num_feasible_candidates``.
 
@@ -94,7 +94,8 @@ def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
 # ---------------------------------------------------------------------------------------------- tables
 # (key, markdown label, format); rates carry a "<key>_ci95" entry too.
 _RATES = [
-    ("success_pct", "success %"), ("success_robometrics_pct", "success (robometrics) %"),
+    ("success_pct", "success %"), ("success_dense_pct", "success (dense) %"),
+    ("success_robometrics_pct", "success (robometrics) %"),
     ("feasibility_pct", "feasibility %"), ("env_collision_pct", "env collision %"),
     ("self_collision_pct", "self collision %"), ("joint_limit_violation_pct", "joint-limit violation %"),
     ("physical_violation_pct", "physical violation %"), ("within_1cm_pct", "within 1 cm %"),
@@ -232,6 +233,8 @@ def _group_metrics(recs: list[tuple[int, Mapping[str, Any]]]) -> dict[str, Any]:
                    if "joint_sparc" in r and "ee_sparc" in r]
     out: dict[str, Any] = {"num_problems": n, "num_candidates": cand}
     _rate(out, "success_pct", success)
+    if all("success_dense" in r for _, r in recs):
+        _rate(out, "success_dense_pct", [_flag(r, "success_dense", i) for i, r in recs])
     _rate(out, "success_robometrics_pct", robometrics)
     _rate(out, "feasibility_pct", None, feas, cand)
     _rate(out, "env_collision_pct", collision)

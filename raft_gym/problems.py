@@ -22,20 +22,19 @@ collision-free IK):
 
 A pose is accepted with the first collision-free IK solution (:func:`raft_gym.robot.solve_ik`, real joint
 limits; 4 q7 samples per pose, 32 more for a pose still unsolved: on 420 screened cubby, dresser and
-tabletop poses these 36 samples solved 137 of the 140 poses that 512 samples solve). Collision-free means no
-scene contact and no filtered self contact in pybullet (:class:`raft_gym.sim.BulletVerifier`,
-pybullet_data's meshes), so nothing stored collides by pybullet. The floating-gripper test of the spec is
-exact with respect to that check: the arm's hand and fingers at an IK solution are the gripper at the pose,
-so a pose whose gripper touches an obstacle has no accepted solution. pybullet is IK's ``collision_fn``
-itself: on IK candidates it measured ≈ 100 µs per configuration, no slower than a sphere-model check at
-these batch sizes, and exact. (The spec's extra sphere self-collision test, §7.2, is not applied.) Poses
-are first screened by the 275 hand + finger surface points of :class:`raft_gym.robot.RobotPointSampler`
-(every one lies inside pybullet's hand / finger hulls): a pose with a point inside an obstacle is dropped
-before IK, which only saves time.
+tabletop poses these 36 samples solved 137 of the 140 poses that 512 samples solve). Collision-free means
+valid under MπNets' generator rule (:meth:`raft_gym.sim.BulletVerifier.generator_valid`: no low-detail
+bullet contact, no sphere self collision, and valid under the evaluator's rule — so every stored start and
+goal is valid under the rule it is judged by). The floating-gripper test of the spec is exact with respect to
+that check: the arm's hand and fingers at an IK solution are the gripper at the pose, so a pose whose gripper
+touches an obstacle has no accepted solution. The verifier is IK's ``collision_fn`` itself. Poses are first
+screened by the 275 hand + finger surface points of :class:`raft_gym.robot.RobotPointSampler` (every one lies
+inside pybullet's hand / finger hulls): a pose with a point inside an obstacle is dropped before IK, which
+only saves time.
 
 Neutral configurations (spec §2.3): NEUTRAL + U[0, 0.25]^7 (one-sided), the first of 50 draws (from
-``default_rng([scene_seed, family, 2])``) that is collision-free by the same pybullet check in the final
-scene; no free draw rejects the scene (tested before the demo pair: it is cheap). ``neutral_start`` goes
+``default_rng([scene_seed, family, 2])``) that is valid by the same generator rule in the final scene; no
+free draw rejects the scene (tested before the demo pair: it is cheap). ``neutral_start`` goes
 from it to a task candidate, ``neutral_goal`` from a task candidate to its FK pose; the task candidate is
 the demo start or target with probability 1/2 each (the upstream training mix; its test sets use the start
 one). The three problem types of one (scene type, seed) share the scene, the demo pair and the neutral draw
@@ -343,7 +342,7 @@ def _verifier() -> BulletVerifier:
 
 
 class _Checker:
-    """Collision tests of one obstacle set: the gripper-point screen and the pybullet arm check."""
+    """Collision tests of one obstacle set: the gripper-point screen and the generator rule."""
 
     def __init__(self, obstacles: list):
         self.verifier = _verifier()
@@ -356,9 +355,8 @@ class _Checker:
         return (scene_sdf(points, self.prims) >= 0).all(-1).numpy()
 
     def in_collision(self, q: torch.Tensor) -> torch.Tensor:
-        """(N,) pybullet scene contact OR filtered self contact, for IK's ``collision_fn``."""
-        check = self.verifier.check_trajectory(q.detach().cpu().double().numpy())
-        return torch.as_tensor(check.scene_collision | check.self_collision)
+        """(N,) True where q violates MπNets' generator rule, for IK's ``collision_fn``."""
+        return torch.as_tensor(~self.verifier.generator_valid(q.detach().cpu().double().numpy()))
 
     def free(self, q: np.ndarray) -> bool:
         return not bool(self.in_collision(torch.as_tensor(q)[None])[0])
@@ -544,7 +542,7 @@ def sample_problem(scene_type: str, problem_type: str, seed: int, max_tries: int
             return PlanningProblem(scene_type=scene_type, problem_type=problem_type, seed=int(seed), **found)
         scene_seed = int(reseed.integers(2**62))
     raise RuntimeError(f"no valid {scene_type} / {problem_type} problem for seed {seed} in {max_tries} scenes "
-                       f"(each scene: {POSES_PER_CANDIDATE} poses per candidate, collision-free IK by pybullet)")
+                       f"(each scene: {POSES_PER_CANDIDATE} poses per candidate, IK valid under MπNets' generator rule)")
 
 
 def sample_problems(n: int, scene_type: str = "mixed", problem_type: str = "mixed", seed: int = 0,

@@ -7,13 +7,16 @@ Scoring of a batch of trajectories τ_b (H, 7) (the spline through the pinned an
 * reward = ``min_clearance`` = d_min(τ_b) of :func:`raft_gym.geometry.clearance.min_clearance`: min over
   waypoints of the signed distance between the robot's conservative sphere model and the TRUE scene
   (metres, negative = penetration depth), for both ``verify`` modes;
-* ``verify="spheres"`` (fully batched): ``collision`` = d_min < 0, ``self_collision`` = any waypoint with a
-  self contact of the self-collision spheres (:func:`raft_gym.robot.spheres.self_collision`),
-  ``joint_limit_violation`` = any waypoint outside the published limits ± 1e-5, and the MπNets rule from FK of the last waypoint: position error
-  < 1 cm, orientation error < 15°, inside the target volume, not inside a negative volume that does not
-  contain the target position (primitive SDF ≤ 0), no violation;
-* ``verify="bullet"``: the same keys from :meth:`raft_gym.sim.BulletVerifier.evaluate` (pybullet meshes), one
-  reused verifier looped over the batch.
+* ``verify="bullet"`` (default): MπNets' validity rule, :meth:`raft_gym.sim.BulletVerifier.evaluate` (the
+  low- AND high-detail bullet Franka for scene collision, high-detail bullet self contacts OR MπNets'
+  self-collision spheres, published limits ± 1e-5; success = position error < 1 cm, orientation error < 15°,
+  region check, no violation at the waypoints; ``success_dense`` = the same between waypoints at 0.01 rad),
+  one reused verifier looped over the batch;
+* ``verify="spheres"`` (fully batched, fast, an approximation of the scene term): ``collision`` = d_min < 0
+  (our conservative spheres: every bullet collision is one, some near misses too), ``self_collision`` =
+  MπNets' self-collision spheres (the rule's sphere term), ``joint_limit_violation`` as the rule, and the
+  success rule from FK of the last waypoint; ``success_dense`` checks the same sphere terms on the
+  straight segments between waypoints at 0.01 rad.
 
 ``start_pin_error`` is ‖a₀ − q_start‖₂ (rad) of the anchor the agent sent before the env pinned it.
 """
@@ -61,7 +64,8 @@ SCORE_CHUNK = 16  # trajectories per batched clearance / self-collision / FK cal
 
 #: info keys of a step, in order, with their numpy dtypes (numpy scalars in the single env, arrays in the vector env)
 INFO_DTYPES = {
-    "min_clearance": np.float32, "success": np.bool_, "success_robometrics": np.bool_, "collision": np.bool_,
+    "min_clearance": np.float32, "success": np.bool_, "success_dense": np.bool_, "success_robometrics": np.bool_,
+    "collision": np.bool_,
     "self_collision": np.bool_, "joint_limit_violation": np.bool_, "position_error": np.float32,
     "orientation_error": np.float32, "in_target_volume": np.bool_, "in_negative_volume": np.bool_,
     "ee_path_length": np.float32, "start_pin_error": np.float32,
@@ -417,6 +421,23 @@ def _sphere_scores(traj: torch.Tensor, t: dict, rows: slice, flags: bool) -> dic
     }
 
 
+def _sphere_dense(traj: torch.Tensor, t: dict, success: np.ndarray) -> np.ndarray:
+    """(B,) bool: ``success`` AND the sphere terms hold on the straight segments between waypoints, sampled at
+    DENSE_RESOLUTION rad (only successful rows are checked; the limits are a box, so segments keep them)."""
+    from raft_gym.geometry.clearance import min_clearance
+    from raft_gym.robot.spheres import self_collision
+    from raft_gym.sim.verifier import DENSE_RESOLUTION, interpolate_segments
+
+    dense = success.copy()
+    for b in np.flatnonzero(success):
+        inner = torch.as_tensor(interpolate_segments(traj[b].cpu().numpy(), DENSE_RESOLUTION)[0])
+        if len(inner):
+            obstacles = t["obstacles"][b:b + 1]
+            inner = inner.to(obstacles.device, obstacles.dtype)[None]
+            dense[b] = bool(min_clearance(inner, obstacles)[0] >= 0) and not bool(self_collision(inner).any())
+    return dense
+
+
 def _region_sdf(points: torch.Tensor, prims: Primitives) -> torch.Tensor:
     """(b,) signed distance of one point per row (b, 1, 3) to the union of that row's volumes (+inf: none)."""
     from raft_gym.geometry.sdf import scene_sdf
@@ -424,7 +445,7 @@ def _region_sdf(points: torch.Tensor, prims: Primitives) -> torch.Tensor:
     return scene_sdf(points, prims.to(points.device, points.dtype))[:, 0]
 
 
-_BULLET_KEYS = ("success", "success_robometrics", "collision", "self_collision", "joint_limit_violation",
+_BULLET_KEYS = ("success", "success_dense", "success_robometrics", "collision", "self_collision", "joint_limit_violation",
                 "position_error", "orientation_error", "in_target_volume", "in_negative_volume", "ee_path_length")
 
 
@@ -443,6 +464,7 @@ def score(traj: torch.Tensor, batch: ProblemBatch, verify: str, verifier: SceneV
         out["success"] = (close & (out["orientation_error"] < SUCCESS_ORIENTATION) & out["in_target_volume"]
                           & ~out["in_negative_volume"] & ~violation)
         out["success_robometrics"] = close & ~violation
+        out["success_dense"] = _sphere_dense(traj, t, out["success"])
     else:
         qs = traj.cpu().numpy()
         out.update({k: np.zeros(len(qs), INFO_DTYPES[k]) for k in _BULLET_KEYS})

@@ -75,14 +75,18 @@ class PlanningEnv(gym.Env):
 
     Every step ends the episode: `terminated=True`, `truncated=False`. The returned observation is the same
     problem's observation; it is never bootstrapped from. The step's `info` holds numpy scalars:
-    `min_clearance` (= the reward, m), `success` (MπNets rule: position error < 1 cm, orientation error
-    < 15°, final gripper inside the target volume and outside the negative volumes, no collision, self
-    collision or joint-limit violation), `success_robometrics` (position < 1 cm and no violation),
-    `collision`, `self_collision`, `joint_limit_violation`, `position_error` (m), `orientation_error` (deg),
-    `in_target_volume`, `in_negative_volume`, `ee_path_length` (m) and `start_pin_error` (rad). With
-    `verify="bullet"` (default) the flags come from pybullet and the robot's collision meshes
-    (:class:`raft_gym.sim.BulletVerifier`, one per environment, reused); with `verify="spheres"` from the sphere
-    model (scene collision = `d_min < 0`), which is faster and conservative.
+    `min_clearance` (= the reward, m), `success` (MπNets' evaluator rule at the 50 waypoints: position error
+    < 1 cm, orientation error < 15°, final gripper inside the target volume and outside the negative volumes,
+    no scene collision, self collision or joint-limit violation), `success_dense` (the same rule also on the
+    straight joint-space segments between waypoints, every 0.01 rad), `success_robometrics` (position < 1 cm
+    and no violation), `collision`, `self_collision`, `joint_limit_violation`, `position_error` (m),
+    `orientation_error` (deg), `in_target_volume`, `in_negative_volume`, `ee_path_length` (m) and
+    `start_pin_error` (rad). With `verify="bullet"` (default) the flags are MπNets' rule
+    (:class:`raft_gym.sim.BulletVerifier`, one per environment, reused): scene collision when the low- AND
+    the high-detail bullet Franka penetrate an obstacle, self collision when the high-detail bullet model OR
+    MπNets' self-collision spheres say so, the published joint limits ± 1e-5. With `verify="spheres"` scene
+    collision is `d_min < 0` of our conservative spheres (faster, stricter than the rule) and the self and
+    limit terms are the rule's.
 
     ## Arguments
 

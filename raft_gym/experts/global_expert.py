@@ -133,9 +133,9 @@ class ConfigChecker:
     * scene: the conservative sphere set (clearance ≥ 0 ⇒ pybullet free) — clearance ≥ 0 is free,
       clearance < −``scene_band`` a collision, in between pybullet decides (the spheres over-cover the meshes
       by up to ~3 cm, and the problems' pybullet-free start / goal configurations often sit there);
-    * self: the two-sided self set — distance ≥ ``self_margin`` is free, < −``self_band`` a collision, in
-      between pybullet decides (on 4000 uniform configurations pybullet reported self contact for 74 % with
-      sphere distance in [0, 5 mm), 5 % in [1, 2 cm), 0.1 % above 2 cm and 96–100 % below 0).
+    * self: MπNets' self-collision spheres (spec §7.2, part of the rule) — distance < −``self_band`` (0: the
+      rule itself) is a collision, ≥ ``self_margin`` free, in between pybullet decides (the rule's bullet
+      self contacts and the generator's low-detail contacts).
 
     Without a ``verifier`` the pybullet band counts as collision. A motion (:meth:`path_valid`) is sampled at
     ``resolution`` (max joint step, rad) and checked in one batched sphere pass. Between two samples the
@@ -148,7 +148,7 @@ class ConfigChecker:
 
     def __init__(self, obstacles, verifier: BulletVerifier | None = None, device: str | torch.device = "cpu",
                  dtype: torch.dtype = torch.float32, resolution: float = 0.05, band_resolution: float = 0.01,
-                 margin: float = 0.01, scene_band: float = 0.03, self_margin: float = 0.02, self_band: float = 0.01):
+                 margin: float = 0.01, scene_band: float = 0.03, self_margin: float = 0.02, self_band: float = 0.0):
         for name, value in (("resolution", resolution), ("band_resolution", band_resolution)):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number of radians, got {value!r}")
@@ -182,14 +182,13 @@ class ConfigChecker:
         return out
 
     def _bullet(self, q: np.ndarray, early_exit: bool) -> np.ndarray:
-        """(N,) bool pybullet collision (scene or filtered self contact) of configurations q (N, 7)."""
+        """(N,) bool: configurations q (N, 7) that violate MπNets' generator rule (the verifier's)."""
         out = np.ones(len(q), bool)
         if self.verifier is None:
             return out
         t = time.perf_counter()
         for s in range(0, len(q), 16):
-            check = self.verifier.check_trajectory(q[s:s + 16])
-            out[s:s + 16] = check.scene_collision | check.self_collision
+            out[s:s + 16] = ~self.verifier.generator_valid(q[s:s + 16])
             self._counts["bullet_configs"] += len(q[s:s + 16])
             if early_exit and out[s:s + 16].any():
                 break
@@ -564,11 +563,11 @@ class GlobalExpert(PybulletExpert):
         result.reason = reason
 
     def _verify(self, checker: ConfigChecker, traj: np.ndarray) -> str | None:
-        """None when pybullet (robot meshes, at ``verify_resolution``) accepts ``traj``, else why not."""
+        """None when MπNets' generator rule (at ``verify_resolution``) accepts ``traj``, else why not."""
         check = self.verifier.check_trajectory(traj, resolution=self.verify_resolution)
-        if not check.physical_violation:
+        if not check.generator_violation:
             return None
         what = [name for name, bad in (("scene collision", check.in_collision),
                                        ("self collision", check.in_self_collision),
                                        ("joint limit violation", check.violates_joint_limits)) if bad]
-        return f"pybullet verification failed: {', '.join(what)}"
+        return f"verification failed: {', '.join(what) or 'low-detail bullet contact'}"

@@ -364,11 +364,11 @@ class HybridExpert(PybulletExpert):
             return
         self.verifier.set_scene(obstacles)
         check = self.verifier.check_trajectory(traj, resolution=self.verify_resolution)
-        if check.physical_violation:
+        if check.generator_violation:
             what = [name for name, bad in (("collision", check.in_collision),
                                            ("self collision", check.in_self_collision),
                                            ("joint limit", check.violates_joint_limits)) if bad]
-            result.reason = f"pybullet verification failed: {', '.join(what)}"
+            result.reason = f"verification failed: {', '.join(what) or 'low-detail bullet contact'}"
             return
         result.trajectory, result.times, result.duration = traj, times, float(times[-1])
         result.reached_pose = fk(torch.as_tensor(traj[-1])).numpy()
