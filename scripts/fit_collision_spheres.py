@@ -19,15 +19,12 @@ plus a 1 mm sampling tolerance, rounded up to 10 µm, and re-verified on an inde
 
     coverage margin = min_{x ∈ sample of H} max_i (r_i − ‖x − c_i‖) − bullet margin     (must be > 0)
 
-Balanced mode (``--balanced``; the self-collision set): minimise vol(∪B \\ H) + vol(H \\ ∪B), then add
-the bullet margin to the radii; not a cover (the margin is reported, negative).
-
 The left finger is fitted, the right one is its copy rotated by π about z (as in the URDF).
-Deterministic (fixed seeds, one CPU thread). Usage (the bundled files)::
+Deterministic (fixed seeds, one CPU thread). Usage (the bundled file)::
 
     python scripts/fit_collision_spheres.py
-    python scripts/fit_collision_spheres.py --balanced --max-protrusion 0.015 \\
-        --out raft_gym/robot/data/self_collision_spheres.json
+
+The self-collision spheres are not fitted: they are MπNets' published set (``mpinets_self_collision_spheres.json``).
 """
 from __future__ import annotations
 
@@ -184,41 +181,6 @@ def fit_link(x: np.ndarray, planes: np.ndarray, shell: np.ndarray, shell_volume:
     return torch.cat([c[keep], r[keep, None]], 1).numpy()
 
 
-def fit_link_balanced(interior: np.ndarray, hull_volume: float, planes: np.ndarray, shell: np.ndarray,
-                      shell_volume: float, k: int, max_protrusion: float, steps: int = 2000,
-                      tau: float = 0.002) -> np.ndarray:
-    """k spheres (k, 4) whose union approximates the convex solid H from both sides (self-collision set).
-
-    minimise vol(∪B \\ H) + vol(H \\ ∪B) (Monte Carlo with a soft union of temperature tau; ``interior``
-    uniform in H, ``shell`` uniform outside it), centres kept inside H and protrusion ≤ max_protrusion.
-    """
-    f32 = dict(dtype=torch.float32)
-    X, Y = torch.as_tensor(interior, **f32), torch.as_tensor(shell, **f32)
-    A, b = torch.as_tensor(planes[:, :3], **f32), torch.as_tensor(planes[:, 3], **f32)
-    c = torch.as_tensor(_init_centres(interior, k), **f32)
-    r = 0.5 * _repair(X, c, torch.cdist(X, c).max(0).values)
-    c.requires_grad_(True)
-    r.requires_grad_(True)
-    opt = torch.optim.Adam([c, r], lr=1e-3)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=2e-5)
-    cm3 = 1e-6
-    for step in range(steps):
-        weight = 10.0 ** (5 * step / steps)
-        inside = torch.sigmoid((r - torch.cdist(X, c)) / tau).max(1).values
-        outside = torch.sigmoid((r - torch.cdist(Y, c)) / tau).max(1).values
-        depth = (c @ A.T + b).max(1).values
-        loss = ((1 - inside).mean() * hull_volume / cm3 + outside.mean() * shell_volume / cm3
-                + weight * ((depth.clamp_min(0) / 1e-3) ** 2).sum()
-                + weight * (((r + depth - max_protrusion).clamp_min(0) / 1e-3) ** 2).sum())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-    with torch.no_grad():
-        keep = r > 1e-3
-    return torch.cat([c[keep], r[keep, None]], 1).detach().double().numpy()
-
-
 def coverage_slack(x: np.ndarray, spheres: np.ndarray) -> float:
     """min over points of max_i (r_i − |x − c_i|): > 0 means every point is strictly inside a sphere."""
     d = np.linalg.norm(x[:, None] - spheres[None, :, :3], axis=-1)
@@ -230,41 +192,31 @@ SCENE_COUNTS = {"panda_link0": 4, "panda_link1": 7, "panda_link2": 6, "panda_lin
                 "panda_link5": 7, "panda_link6": 5, "panda_link7": 4, "panda_hand": 8, "panda_leftfinger": 2}
 
 
-def fit_spheres(verts: np.ndarray, k: int, max_protrusion: float, shell_thickness: float, seed: int,
-                balanced: bool = False):
-    """Fit k spheres to one hull and finish them.
-
-    Cover mode: repair on a dense sample, inflate by the bullet margin + tolerance, round radii up to 10 µm.
-    Balanced mode: add the bullet margin (the spheres approximate hull ⊕ 1 mm), round to 10 µm.
+def fit_spheres(verts: np.ndarray, k: int, max_protrusion: float, shell_thickness: float, seed: int):
+    """Fit k spheres to one hull and finish them: repair on a dense sample, inflate by the bullet margin +
+    tolerance, round radii up to 10 µm.
     Returns (spheres (n, 4), excess volume, missing volume) in m³ (Monte Carlo, hull ⊕ margin ignored).
     """
     rng = np.random.default_rng(seed)
     x, planes = sample_solid(verts, 4000, 1000, rng)
     shell, shell_volume = sample_shell(verts, planes, 8000, shell_thickness, rng)
     hull_volume = ConvexHull(verts).volume
-    if balanced:
-        s = fit_link_balanced(sample_interior(verts, planes, 6000, rng), hull_volume, planes, shell, shell_volume,
-                              k, max_protrusion)
-        r = s[:, 3] + BULLET_MARGIN
-    else:
-        s = fit_link(x, planes, shell, shell_volume, k, max_protrusion)
-        dense = torch.as_tensor(sample_solid(verts, 60000, 20000, rng)[0])
-        r = _repair(dense, torch.as_tensor(s[:, :3]), torch.as_tensor(s[:, 3])).numpy()
-        r = np.ceil((r + BULLET_MARGIN + SAMPLING_TOL) * 1e5) / 1e5  # round up to 10 µm
+    s = fit_link(x, planes, shell, shell_volume, k, max_protrusion)
+    dense = torch.as_tensor(sample_solid(verts, 60000, 20000, rng)[0])
+    r = _repair(dense, torch.as_tensor(s[:, :3]), torch.as_tensor(s[:, 3])).numpy()
+    r = np.ceil((r + BULLET_MARGIN + SAMPLING_TOL) * 1e5) / 1e5  # round up to 10 µm
     s = np.concatenate([np.round(s[:, :3], 5), np.round(r[:, None], 5)], 1)
     eval_shell, eval_volume = sample_shell(verts, planes, 30000, shell_thickness, rng)
     missing = 1 - excess_volume(s, sample_interior(verts, planes, 30000, rng), 1.0)
     return s, excess_volume(s, eval_shell, eval_volume), missing * hull_volume
 
 
-def fit_all(counts: dict[str, int], max_protrusion: float, shell_thickness: float, balanced: bool = False,
-            seed: int = 0):
+def fit_all(counts: dict[str, int], max_protrusion: float, shell_thickness: float, seed: int = 0):
     """Spheres of every link (right finger = mirrored left finger); cover mode re-checks each on 260k points."""
     hulls = pybullet_hulls()
     out, report = {}, {}
     for i, name in enumerate(FITTED_LINKS):
-        s, excess, missing = fit_spheres(hulls[name], counts[name], max_protrusion, shell_thickness, seed + i,
-                                         balanced)
+        s, excess, missing = fit_spheres(hulls[name], counts[name], max_protrusion, shell_thickness, seed + i)
         out[name] = s
         planes = ConvexHull(hulls[name]).equations
         depth = (s[:, :3] @ planes[:, :3].T + planes[:, 3]).max(1)
@@ -276,7 +228,7 @@ def fit_all(counts: dict[str, int], max_protrusion: float, shell_thickness: floa
     for i, (name, s) in enumerate(out.items()):
         dense, _ = sample_solid(hulls[name], 200000, 60000, np.random.default_rng(10_000 + seed + i))
         slack = coverage_slack(dense, s) - BULLET_MARGIN
-        if slack <= 0 and not balanced:
+        if slack <= 0:
             raise RuntimeError(f"{name}: dense re-check failed, slack {slack:.2e} m")
         report[name]["coverage_margin"] = slack
     return out, report
@@ -289,8 +241,6 @@ def main(argv=None):
     ap.add_argument("--max-protrusion", type=float, default=0.025,
                     help="cap on a fitted sphere's outward protrusion beyond the hull (m), before inflation")
     ap.add_argument("--shell", type=float, default=0.03, help="thickness of the shell where excess volume counts (m)")
-    ap.add_argument("--balanced", action="store_true",
-                    help="approximate the hull from both sides instead of covering it (self-collision set)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1]
                     / "raft_gym" / "robot" / "data" / "collision_spheres.json")
@@ -303,7 +253,7 @@ def main(argv=None):
         counts[name] = int(k)
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
-    spheres, report = fit_all(counts, args.max_protrusion, args.shell, args.balanced, seed=args.seed)
+    spheres, report = fit_all(counts, args.max_protrusion, args.shell, seed=args.seed)
     for name, r in report.items():
         print(f"{name:18s} {r['count']:2d} spheres  worst protrusion {r['max_protrusion'] * 1e3:5.1f} mm  "
               f"excess {r['excess_cm3']:6.1f} cm³  missing {r['missing_cm3']:6.1f} cm³  "

@@ -1,5 +1,7 @@
-"""Collision spheres against pybullet: conservative vs the collision meshes, centres follow the links,
-self collision vs pybullet's filtered self contacts."""
+"""Collision spheres: the scene set is conservative against pybullet's collision hulls, centres follow the links;
+the self set gives MπNets' own verdicts (robofin)."""
+from pathlib import Path
+
 import numpy as np
 import pybullet as p
 import pytest
@@ -21,14 +23,13 @@ def random_configs(n: int, seed: int) -> torch.Tensor:
 
 
 class Bullet:
-    """One DIRECT client with the Panda (optionally with self collision) and a pool of static obstacles."""
+    """One DIRECT client with the Panda and a pool of static obstacles."""
 
     PARK = (10.0, 10.0, 10.0)
 
-    def __init__(self, self_collision: bool = False, pool: int = 0, seed: int = 0):
+    def __init__(self, pool: int = 0, seed: int = 0):
         self.cid = p.connect(p.DIRECT)
-        flags = p.URDF_USE_SELF_COLLISION if self_collision else 0
-        self.robot = p.loadURDF(str(robot.URDF_PATH), useFixedBase=True, flags=flags, physicsClientId=self.cid)
+        self.robot = p.loadURDF(str(robot.URDF_PATH), useFixedBase=True, physicsClientId=self.cid)
         for j in FINGER_JOINTS:
             p.resetJointState(self.robot, j, robot.FINGER_OPENING, physicsClientId=self.cid)
         rng = np.random.default_rng(seed)
@@ -67,15 +68,6 @@ class Bullet:
             for c in p.getContactPoints(self.robot, body, physicsClientId=self.cid):
                 if c[8] < 0 and c[3] != -1:
                     return True
-        return False
-
-    def self_contact(self) -> bool:
-        """Penetrating self contact after the spec §6.2 filter (|Δ index| ≤ 1, (6, 8), index > 8 ignored)."""
-        p.performCollisionDetection(physicsClientId=self.cid)
-        for c in p.getContactPoints(self.robot, self.robot, physicsClientId=self.cid):
-            a, b = sorted((c[3], c[4]))
-            if c[8] < 0 and b - a > 1 and (a, b) != (6, 8) and b <= 8:
-                return True
         return False
 
     def close(self):
@@ -217,25 +209,18 @@ def test_spheres_cover_pybullet_hulls_with_margin():
         sim.close()
 
 
-def test_self_collision_vs_pybullet_filtered_self_contacts():
+def test_self_collision_matches_mpinets_robofin():
+    """400 uniform configurations scored by robofin 0.0.4.4's FrankaCollisionSpheres.has_self_collision
+    (MπNets' authors' code, fingers 0.025; made once in a venv of its own): the same verdict on every one."""
     from raft_gym.robot.spheres import load_self_collision_spheres, self_collision
 
     assert not bool(self_collision(robot.NEUTRAL))
     assert not bool(self_collision(robot.NEUTRAL.float()))
-    n = 2000
-    qs = random_configs(n, seed=7)
-    sim = Bullet(self_collision=True)
-    try:
-        bullet = torch.tensor([sim.set_q(q) or sim.self_contact() for q in qs])
-    finally:
-        sim.close()
+    data = np.load(Path(__file__).with_name("data") / "robofin_self_collision.npz")
+    qs = torch.as_tensor(data["q"])
     ours = self_collision(qs)
-    agree = (ours == bullet).float().mean().item()
-    print(f"\nself collision over {n} random configs: pybullet (filtered) {bullet.float().mean():.1%}, "
-          f"spheres {ours.float().mean():.1%}, agreement {agree:.1%}, pybullet-only {int((bullet & ~ours).sum())}, "
-          f"spheres-only {int((ours & ~bullet).sum())}")
-    assert (bullet & ours).any(), "some configuration where pybullet reports a self contact must be flagged"
-    assert agree > 0.85
+    assert 0.3 < data["self_collision"].mean() < 0.7
+    np.testing.assert_array_equal(ours.numpy(), data["self_collision"])
     model = load_self_collision_spheres()
     assert torch.equal(model.self_distance(qs, chunk_size=300) < 0, ours)
     # the pair list skips exactly the same-or-adjacent links (fingers count as the hand)

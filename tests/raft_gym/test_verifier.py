@@ -1,8 +1,7 @@
 """BulletVerifier = MπNets' validity rule (spec §6.2–§6.3): hand-worked cases of each term (low- AND high-detail
-scene collision, bullet OR sphere self collision, published limits ± 1e-5), MπNets' own sphere checker's
-verdicts (robofin), the success rule and its dense column, the generator's rule, inputs."""
+scene collision, bullet OR sphere self collision, published limits ± 1e-5), the success rule and its dense
+column, the generator's rule, inputs."""
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +14,6 @@ from raft_gym.scene import Cuboid, Cylinder
 from raft_gym.sim import BulletVerifier, orientation_error_deg, primitive_sdf
 
 Q0 = NEUTRAL.numpy()
-ROBOFIN = Path(__file__).with_name("data") / "robofin_self_collision.npz"
 
 
 def link_box(link: str, size: float, q=NEUTRAL) -> Cuboid:
@@ -62,15 +60,6 @@ def test_both_models_in_contact_is_a_collision(verifier):
 
 
 # ------------------------------------------------------------------ self collision: bullet OR spheres
-def test_sphere_checker_matches_mpinets_robofin():
-    """400 uniform configurations scored by robofin 0.0.4.4's FrankaCollisionSpheres.has_self_collision
-    (MπNets' authors' code, fingers 0.025; made once in a venv of its own): the same verdict on every one."""
-    data = np.load(ROBOFIN)
-    ours = self_collision(torch.as_tensor(data["q"])).numpy()
-    assert 0.3 < data["self_collision"].mean() < 0.7
-    np.testing.assert_array_equal(ours, data["self_collision"])
-
-
 def test_sphere_self_collision_that_bullet_misses_is_invalid(verifier):
     verifier.set_scene([])
     rng = np.random.default_rng(0)
