@@ -18,6 +18,7 @@ import importlib
 import sys
 
 from raft_gym.cli import build_parser as build_world_parser
+from raft_gym.robot.hd_model import HighDetailModelError
 
 #: subcommand → (module with ``main(argv) -> int``, one-line help)
 LEARNING_COMMANDS = {
@@ -44,11 +45,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] in LEARNING_COMMANDS:
-        module = importlib.import_module(LEARNING_COMMANDS[argv[0]][0])
-        return module.main(argv[1:])
-    args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        if argv and argv[0] in LEARNING_COMMANDS:
+            module = importlib.import_module(LEARNING_COMMANDS[argv[0]][0])
+            return module.main(argv[1:])
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except HighDetailModelError as e:  # an installation problem, not a bug: one line, no traceback
+        print(f"raft-gym: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

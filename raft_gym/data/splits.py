@@ -73,6 +73,7 @@ from raft_gym.data.classify import (CLASSES, DEFAULT_EXPERT, DEFAULT_HYBRID_EXPE
                                     make_hybrid_expert, revise_goal)
 from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, load_problems, sample_problem, save_problems
 from raft_gym.scene.scenes import SCENE_TYPES
+from raft_gym.sim.verifier import RULE_NAME, rule_fingerprint
 
 __all__ = ["SPLITS_DIR", "INDEX_NAME", "FULL_COUNTS", "MINI_COUNTS", "DEFINITIONS", "CLASSES", "ACCEPTED",
            "LEGACY_CLASSES", "PAPER_SPLITS", "RECIPES",
@@ -112,13 +113,13 @@ def _recipe(counts, definition, version, seed, description):
 
 
 #: the paper splits: definition, seed (one per split, so they share no sampled problem), version of the next build
-PAPER_SPLITS = {"global_solvable": ("global", 1, 2), "hybrid_solvable": ("hybrid", 2, 1),
-                "both_solvable": ("both", 0, 1)}
+PAPER_SPLITS = {"global_solvable": ("global", 1, 3), "hybrid_solvable": ("hybrid", 2, 2),
+                "both_solvable": ("both", 0, 2)}
 #: the named splits: counts, definition, version of the next build, seed, description, problems tried per slot
 #: (default experts)
 RECIPES = {
-    "mini": _recipe(MINI_COUNTS, "global", 1, 0, "60 problems, a proportional subset of global_solvable v1 (its "
-                                                 "first slots), for CI and the demo"),
+    "mini": _recipe(MINI_COUNTS, "global", 2, 0, "60 problems of the global definition, seed 0 (the "
+                                                 "first slots of that stream), for CI and the demo"),
     **{name: _recipe(FULL_COUNTS, d, version, seed, f"1,800 problems (upstream's test-set sizes): {DEFINITIONS[d]}")
        for name, (d, seed, version) in PAPER_SPLITS.items()},
     **{f"{name}_mini": _recipe(MINI_COUNTS, d, version, seed, f"60 problems, the first slots of {name}: "
@@ -237,6 +238,7 @@ def _classify_batch(args) -> list[dict]:
 def _work_log(work_dir, kind: str, payload) -> Path | None:
     if work_dir is None:
         return None
+    payload = [rule_fingerprint(), payload]  # a log judged under other rule geometry is never reused
     tag = hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:12]
     os.makedirs(work_dir, exist_ok=True)
     return Path(work_dir) / f"split-{kind}-{tag}.jsonl"
@@ -597,6 +599,7 @@ def _record(name, counts, seed, settings, max_attempts, items, wall_s, workers) 
     return {"description": RECIPES.get(name, {}).get("description", ""), "counts": counts,
             "type_counts": {s: type_counts(n) for s, n in counts.items()}, "num_problems": len(items),
             "seed": seed, "expert": settings, "max_attempts": max_attempts,
+            "rule": {"name": RULE_NAME, "fingerprint": rule_fingerprint()},
             "built_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "creator": f"raft_gym {__version__}",
             "build": {"wall_s": wall_s, "workers": workers, "slot_cpu_s": sum(i["seconds"] for i in items),

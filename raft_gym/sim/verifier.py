@@ -39,6 +39,7 @@ evaluator uses the two bullet checks, as here).
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -47,15 +48,27 @@ import torch
 
 from raft_gym.metrics import sparc
 from raft_gym.robot import URDF_PATH, fk, within_limits
+from raft_gym.robot.hd_model import require_hd_model
+from raft_gym.robot.spheres import SELF_SPHERES_PATH
 from raft_gym.robot.spheres import self_collision as sphere_self_collision
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
 from raft_gym.scene.primitives import quat_to_rotation as quat_wxyz_to_matrix
 from raft_gym.sim.bullet_world import BulletWorld
 
-__all__ = ["BulletVerifier", "TrajectoryCheck", "ConfigFlags", "DENSE_RESOLUTION", "primitive_sdf",
-           "orientation_error_deg", "quat_wxyz_to_matrix"]
+__all__ = ["BulletVerifier", "TrajectoryCheck", "ConfigFlags", "DENSE_RESOLUTION", "RULE_NAME", "rule_fingerprint",
+           "primitive_sdf", "orientation_error_deg", "quat_wxyz_to_matrix"]
 
 DENSE_RESOLUTION = 0.01  # rad: max joint step of the dense check between waypoints
+RULE_NAME = "mpinets-evaluator"  # recorded with every split built under this rule
+
+
+def rule_fingerprint() -> str:
+    """16 hex digits identifying the rule's geometry: the high-detail model's manifest and the self spheres.
+    Split builds key their work logs and records by it, so nothing judged under other geometry is reused."""
+    digest = hashlib.sha256(RULE_NAME.encode())
+    for path in (require_hd_model().with_name("manifest.json"), SELF_SPHERES_PATH):
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -218,8 +231,6 @@ class BulletVerifier:
     """
 
     def __init__(self, obstacles: Sequence[Cuboid | Cylinder] | Primitives = ()):
-        from raft_gym.robot.hd_model import require_hd_model
-
         hd_urdf = require_hd_model()
         self._low = BulletWorld(URDF_PATH)
         self._high = BulletWorld(hd_urdf)

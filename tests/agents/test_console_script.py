@@ -26,3 +26,13 @@ def test_world_subcommand_still_dispatches(capsys):
         main(["generate", "--help"])
     assert exc.value.code == 0
     assert "--num-demos" in capsys.readouterr().out
+
+
+def test_missing_high_detail_model_is_a_one_line_error(tmp_path, monkeypatch, capsys):
+    import raft_gym.robot.hd_model as hd_model
+
+    monkeypatch.setattr(hd_model, "HD_MODEL_DIR", tmp_path / "nowhere")
+    assert main(["evaluate", "--split", "mini", "--num-problems", "1", "--references", "expert",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("raft-gym: error: high-detail Franka missing")

@@ -540,3 +540,22 @@ def test_real_experts_both_solvable_slot(tmp_path):
     assert result is not None
     np.testing.assert_allclose(result.trajectory[-1], p.q_goal, atol=1e-9)
     assert record["hybrid_expert"]["time_limit"] == 5.0 and record["hybrid_expert"]["controller"]["dt"] == 0.005
+
+
+def test_every_bundled_split_starts_and_ends_valid_under_the_rule():
+    """MπNets' generator never emits a problem whose start or goal is invalid: every bundled split's q_start
+    and q_goal pass the evaluator's rule (BulletVerifier: both bullet models, MπNets' self spheres, limits),
+    the sphere checker on its own included, and each split was built under the current rule."""
+    from raft_gym.sim.verifier import BulletVerifier, rule_fingerprint
+
+    names = available_splits()
+    assert "mini" in names
+    with BulletVerifier() as verifier:
+        for name in names:
+            assert split_info(name)["rule"]["fingerprint"] == rule_fingerprint(), name
+            problems = load_split(name)
+            ends = torch.as_tensor(np.stack([q for p in problems for q in (p.q_start, p.q_goal)]))
+            assert not self_collision(ends).any(), name
+            for i, p in enumerate(problems):
+                verifier.set_scene(p.obstacles)
+                assert verifier.valid(np.stack([p.q_start, p.q_goal])).all(), (name, i)

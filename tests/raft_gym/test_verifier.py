@@ -16,17 +16,37 @@ from raft_gym.sim import BulletVerifier, orientation_error_deg, primitive_sdf
 Q0 = NEUTRAL.numpy()
 
 
-def link_box(link: str, size: float, q=NEUTRAL) -> Cuboid:
-    """A cube of side ``size`` at the centroid of the link's low-detail hull (pybullet's, via getMeshData-free
-    trimesh), posed at q by our FK."""
+def _low_detail_hull(link: str):
     import trimesh
 
     from raft_gym.robot import URDF_PATH
 
-    hull = trimesh.load(URDF_PATH.parent / "meshes" / "collision" / f"{link.removeprefix('panda_')}.obj",
+    return trimesh.load(URDF_PATH.parent / "meshes" / "collision" / f"{link.removeprefix('panda_')}.obj",
                         force="mesh").convex_hull
+
+
+def link_box(link: str, size: float, q=NEUTRAL, point=None) -> Cuboid:
+    """A cube of side ``size`` at ``point`` (link frame; default the centroid of the link's low-detail hull),
+    posed at q by our FK."""
+    point = _low_detail_hull(link).centroid if point is None else point
     pose = link_poses(torch.as_tensor(q, dtype=torch.float64))[link].numpy()
-    return Cuboid(pose[:3, :3] @ hull.centroid + pose[:3, 3], [size] * 3)
+    return Cuboid(pose[:3, :3] @ point + pose[:3, 3], [size] * 3)
+
+
+def concavity_point(link: str) -> tuple[np.ndarray, float]:
+    """The point of the link's low-detail hull farthest from both that hull's surface and every high-detail
+    piece (among 20,000 uniform samples), and that distance: a spot only the low-detail model occupies."""
+    import trimesh
+
+    from raft_gym.robot.hd_model import link_pieces
+
+    hull = _low_detail_hull(link)
+    box = np.random.default_rng(0).uniform(*hull.bounds, (20000, 3))
+    inside = box[hull.contains(box)]
+    pieces = [trimesh.load(f, force="mesh").apply_transform(pose).convex_hull for f, pose in link_pieces(link)]
+    to_piece = np.max([trimesh.proximity.signed_distance(p, inside) for p in pieces], axis=0)  # < 0: outside all
+    margin = np.minimum(-to_piece, trimesh.proximity.signed_distance(hull, inside))
+    return inside[margin.argmax()], float(margin.max())
 
 
 @pytest.fixture(scope="module")
@@ -37,9 +57,11 @@ def verifier():
 
 # ------------------------------------------------------------------ scene collision: low AND high detail
 def test_low_detail_contact_alone_is_valid(verifier):
-    """A 3 cm cube at the centroid of the forearm's convex hull: inside the low-detail hull, in the forearm's
-    concavity for the high-detail pieces — only one model penetrates, so MπNets' rule calls it free."""
-    verifier.set_scene([link_box("panda_link5", 0.03)])
+    """A 3 cm cube in the forearm's concavity: inside the low-detail hull, clear of every high-detail piece —
+    only one model penetrates, so MπNets' rule calls it free."""
+    point, margin = concavity_point("panda_link5")
+    assert margin > 0.03 * 3 ** 0.5 / 2 + 0.005  # the cube's half-diagonal fits with 5 mm to spare
+    verifier.set_scene([link_box("panda_link5", 0.03, point=point)])
     low, high = verifier._low.contacts(Q0), verifier._high.contacts(Q0)
     assert low[1] and not high[1]
     flags = verifier.config_flags(Q0)
@@ -53,7 +75,7 @@ def test_both_models_in_contact_is_a_collision(verifier):
     assert verifier._low.contacts(Q0)[1] and verifier._high.contacts(Q0)[1]
     assert verifier.scene_collision(Q0) and verifier.collision_depth(Q0) > 0.01
     away = Q0.copy()
-    away[0] = 1.5  # swings the arm away
+    away[1] = 0.5  # leans the arm forward, away from the box
     check = verifier.check_trajectory(np.stack([away, Q0]))
     assert check.scene_collision.tolist() == [False, True] and check.in_collision and check.physical_violation
     assert check.collision_depth[0] == 0.0 and check.max_collision_depth == check.collision_depth[1] > 0
@@ -101,7 +123,9 @@ def test_joint_limits_are_the_published_ones(verifier):
         traj[row, j] = value
     check = verifier.check_trajectory(traj)
     assert check.joint_limit_violation.tolist() == [bad for *_, bad in cases]
-    assert verifier.valid(traj).tolist() == [not bad for *_, bad in cases]
+    # joint 6 near its lower limit folds the wrist onto the forearm: MπNets' spheres flag every such row
+    assert self_collision(torch.as_tensor(traj[:3])).all()
+    assert verifier.valid(traj[3:]).tolist() == [not bad for *_, bad in cases[3:]]
 
 
 # ------------------------------------------------------------------ success rule
@@ -222,9 +246,9 @@ def test_collision_only_between_waypoints_fails_dense_success(verifier):
 
 
 def test_generator_rule_adds_low_detail_contacts(verifier):
-    verifier.set_scene([link_box("panda_link5", 0.03)])
+    verifier.set_scene([link_box("panda_link5", 0.03, point=concavity_point("panda_link5")[0])])
     traj = np.stack([Q0, Q0])
-    traj[0, 0] = 1.5
+    traj[0, 0] = 1.5  # swings the forearm away from the box
     check = verifier.check_trajectory(traj)
     assert not check.physical_violation and check.generator_violation
     assert check.low_detail_contact.tolist() == [False, True]
