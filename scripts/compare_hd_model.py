@@ -2,7 +2,8 @@
 
 MπNets' ``hd_panda.urdf`` ships inside robofin's PyPI wheel (``robofin/urdf/franka_panda/hd_panda.urdf``); it is
 used here only as an oracle, never bundled. Each trial draws a configuration uniformly within the joint limits
-and one box (sides 2–20 cm) centred near a random point of the robot's surface, then asks every model for scene
+and one box (sides 1–8 cm) centred near a random point of the robot's surface (offset N(0, 5 cm) per axis,
+so that about half the trials touch), then asks every model for scene
 penetration (spec §6.2 semantics, :class:`raft_gym.sim.bullet_world.BulletWorld`); self contacts are compared on
 the same configurations. Prints agreement rates and the rule's verdict (LD AND HD) against the same rule with
 the reference HD model.
@@ -25,7 +26,7 @@ from raft_gym.sim.bullet_world import BulletWorld
 
 
 def trials(n: int, seed: int):
-    """(q, box) pairs: uniform q, one box centred within 3 cm of a random surface point of link1..hand."""
+    """(q, box) pairs: uniform q, one box centred near a random surface point of link1..hand."""
     rng = np.random.default_rng(seed)
     sampler = RobotPointSampler()
     base = sampler.link_slices["panda_link0"]
@@ -33,9 +34,9 @@ def trials(n: int, seed: int):
     for _ in range(n):
         q = rng.uniform(lo, hi)
         points = np.delete(sampler.robot_points(torch.as_tensor(q), num_points=None).numpy(), base, axis=0)
-        centre = points[rng.integers(len(points))] + rng.normal(0, 0.03, 3)
+        centre = points[rng.integers(len(points))] + rng.normal(0, 0.05, 3)
         quat = rng.normal(size=4)
-        yield q, Cuboid(centre, rng.uniform(0.02, 0.2, 3), quat / np.linalg.norm(quat))
+        yield q, Cuboid(centre, rng.uniform(0.01, 0.08, 3), quat / np.linalg.norm(quat))
 
 
 def compare(reference: Path, n: int, seed: int) -> dict:
