@@ -107,7 +107,7 @@ class PlannerConfig:
     num_waypoints: int = 50
     ik_min_distance: float = 0.1
     ik_q7_samples: int = 32
-    ik_oversample: int = 2
+    ik_oversample: int = 4
     ik_scene_filter: bool = True
     margin: float = 0.005
     densify: int = 1
@@ -351,9 +351,10 @@ class NeurRAFTPlanner:
         """Per problem the goals (G ≤ num_ik, 7) float64 on the device, sorted by distance to q_start (step 1).
 
         ``ik_oversample`` · num_ik distinct solutions are solved for without a collision test and the first
-        num_ik free of self collision are kept: the self-collision spheres then see ≤ 16 configurations instead
-        of every accepted candidate inside solve_ik (measured: 4× less IK time, the same 8 goals on average on
-        the mini split)."""
+        num_ik free of self collision are kept: the self-collision spheres then see ≤ 32 configurations instead
+        of every accepted candidate inside solve_ik. MπNets' spheres flag about half the solutions, so 4× are
+        solved (mini v2, 60 goals, num_ik 8: oversample 2 kept 7.05 goals on average and found none for 2
+        problems; 4 kept 7.88, none missing; 8 kept 7.93)."""
         cfg = self.config
         ik = solve_ik(target, cfg.ik_oversample * cfg.num_ik, reference=start, seed=gen,
                       min_distance=cfg.ik_min_distance, num_q7_samples=cfg.ik_q7_samples, device=self.device)

@@ -137,7 +137,9 @@ class ConfigChecker:
       rule itself) is a collision, ≥ ``self_margin`` free, in between pybullet decides (the rule's bullet
       self contacts and the generator's low-detail contacts).
 
-    Without a ``verifier`` the pybullet band counts as collision. A motion (:meth:`path_valid`) is sampled at
+    Without a ``verifier`` the pybullet band counts as collision — and since some pair of MπNets' spheres is
+    always within a few mm (the largest gap over 2,000 uniform configurations is 6 mm), that rejects nearly
+    every configuration: pass one. A motion (:meth:`path_valid`) is sampled at
     ``resolution`` (max joint step, rad) and checked in one batched sphere pass. Between two samples the
     clearance can dip (measured on random 0.05 rad steps near obstacles: ≤ 4 mm for 99.9 %, 7 mm seen; 0.02
     rad steps: ≤ 0.6 mm), and pybullet decides a sample with no margin at all, so around every sample with

@@ -18,7 +18,7 @@ validity checker and the final check replaced, :class:`raft_gym.experts.GlobalEx
 
 Validity (:class:`PointCloudChecker`): with the cloud clearance c(q) = min_i ‖c_i(q) − nearest obstacle point‖ − r_i
 over the robot's conservative collision spheres (:func:`raft_gym.geometry.reconstruct.configuration_clearance`)
-and the self gap of the two-sided self-collision spheres, q is free iff
+and the self gap of MπNets' self-collision spheres, q is free iff
 
     c(q) ≥ threshold − max_e a_e · max(0, 1 − ‖q − e‖ / endpoint_radius)   and   self_gap(q) ≥ self_margin,
 
@@ -34,8 +34,9 @@ e ∈ {q_start, q_goal}, a_e = clip(threshold − c(e), 0, endpoint_tolerance) (
   start / goal states. Near an endpoint the requirement is relaxed to that endpoint's own clearance and recovers
   linearly within ``endpoint_radius`` (0.3 rad) of it; an IK goal is accepted with c ≥ threshold −
   ``endpoint_tolerance`` (2 cm).
-* ``self_margin`` (1 cm): pybullet reports self contact for most configurations whose sphere self gap is below
-  5 mm (:class:`raft_gym.experts.ConfigChecker`); every mini-split start has ≥ 1 cm.
+* ``self_margin`` (0): the self gap is that of MπNets' self-collision spheres (spec §7.2), whose rule is
+  gap ≥ 0; some pair is always close (over 2,000 uniform configurations the largest gap is 6 mm), so a margin
+  of 1 cm would reject every configuration.
 
 A motion is sampled at ``validity_resolution`` (0.05 rad max joint step) and, around samples within ``band``
 (3 cm) of their requirement, again at ``band_resolution`` (0.01 rad), as the global expert's checker does; the
@@ -87,7 +88,7 @@ class PointCloudChecker:
     (:meth:`endpoint_valid`, :meth:`set_endpoints`). ``device`` / ``dtype`` of the sphere computations."""
 
     def __init__(self, geometry: PointCloudGeometry, threshold: float = 0.005, endpoint_tolerance: float = 0.02,
-                 endpoint_radius: float = 0.3, self_margin: float = 0.01, resolution: float = 0.05,
+                 endpoint_radius: float = 0.3, self_margin: float = 0.0, resolution: float = 0.05,
                  band_resolution: float = 0.01, band: float = 0.03, device: str | torch.device = "cpu",
                  dtype: torch.dtype = torch.float32):
         if not isinstance(geometry, PointCloudGeometry):
@@ -220,7 +221,7 @@ class PointCloudExpert(GlobalExpert):
     def __init__(self, planner: str = "rrtconnect", time_limit: float = 1.0, validity_resolution: float = 0.05,
                  band_resolution: float = 0.01,
                  threshold: float = 0.005, endpoint_tolerance: float = 0.02, endpoint_radius: float = 0.3,
-                 self_margin: float = 0.01, shortcut_steps: int = 50, max_deviation: float = 0.1,
+                 self_margin: float = 0.0, shortcut_steps: int = 50, max_deviation: float = 0.1,
                  num_waypoints: int = 50, seed: int = 0, device: str | torch.device = "cpu",
                  planner_range: float | None = None, geometry_kwargs: dict | None = None):
         super().__init__(planner=planner, time_limit=time_limit, validity_resolution=validity_resolution,

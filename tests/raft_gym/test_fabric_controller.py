@@ -105,7 +105,7 @@ def test_keeps_clear_of_an_obstacle_and_is_deterministic(controller):
     goal = start.clone()
     goal[1, 3] += 0.4
     wp = torch.stack([start + t * (goal - start) for t in torch.linspace(0, 1, 50)])
-    box = [Cuboid([start[0, 3].item(), start[1, 3].item() + 0.2, start[2, 3].item() - 0.11], [0.3, 0.1, 0.2])]
+    box = [Cuboid([start[0, 3].item(), start[1, 3].item() + 0.25, start[2, 3].item() - 0.11], [0.3, 0.1, 0.2])]
     runs = [controller.track(q0, wp[None], [box]) for _ in range(2)]
     assert torch.equal(runs[0].paths[0], runs[1].paths[0])
     free = controller.track(q0, wp[None], [[]])

@@ -77,7 +77,8 @@ def test_goal_inside_obstacle_is_reported(expert, problems):
     problem = problems[("cubby", "neutral_goal", 0)]
     hand = fk(torch.as_tensor(problem.q_goal), frame="panda_hand")[:3, 3].numpy()
     blocked = dataclasses.replace(problem, obstacles=problem.obstacles + [Cuboid(hand, [0.05, 0.05, 0.05])])
-    assert ConfigChecker(blocked.obstacles).valid(problem.q_start[None])[0]
+    with BulletVerifier(blocked.obstacles) as verifier:  # MπNets' spheres leave every self check to bullet
+        assert ConfigChecker(blocked.obstacles, verifier=verifier).valid(problem.q_start[None])[0]
     assert expert.plan(blocked) is None
     assert expert.last_result.success is False and expert.last_result.reason == "q_goal is in collision"
     assert expert.last_result.trajectory is None

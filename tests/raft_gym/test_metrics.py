@@ -69,12 +69,13 @@ def test_wilson_hand_worked():
 
 # ------------------------------------------------------------------ tables
 def _records():
-    base = dict(collision=False, self_collision=False, joint_limit_violation=False, collision_depth=0.0)
+    base = dict(collision=False, self_collision=False, joint_limit_violation=False, collision_depth=0.0,
+                success_dense=False)
     return [
-        dict(base, success=True, position_error=0.005, orientation_error=5.0, ee_path_length=1.0,
+        dict(base, success=True, success_dense=True, position_error=0.005, orientation_error=5.0, ee_path_length=1.0,
              joint_sparc=-1.5, ee_sparc=-1.7, scene_type="tabletop", problem_type="task_oriented",
              num_candidates=5, num_feasible_candidates=3, time=0.2),
-        dict(base, success=True, position_error=0.002, orientation_error=10.0, ee_path_length=2.0,
+        dict(base, success=True, success_dense=False, position_error=0.002, orientation_error=10.0, ee_path_length=2.0,
              joint_sparc=-1.8, ee_sparc=-1.9, scene_type="tabletop", problem_type="neutral_start", time=0.4),
         dict(base, success=False, collision=True, collision_depth=0.02, position_error=0.03, orientation_error=20.0,
              ee_path_length=3.0, joint_sparc=-2.0, ee_sparc=-2.0, scene_type="cubby", problem_type="task_oriented"),
@@ -92,6 +93,9 @@ def test_hand_worked_overall():
     assert g["num_problems"] == 5 and g["num_candidates"] == 9  # 5 + 1 + 1 + 1 + 1
     assert g["success_pct"] == pytest.approx(40.0)
     assert g["success_robometrics_pct"] == pytest.approx(40.0)  # r5 is within 1 cm but collides
+    assert g["success_dense_pct"] == pytest.approx(20.0)  # r2 collides between its waypoints
+    older = summarize([{k: v for k, v in r.items() if k != "success_dense"} for r in _records()])
+    assert "success_dense_pct" not in older.groups["overall"]  # rows saved before the dense column
     assert g["feasibility_pct"] == pytest.approx(100 * 4 / 9)  # 3 of r1's 5 + r2
     assert g["env_collision_pct"] == pytest.approx(60.0)
     assert g["self_collision_pct"] == pytest.approx(20.0) and g["joint_limit_violation_pct"] == pytest.approx(20.0)
@@ -184,7 +188,8 @@ def test_verifier_records_summarize():
     from raft_gym.sim import BulletVerifier
 
     q = NEUTRAL.numpy()
-    traj = np.stack([q + 0.3 * (1 - s) for s in np.linspace(0, 1, 30)])
+    offset = np.array([0.3, 0.3, 0.3, 0.3, 0.3, 0.0, 0.0])  # a free start (spheres, bullet) 0.3 rad away
+    traj = np.stack([q + offset * (1 - s) for s in np.linspace(0, 1, 30)])
     with BulletVerifier() as verifier:
         info = verifier.evaluate(traj, fk(NEUTRAL).numpy())
     table = summarize([dict(info, scene_type="dresser", problem_type="neutral_goal")])

@@ -58,15 +58,15 @@ def test_validity_follows_the_points_not_the_primitives(observed):
     problem = problems[0]                                      # true scene: a table with objects
     fake = [Cuboid([0.0, 0.5, 0.85], [0.4, 0.4, 0.4])]         # a box in the air where the true scene is empty
     points = sample_obstacle_points(fake, 1024, rng=0)
-    checker = PointCloudChecker(PointCloudGeometry(points), threshold=0.005, self_margin=0.01)
+    checker = PointCloudChecker(PointCloudGeometry(points), threshold=0.005, self_margin=0.0)
     q = random_configs(600, seed=1)
     cloud = brute_clearance(q, points)
     true = config_clearance(torch.as_tensor(q), problem.primitives(torch.float64)).numpy()
     gap = self_gap(q)
     got = checker.valid(q)
     decided = np.abs(cloud - 0.005) > 1e-5                    # away from the threshold's rounding
-    np.testing.assert_array_equal(got[decided], ((cloud >= 0.005) & (gap >= 0.01))[decided])
-    clean = gap >= 0.02
+    np.testing.assert_array_equal(got[decided], ((cloud >= 0.005) & (gap >= 0.0))[decided])
+    clean = gap >= 0.0
     hits_truth_only = clean & (true < -0.05) & (cloud > 0.05)
     hits_cloud_only = clean & (cloud < -0.05) & (true > 0.05)
     assert hits_truth_only.sum() >= 5 and hits_cloud_only.sum() >= 5
@@ -80,10 +80,10 @@ def test_endpoint_relaxation_by_hand(observed):
     points = obs["points"][0]
     cloud_points = points[points[:, 3] == LABEL_OBSTACLE, :3].astype(np.float64)[::4]   # 1024 of the 4096
     checker = PointCloudChecker(PointCloudGeometry(cloud_points), threshold=0.005, endpoint_tolerance=0.02,
-                                endpoint_radius=0.3, self_margin=0.01)
+                                endpoint_radius=0.3, self_margin=0.0)
     q = random_configs(800, seed=2)
     c, gap = brute_clearance(q, cloud_points), self_gap(q)
-    pick = np.flatnonzero((c > -0.01) & (c < 0.0) & (gap > 0.02))
+    pick = np.flatnonzero((c > -0.01) & (c < 0.0) & (gap >= 0.0))
     assert len(pick)
     e = q[pick[0]]
     assert not checker.valid(e[None])[0] and checker.endpoint_valid(e[None])[0]
@@ -98,9 +98,9 @@ def test_endpoint_relaxation_by_hand(observed):
     required = 0.005 - allowance * np.clip(1 - dist / 0.3, 0, None)
     cq, gq = brute_clearance(around, cloud_points), self_gap(around)
     decided = np.abs(cq - required) > 1e-5
-    expected = (cq >= required) & (gq >= 0.01)
+    expected = (cq >= required) & (gq >= 0.0)
     np.testing.assert_array_equal(checker.valid(around)[decided], expected[decided])
-    assert (expected & (cq < 0.005)).any() and (~expected & (gq >= 0.01)).any()   # relaxed ones and rejected ones
+    assert (expected & (cq < 0.005)).any() and (~expected & (gq >= 0.0)).any()   # relaxed ones and rejected ones
 
 
 def test_plans_start_at_q_start_and_end_at_an_ik_goal(observed):
@@ -128,7 +128,7 @@ def test_plans_start_at_q_start_and_end_at_an_ik_goal(observed):
         c = brute_clearance(traj, cloud)
         far = np.minimum(np.linalg.norm(traj - traj[0], axis=1), np.linalg.norm(traj - traj[-1], axis=1)) >= 0.3
         assert (c[far] >= 0.005 - 1e-5).all() and (c >= 0.005 - 0.02 - 2 * ENDPOINT_SLACK).all()
-        assert (self_gap(traj) >= 0.01 - 1e-6).all()
+        assert (self_gap(traj) >= -1e-6).all()  # MπNets' sphere self check
     assert solved >= 2                                          # open tabletop / merged-cubby problems
     again = expert.solve((obs["points"][0], obs["q_start"][0], obs["goal_pose"][0]), seed=5)
     first = expert.solve((obs["points"][0], obs["q_start"][0], obs["goal_pose"][0]), seed=5)
