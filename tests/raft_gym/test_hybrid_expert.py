@@ -14,7 +14,7 @@ from raft_gym.scene.primitives import Cuboid
 from raft_gym.sim.verifier import BulletVerifier
 
 # problems that the default hybrid expert solves (measured), one tabletop and one merged cubby
-SOLVED = [("tabletop", "task_oriented", 1), ("merged_cubby", "task_oriented", 3)]
+SOLVED = [("tabletop", "task_oriented", 2), ("merged_cubby", "task_oriented", 0)]
 
 
 @pytest.fixture(scope="module")

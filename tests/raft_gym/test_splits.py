@@ -460,8 +460,8 @@ def test_unbuilt_recipes_name_their_build_command(tmp_path):
     root = _copy_registry(tmp_path)
     info = defined_splits(root)
     assert set(RECIPES) <= set(info)
-    assert info["mini"] == {"built": True, "version": 1, "definition": "global",
-                            "recipe": {"definition": "global", "version": 1}}
+    assert info["mini"] == {"built": True, "version": 2, "definition": "global",
+                            "recipe": {"definition": "global", "version": 2}}
     for name in ("global_solvable", "hybrid_solvable", "both_solvable", "hybrid_solvable_mini"):
         definition = PAPER_SPLITS[name.removesuffix("_mini")][0]
         assert not info[name]["built"] and info[name]["recipe"]["definition"] == definition
