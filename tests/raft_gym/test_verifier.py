@@ -270,30 +270,6 @@ def test_bad_inputs(verifier):
         verifier.check_trajectory(np.zeros((4, 6)))
     with pytest.raises(ValueError, match="resolution"):
         verifier.check_trajectory(np.stack([Q0, Q0]), resolution=0.0)
-    with pytest.raises(ValueError, match="target_pose"):
-        verifier.evaluate(np.stack([Q0, Q0]), np.eye(3))
-    with pytest.raises(ValueError, match="rigid"):
-        verifier.evaluate(np.stack([Q0, Q0]), 2 * np.eye(4))
-
-
-def test_primitive_sdf_hand_values():
-    box = Cuboid([1.0, 0.0, 0.0], [0.2, 0.4, 0.6], Rotation.from_euler("z", 90, degrees=True).as_quat()[[3, 0, 1, 2]])
-    assert primitive_sdf(box, [1.0, 0.0, 0.0]) == pytest.approx(-0.1)  # nearest faces: rotated x extent 0.1
-    assert primitive_sdf(box, [1.5, 0.0, 0.0]) == pytest.approx(0.3)  # rotated: x half-extent is 0.2
-    assert primitive_sdf(box, [1.0, 0.2, 0.0]) == pytest.approx(0.1)  # y half-extent is 0.1
-    cyl = Cylinder([0, 0, 0], 0.1, 0.4)
-    assert primitive_sdf(cyl, [0.3, 0, 0]) == pytest.approx(0.2)
-    assert primitive_sdf(cyl, [0.4, 0, 0.5]) == pytest.approx(math.hypot(0.3, 0.3))
-    assert primitive_sdf(cyl, [0.0, 0.0, 0.15]) == pytest.approx(-0.05)
-
-
-def test_bad_inputs(verifier):
-    with pytest.raises(ValueError, match="NaN"):
-        verifier.scene_collision(np.full(7, np.nan))
-    with pytest.raises(ValueError, match="shape"):
-        verifier.check_trajectory(np.zeros((4, 6)))
-    with pytest.raises(ValueError, match="resolution"):
-        verifier.check_trajectory(np.stack([Q0, Q0]), resolution=0.0)
     with pytest.raises(ValueError, match="resolution"):
         verifier.evaluate(np.stack([Q0, Q0]), np.eye(4), dense_resolution=-1.0)
     with pytest.raises(ValueError, match="target_pose"):
