@@ -290,8 +290,9 @@ class BulletVerifier:
     def config_flags(self, q, early_exit: bool = False, generator: bool = False) -> ConfigFlags:
         """The rule's verdicts for configurations q (7,) / (N, 7) (:class:`ConfigFlags`).
 
-        With ``early_exit`` the pass stops at the first configuration that violates the rule (with
-        ``generator``: the generator's rule); flags of the configurations after it are then False.
+        With ``early_exit`` the pass stops at a violation of the rule (with ``generator``: the generator's
+        rule), cheapest checks first — limits and spheres over all configurations, then bullet one by one —
+        so only "some configuration violates" is exact; the flags are partial (``all_valid`` uses this).
         """
         self._require_open()
         qs = _as_configs(q)
