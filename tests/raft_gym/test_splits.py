@@ -55,7 +55,7 @@ def test_mini_counts_and_checksum(mini):
     assert order == sorted(order)
     assert len({p.seed for p in mini}) == 60
     info = split_info("mini")
-    assert info["version"] == 1 and info["num_problems"] == 60 and info["expert"]["planner"] == "rrtconnect"
+    assert info["version"] == 2 and info["rule"]["name"] == "mpinets-evaluator" and info["num_problems"] == 60 and info["expert"]["planner"] == "rrtconnect"
     # the checksum: SHA-256 of the stored problem dicts as sorted-key, whitespace-free JSON
     with gzip.open(SPLITS_DIR / "mini.json.gz", "rt") as f:
         stored = json.load(f)
@@ -103,7 +103,7 @@ def test_tampered_split_fails_the_checksum(tmp_path):
     with gzip.open(root / "mini.json.gz", "wt") as f:
         json.dump(data, f)
     with pytest.raises(ValueError, match=r"split 'mini' \(.*\) fails its checksum: sha256 [0-9a-f]{64}, the "
-                                         r"registry .* records [0-9a-f]{64} \(version 1\)"):
+                                         r"registry .* records [0-9a-f]{64} \(version 2\)"):
         load_split("mini", root=root)
 
 
