@@ -17,10 +17,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["HD_MODEL_DIR", "HD_URDF_PATH", "PIECE_TARGETS", "HighDetailModelError", "link_pieces", "require_hd_model"]
+__all__ = ["HD_MODEL_DIR", "PIECE_TARGETS", "HighDetailModelError", "link_pieces", "require_hd_model"]
 
 HD_MODEL_DIR = Path(__file__).parent / "data" / "hd_panda"
-HD_URDF_PATH = HD_MODEL_DIR / "hd_panda.urdf"
 # Pieces per link of MπNets' hd_panda.urdf (spec §6.2): the decomposition's targets.
 PIECE_TARGETS = {"panda_link0": 4, "panda_link1": 2, "panda_link2": 3, "panda_link3": 4, "panda_link4": 4,
                  "panda_link5": 4, "panda_link6": 25, "panda_link7": 11, "panda_hand": 108,
