@@ -259,8 +259,8 @@ class NeurRAFTPlanner:
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu", seed: int = 0, **config_overrides) -> "NeurRAFTPlanner":
-        """Planner around the model of a checkpoint (:func:`agents.train.checkpoint.load_model`)."""
-        from agents.train.checkpoint import load_model
+        """Planner around the model of a checkpoint (:func:`agents.checkpoint.load_model`)."""
+        from agents.checkpoint import load_model
 
         model, _ = load_model(path, device)
         return cls(model, PlannerConfig.from_dict(config_overrides), device, seed)

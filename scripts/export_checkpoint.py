@@ -2,7 +2,7 @@
 
     python scripts/export_checkpoint.py runs/pretrain/cpu_small/last.pt agents/checkpoints/cpu_small.pt
 
-Keeps the model config, the weights (cast to float16 by default: half the bytes; :func:`agents.train.checkpoint.
+Keeps the model config, the weights (cast to float16 by default: half the bytes; :func:`agents.checkpoint.
 load_model` copies them into a float32 model), the step, kind, training / fine-tuning config and metrics; drops
 the optimizer state. Adds an ``export`` entry: the source path and its SHA-256, the weight dtype and the git
 commit of the exporting tree. The output is written atomically and loads with ``weights_only=True``.
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from agents.train.checkpoint import load_checkpoint, load_model, save_checkpoint
+from agents.checkpoint import load_checkpoint, load_model, save_checkpoint
 
 KEEP = ("kind", "model_config", "model", "step", "epoch", "train_config", "metrics", "finetune")
 DTYPES = {"float16": torch.float16, "bfloat16": torch.bfloat16, "float32": torch.float32}

@@ -64,7 +64,7 @@ import torch
 import yaml
 
 from agents.data import BatchSchedule, DemoDataset, derive_seed
-from agents.train.checkpoint import load_checkpoint, load_model, save_checkpoint
+from agents.checkpoint import load_checkpoint, load_model, save_checkpoint
 from agents.train.common import (DictConfig, add_run_arguments, apply_overrides, check_bool, check_choice,
                                  check_device_name, check_float, check_int, check_mapping, check_optimization,
                                  check_paths, fail, file_sha256, learning_rate, param_groups, read_yaml,

@@ -327,7 +327,7 @@ def build_preferences(cfg: PrefsConfig, progress: bool = False) -> dict:
     from tqdm.auto import tqdm
 
     from agents.planner import NeurRAFTPlanner, PlannerConfig
-    from agents.train.checkpoint import load_model
+    from agents.checkpoint import load_model
     from agents.train.common import resolve_device
 
     device = resolve_device(cfg.device)

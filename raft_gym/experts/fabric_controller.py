@@ -27,8 +27,13 @@ Tracking (upstream's schedule, spec §3.2 and quirk 11.9): the target is the fir
 that is farther than ``lookahead`` from the gripper (a waypoint is also passed after ``waypoint_timeout`` s on
 it); on the last waypoint the controller runs until the gripper is within ``goal_tolerance`` m and
 ``orientation_tolerance`` rad of it and the joints have slowed below ``settle_speed`` rad/s, or
-``final_timeout`` s have passed. Every problem of a batch runs at once; finished ones are frozen.
-Deterministic: no random numbers.
+``final_timeout`` s have passed. A problem also ends, not reached, when it stalls before the last waypoint: the
+waypoint nearest the gripper (its progress along the path, a running maximum) has not advanced in
+``stall_timeout`` s (0 turns this off). A stuck arm otherwise runs to ``max_duration`` (30 s of control) while the
+look-ahead target moves on by timeouts; on 72 tuning problems (seeds 300–305, every family and type, never a
+split's or the bench's default ones), ``benchmarks/bench_experts.py --hybrid-only --seed 300 --per-type 6`` with
+and without ``--controller '{"stall_timeout": 0}'``, see docs/RESULTS.md for the figures. Every problem of a batch runs at once; finished
+ones are frozen. Deterministic: no random numbers.
 
 Default gains: tuned on 84 sampled problems (seeds 100–102 and 200–203 of every family and type; never the
 bench's seeds 0–1) for the hybrid expert's solve rate, 61 % → 90 %: stronger and wider repulsion
@@ -119,6 +124,7 @@ class FabricController:
                  limit_margin: float = 0.02, limit_influence: float = 0.15, limit_gain: float = 5.0,
                  damping: float = 2.0, regularization: float = 0.1, posture_gain: float = 1.0,
                  limit_weight: float = 0.1, speed_fraction: float = 0.9,
+                 stall_timeout: float = 2.0,
                  spheres: SphereModel | None = None):
         values = dict(locals())
         for name in ("dt", "lookahead", "waypoint_timeout", "final_timeout", "goal_tolerance",
@@ -129,7 +135,8 @@ class FabricController:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
         for name in ("orientation_weight", "goal_boost", "repulsion_gain", "repulsion_damping", "repulsion_weight",
-                     "limit_margin", "limit_gain", "limit_weight", "damping", "posture_gain", "scene_margin"):
+                     "limit_margin", "limit_gain", "limit_weight", "damping", "posture_gain", "scene_margin",
+                     "stall_timeout"):
             v = values[name]
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -318,7 +325,10 @@ class FabricController:
         history = [q.clone()]
         arange = torch.arange(W, device=device)
         max_steps = int(math.ceil(self.max_duration / self.dt))
-        for _ in range(max_steps):
+        stall_steps = max(1, int(round(self.stall_timeout / self.dt)))
+        progress = torch.zeros(B, dtype=torch.long, device=device)  # farthest waypoint nearest to the gripper
+        checkpoint = progress.clone()
+        for step in range(max_steps):
             if not bool(active.any()):
                 break
             # advance: the first waypoint after the current one farther than the look-ahead radius
@@ -341,6 +351,10 @@ class FabricController:
             done = final & (perr < self.goal_tolerance) & (rerr < self.orientation_tolerance) & \
                 (qd.abs().amax(1) < self.settle_speed)
             done |= final & (final_time >= self.final_timeout)
+            progress = torch.maximum(progress, dist.argmin(1))
+            if step and step % stall_steps == 0 and self.stall_timeout > 0:
+                done |= ~final & (progress <= checkpoint)
+                checkpoint = progress.clone()
             reached |= active & final & (perr < self.goal_tolerance) & (rerr < self.orientation_tolerance)
             active &= ~done
             if not bool(active.any()):

@@ -11,7 +11,7 @@ from pathlib import Path
 import torch
 
 from agents.models.anchor_flow import AnchorFlowModel, FlowModelConfig
-from agents.train.checkpoint import save_checkpoint
+from agents.checkpoint import save_checkpoint
 from raft_gym.robot import JOINT_LIMITS
 
 REPO = Path(__file__).resolve().parents[2]

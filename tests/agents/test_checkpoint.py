@@ -1,4 +1,4 @@
-"""agents.train.checkpoint: round trip through weights_only loading, atomic replacement when a save dies midway,
+"""agents.checkpoint: round trip through weights_only loading, atomic replacement when a save dies midway,
 and a clear ValueError for every kind of unusable file."""
 import os
 import pathlib
@@ -6,7 +6,7 @@ import pathlib
 import pytest
 import torch
 
-from agents.train import checkpoint as ck
+from agents import checkpoint as ck
 
 
 def state(step=3):

@@ -46,7 +46,7 @@ def test_bundled_checkpoints_load_and_the_finetuned_one_names_its_base():
     import hashlib
 
     from agents.demo import BUNDLED_CHECKPOINT, BUNDLED_FINETUNED
-    from agents.train.checkpoint import load_model
+    from agents.checkpoint import load_model
 
     pretrained, ckpt = load_model(BUNDLED_CHECKPOINT)
     finetuned, tuned = load_model(BUNDLED_FINETUNED)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from agents.train.checkpoint import load_checkpoint, load_model
+from agents.checkpoint import load_checkpoint, load_model
 from agents.train.common import file_sha256
 from agents.train.finetune import LOSS_TERMS, METHODS, TAGS, FinetuneConfig, finetune, load_config, main
 from agents.train.prefs import PrefsConfig, build_preferences

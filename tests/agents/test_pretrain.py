@@ -11,7 +11,7 @@ import pytest
 import torch
 import yaml
 
-from agents.train.checkpoint import load_checkpoint, load_model
+from agents.checkpoint import load_checkpoint, load_model
 from agents.train.pretrain import TAGS, PretrainConfig, learning_rate, load_config, main, pretrain
 from helpers import REPO, same_state, scalars, sigkill_mid_run
 from raft_gym.data import DemoRecord, write_shard

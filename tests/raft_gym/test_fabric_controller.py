@@ -136,3 +136,23 @@ def test_float32_and_bad_input(controller):
         FabricController(dt=0)
     with pytest.raises(ValueError, match="self_pairs"):
         FabricController(self_pairs=-1)
+
+
+def test_a_stalled_problem_ends_after_stall_timeout_without_progress():
+    """A 300-waypoint path straight through a wall: the gripper stops at the wall, the look-ahead target keeps
+    moving on by waypoint_timeout, but the nearest waypoint stops advancing, so the problem ends (not reached)
+    stall_timeout after its last progress instead of at max_duration; a free run of the same path is unaffected."""
+    q0 = NEUTRAL[None].clone()
+    start = fk(q0)[0]
+    goal = start.clone()
+    goal[1, 3] += 0.5
+    wp = torch.stack([start + t * (goal - start) for t in torch.linspace(0, 1, 300)])[None]
+    wall = [Cuboid([start[0, 3].item(), start[1, 3].item() + 0.2, start[2, 3].item()], [0.8, 0.05, 0.8])]
+    max_steps = round(8.0 / 0.005)
+    stalled = FabricController(max_duration=8.0, stall_timeout=1.0).track(q0, wp, [wall])
+    endless = FabricController(max_duration=8.0, stall_timeout=0).track(q0, wp, [wall])
+    assert not stalled.reached[0] and not endless.reached[0]
+    assert int(endless.steps[0]) == max_steps and int(stalled.steps[0]) < max_steps / 2
+    assert torch.equal(stalled.paths[0], endless.paths[0][:len(stalled.paths[0])])  # same motion until it stops
+    free = FabricController(stall_timeout=1.0).track(q0, wp, [[]])
+    assert bool(free.reached[0])
