@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(func=_cmd_bench)
 
     from raft_gym.data.generate import BACKENDS, EXPERTS, PROBLEM_TYPES, SCENE_TYPES
-    from raft_gym.experts.global_expert import PLANNERS
+    from raft_gym.experts.ompl_tools import PLANNERS
 
     gen = sub.add_parser("generate", help="expert demos in resumable HDF5 shards (rerun to resume)",
                          description="Sample problems, solve them with the global (or hybrid) expert and write "

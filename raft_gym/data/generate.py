@@ -96,7 +96,7 @@ class GenerateConfig:
         object.__setattr__(self, "out", os.fspath(self.out))
         for name, lo in (("num_demos", 1), ("workers", 1), ("shard_size", 1), ("seed", 0), ("max_attempts", 1)):
             object.__setattr__(self, name, _int(name, getattr(self, name), lo))
-        from raft_gym.experts.global_expert import PLANNERS
+        from raft_gym.experts.ompl_tools import PLANNERS
 
         for name, value, allowed in (("scene", self.scene, (*SCENE_TYPES, "mixed")),
                                      ("problem_type", self.problem_type, (*PROBLEM_TYPES, "mixed")),

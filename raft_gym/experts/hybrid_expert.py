@@ -51,8 +51,8 @@ import numpy as np
 import torch
 
 from raft_gym.experts.fabric_controller import FabricController
-from raft_gym.experts.global_expert import (PybulletExpert, _ompl, _seeded_ompl, _set_bounds, _setup_planner,
-                                            check_positive_numbers, check_seed)
+from raft_gym.experts.global_expert import PybulletExpert
+from raft_gym.experts.ompl_tools import PLANNERS, ompl_modules, seeded_ompl, set_bounds, setup_planner
 from raft_gym.experts.timing import retime
 from raft_gym.geometry.sdf import PreparedScene, prepare_scene, scene_sdf
 from raft_gym.problems import PlanningProblem
@@ -60,10 +60,9 @@ from raft_gym.robot import JOINT_LIMITS, NEUTRAL, fk, link_poses
 from raft_gym.robot.spheres import load_collision_spheres, load_self_collision_spheres
 from raft_gym.scene.primitives import Primitives
 from raft_gym.sim.verifier import orientation_error_deg
+from raft_gym.validate import check_choice, check_int, check_number, check_positive_numbers, check_seed
 
-__all__ = ["HybridExpert", "HybridResult", "GripperChecker", "gripper_spheres", "PLANNERS"]
-
-PLANNERS = ("rrtconnect", "bitstar", "aorrtc")
+__all__ = ["HybridExpert", "HybridResult", "GripperChecker", "gripper_spheres"]
 GRIPPER_LINKS = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
 
 
@@ -174,17 +173,14 @@ class HybridExpert(PybulletExpert):
                  max_jerk: float = 0.15, verify_resolution: float = 0.005, seed: int = 0,
                  controller: FabricController | None = None, dtype: torch.dtype = torch.float64,
                  device: str | torch.device = "cpu"):
-        if planner not in PLANNERS:
-            raise ValueError(f"planner must be one of {PLANNERS}, got {planner!r}")
+        check_choice("planner", planner, PLANNERS)
         check_positive_numbers({"time_limit": time_limit, "position_resolution": position_resolution,
                                 "rotation_resolution": rotation_resolution, "downsample_step": downsample_step,
                                 "max_miss": max_miss, "max_jerk": max_jerk, "verify_resolution": verify_resolution})
-        for name, v in (("margin", margin), ("max_deviation", max_deviation)):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-        for name, v in (("num_task_waypoints", num_task_waypoints), ("num_waypoints", num_waypoints)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 2:
-                raise ValueError(f"{name} must be an int >= 2, got {v!r}")
+        margin, max_deviation = check_number("margin", margin, minimum=0), check_number("max_deviation",
+                                                                                       max_deviation, minimum=0)
+        num_task_waypoints = check_int("num_task_waypoints", num_task_waypoints, 2)
+        num_waypoints = check_int("num_waypoints", num_waypoints, 2)
         b = np.asarray(bounds, dtype=np.float64)
         if b.shape != (3, 2) or not np.isfinite(b).all() or (b[:, 0] >= b[:, 1]).any():
             raise ValueError(f"bounds must be three (low, high) pairs with low < high, got {bounds!r}")
@@ -211,9 +207,9 @@ class HybridExpert(PybulletExpert):
         checker = GripperChecker(obstacles)
         ends = checker.clearance(np.stack([start[:3, 3], goal[:3, 3]]), np.stack([start[:3, :3], goal[:3, :3]]))
         threshold = min(self.margin, float(ends.min())) - 1e-6  # 1 µm: the ends' quaternion round trip
-        with _seeded_ompl(seed) as (ob, og):
+        with seeded_ompl(seed) as (ob, og):
             space = ob.SE3StateSpace()
-            _set_bounds(space, np.minimum(self.bounds[:, 0], np.minimum(start[:3, 3], goal[:3, 3])),
+            set_bounds(space, np.minimum(self.bounds[:, 0], np.minimum(start[:3, 3], goal[:3, 3])),
                         np.maximum(self.bounds[:, 1], np.maximum(start[:3, 3], goal[:3, 3])))
             ss = og.SimpleSetup(space)
             si = ss.getSpaceInformation()
@@ -232,7 +228,7 @@ class HybridExpert(PybulletExpert):
                 rot = state.rotation()
                 rot.w, rot.x, rot.y, rot.z = float(w), float(x), float(y), float(z)
             ss.setStartAndGoalStates(s, g)
-            ptc = _setup_planner(ss, self.planner, self.time_limit)
+            ptc = setup_planner(ss, self.planner, self.time_limit)
             status = ss.solve(ptc).asString()
             if not ss.haveExactSolutionPath():
                 return None, status
@@ -383,7 +379,7 @@ def _thin(path: np.ndarray, step: float) -> np.ndarray:
 
 
 def _motion_validator_class():
-    ob = _ompl()[0]
+    ob = ompl_modules()[0]
 
     class _Validator(ob.MotionValidator):
         def __init__(self, si, expert: HybridExpert, checker: GripperChecker, threshold: float):

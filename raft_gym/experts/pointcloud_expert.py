@@ -51,17 +51,17 @@ pybullet scoring, shared 2-core CPU): 47 plans found, 41 successes (68 %: tablet
 """
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
 import torch
 
-from raft_gym.experts.global_expert import (ExpertResult, GlobalExpert, _densify, _interpolate, _segments_around,
-                                            check_configs, check_seed, ik_goal)
+from raft_gym.experts.config_checker import check_configs, densify_path, interpolate_motion, segments_around
+from raft_gym.experts.global_expert import ExpertResult, GlobalExpert, ik_goal
 from raft_gym.geometry.reconstruct import PointCloudGeometry, configuration_clearance
 from raft_gym.robot.spheres import load_collision_spheres, load_self_collision_spheres
 from raft_gym.scene.primitives import quat_to_rotation
+from raft_gym.validate import check_number, check_positive, check_seed
 
 __all__ = ["PointCloudChecker", "PointCloudExpert", "ENDPOINT_SLACK"]
 
@@ -69,16 +69,11 @@ ENDPOINT_SLACK = 1e-4  # m
 
 
 def _check_settings(threshold, endpoint_tolerance, endpoint_radius, self_margin, resolution) -> None:
-    for name, value in (("threshold", threshold), ("endpoint_tolerance", endpoint_tolerance),
-                        ("endpoint_radius", endpoint_radius), ("self_margin", self_margin),
-                        ("resolution", resolution)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if endpoint_tolerance < 0:
-        raise ValueError(f"endpoint_tolerance must be >= 0 (m), got {endpoint_tolerance!r}")
+    for name, value in (("threshold", threshold), ("self_margin", self_margin)):
+        check_number(name, value)
+    check_number("endpoint_tolerance", endpoint_tolerance, minimum=0)
     for name, value in (("endpoint_radius", endpoint_radius), ("resolution", resolution)):
-        if value <= 0:
-            raise ValueError(f"{name} must be a positive number of radians, got {value!r}")
+        check_positive(name, value)
 
 
 class PointCloudChecker:
@@ -177,7 +172,7 @@ class PointCloudChecker:
         t = time.perf_counter()
         self._counts["calls"] += 1
         try:
-            full = _densify(check_configs(path), self.resolution)
+            full = densify_path(check_configs(path), self.resolution)
             first = 0 if include_start else 1
             if len(full) <= first:
                 return True
@@ -186,10 +181,10 @@ class PointCloudChecker:
                 return False
             if not near.any():
                 return True
-            ends = _segments_around(near, first, len(full))
+            ends = segments_around(near, first, len(full))
             if len(ends) == 0:
                 return True
-            fine = np.concatenate([_interpolate(full[k - 1], full[k], self.band_resolution) for k in ends])
+            fine = np.concatenate([interpolate_motion(full[k - 1], full[k], self.band_resolution) for k in ends])
             return bool(self._check(fine, early_exit=True)[0].all())
         finally:
             self._time += time.perf_counter() - t

@@ -8,7 +8,9 @@ import pytest
 import torch
 
 from raft_gym.experts import ConfigChecker, GlobalExpert
-from raft_gym.experts.global_expert import BatchedMotionValidator, _ompl, _SphereSets
+from raft_gym.experts.config_checker import SceneAndSelfSpheres
+from raft_gym.experts.global_expert import BatchedMotionValidator
+from raft_gym.experts.ompl_tools import ompl_modules
 from raft_gym.geometry.clearance import config_clearance
 from raft_gym.geometry.sdf import prepare_scene
 from raft_gym.problems import sample_problem
@@ -153,7 +155,7 @@ def test_checker_against_pybullet(problems):
 def test_joint_sphere_pass_matches_clearance_and_self_distance(problems, dtype):
     problem = problems[("dresser", "neutral_start", 1)]
     prims = problem.primitives(dtype)
-    sets = _SphereSets(prepare_scene(prims, dtype), dtype, torch.device("cpu"))
+    sets = SceneAndSelfSpheres(prepare_scene(prims, dtype), dtype, torch.device("cpu"))
     lim = JOINT_LIMITS
     q = (lim[:, 0] + (lim[:, 1] - lim[:, 0]) * torch.rand(200, 7, generator=torch.Generator().manual_seed(0),
                                                           dtype=torch.float64)).to(dtype)
@@ -176,7 +178,7 @@ def test_path_valid_and_batched_motion_validator(problems):
         assert checker.path_valid(np.stack([hit, hit]), include_start=False) is False  # the end is checked
         assert not checker.path_valid(np.stack([hit, problem.q_start]), include_start=True)
         # the motion validator checks a whole segment in one batched call
-        ob, og, _ = _ompl()
+        ob, og, _ = ompl_modules()
         space = ob.RealVectorStateSpace(7)
         bounds = ob.RealVectorBounds(7)
         bounds.setLow(-4.0)
