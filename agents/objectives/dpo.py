@@ -2,7 +2,7 @@
 
 For a context c with winner A^w and loser A^l (radians), and M Monte Carlo draws (t_m, x_0^m):
 
-    ℓ_f(A; t, x_0)  = per-sample L_FM of model f on the interior anchors     (FlowMatchingLoss.per_sample_losses)
+    ℓ_f(A; t, x_0)  = per-sample L_FM of model f on the interior anchors     (objectives.common.surrogate_nll)
     r_f(A)          = −(1/M) Σ_m ℓ_f(A; t_m, x_0^m)                           implicit reward, f ∈ {θ, ref}
     m               = (r_θ^w − r_θ^l) − (r_ref^w − r_ref^l)                   reward margin
     L_DPO           = −E log σ(β m)
@@ -32,7 +32,6 @@ mode of plain Flow-DPO (reference rl-finetuning §1.1, §4.10). A sustained rise
 """
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import torch
@@ -41,15 +40,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from agents.flow import check_anchors, gaussian_noise, sample_flow_time
-from agents.objectives.flow_matching import FlowMatchingLoss
-from agents.objectives.rwr import check_float, check_positive_int, read_inputs
+from agents.flow import TIME_DISTRIBUTIONS, check_anchors
+from agents.objectives.common import (check_points, flow_matching_terms, frozen_copy, read_inputs, shared_draws,
+                                      surrogate_nll)
 from raft_gym.robot import normalize_joints
-
-
-def frozen_copy(model: torch.nn.Module) -> torch.nn.Module:
-    """A deep copy of ``model`` with every parameter's ``requires_grad`` False, in eval mode."""
-    return copy.deepcopy(model).requires_grad_(False).eval()
+from raft_gym.validate import check_choice, check_int, check_number
 
 
 def _check_pair_anchors(x: torch.Tensor, name: str) -> None:
@@ -87,26 +82,18 @@ class DPOLoss(LossModule):
                  time_distribution: str = "uniform", use_kin: bool = False, kin_weight: float = 1.0, *,
                  seed: int = 0, generator: torch.Generator | None = None):
         super().__init__()
-        self.register_coeff_buffer("beta", check_float("beta", beta))
-        self.num_mc = check_positive_int("num_mc", num_mc)
-        gen = generator if generator is not None else torch.Generator().manual_seed(seed)
-        self.fm = FlowMatchingLoss(model, use_kin=use_kin, kin_weight=kin_weight, eps=eps,
-                                   time_distribution=time_distribution, generator=gen)
-        self.fm_reference = FlowMatchingLoss(frozen_copy(model), use_kin=False, eps=eps,
-                                             time_distribution=time_distribution, generator=gen)
-
-    @property
-    def policy(self) -> torch.nn.Module:
-        return self.fm.model
-
-    @property
-    def reference(self) -> torch.nn.Module:
-        return self.fm_reference.model
-
-    @property
-    def generator(self) -> torch.Generator:
-        """The one generator of every draw (expert term and pair draws); checkpoint its state for exact resume."""
-        return self.fm.generator
+        self.register_coeff_buffer("beta", check_number("beta", beta, 0))
+        self.register_coeff_buffer("kin_weight", check_number("kin_weight", kin_weight, 0))
+        self.num_mc = check_int("num_mc", num_mc, 1)
+        if not (isinstance(eps, (int, float)) and 0 < eps < 1):
+            raise ValueError(f"eps must be in (0, 1), got {eps!r}")
+        self.eps = float(eps)
+        self.time_distribution = check_choice("time_distribution", time_distribution, TIME_DISTRIBUTIONS)
+        self.use_kin = bool(use_kin)
+        self.policy = model
+        self.reference = frozen_copy(model)
+        #: the one generator of every draw (expert term first, then the pair draws); its state resumes a run exactly
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
 
     @property
     def in_keys(self):
@@ -121,20 +108,16 @@ class DPOLoss(LossModule):
         self.reference.eval()
         return self
 
-    def _pair_losses(self, fm: FlowMatchingLoss, points: torch.Tensor, x1: torch.Tensor, x0: torch.Tensor,
+    def _pair_losses(self, model: torch.nn.Module, points: torch.Tensor, x1: torch.Tensor, x0: torch.Tensor,
                      t: torch.Tensor) -> torch.Tensor:
-        """(2, B) ℓ of winner (row 0) and loser (row 1) averaged over the M draws; x1 (2, B, N, 7), x0 (M, B, N, 7)."""
+        """(2, B) ℓ of winner (row 0) and loser (row 1) averaged over the M draws; x1 (2, B, N, 7), x0 (M, B, N, 7)
+        and t (M, B) shared by the winner and the loser of a pair."""
         m, batch, n = x0.shape[:3]
-        feature = fm.model.encode(points)
-        interior = torch.ones(n, dtype=torch.bool, device=x1.device)
-        interior[[0, -1]] = False
-        losses = fm.per_sample_losses(
-            x1=x1.expand(m, 2, batch, n, 7).reshape(-1, n, 7),
-            x0=x0[:, None].expand(m, 2, batch, n, 7).reshape(-1, n, 7),
-            t=t[:, None].expand(m, 2, batch).reshape(-1),
-            feature=feature.expand(m * 2, *feature.shape).reshape(-1, feature.shape[-1]),
-            anchor_mask=interior)
-        return losses.reshape(m, 2, batch).mean(0)
+        feature = model.encode(points)
+        losses = surrogate_nll(model, feature.expand(2, *feature.shape).reshape(2 * batch, -1),
+                               x1.reshape(2 * batch, n, 7), x0[:, None].expand(m, 2, batch, n, 7).reshape(m, -1, n, 7),
+                               t[:, None].expand(m, 2, batch).reshape(m, -1), self.eps)
+        return losses.reshape(2, batch)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         points, winner, loser, expert = read_inputs(tensordict, self.in_keys)
@@ -145,20 +128,22 @@ class DPOLoss(LossModule):
         batch, n = winner.shape[:2]
         if not isinstance(expert, torch.Tensor) or expert.ndim != 3 or expert.shape[0] != batch:
             raise ValueError(f"expert anchors must be (B={batch}, N, 7), got {getattr(expert, 'shape', expert)}")
-        expert_out = self.fm(TensorDict({"points": points, "anchors": expert}, batch_size=[batch]))
+        check_anchors(expert, "anchors")
+        check_points(points, batch)
+        expert_out = flow_matching_terms(self.policy, self.policy.encode(points), normalize_joints(expert),
+                                         self.generator, eps=self.eps, time_distribution=self.time_distribution,
+                                         use_kin=self.use_kin, kin_weight=self.kin_weight)
 
         x1 = normalize_joints(torch.stack([winner, loser]))
-        dtype, device = x1.dtype, x1.device
-        x0 = gaussian_noise((self.num_mc * batch, n, 7), self.generator, device, dtype).reshape(-1, batch, n, 7)
-        t = sample_flow_time(self.num_mc * batch, self.generator, self.fm.time_distribution, device=device,
-                             dtype=dtype).reshape(-1, batch)
-        policy_loss = self._pair_losses(self.fm, points, x1, x0, t)
+        x0, t = shared_draws(self.generator, self.num_mc, batch, n, self.time_distribution, x1.device, x1.dtype)
+        policy_loss = self._pair_losses(self.policy, points, x1, x0, t)
         with torch.no_grad():
-            ref_loss = self._pair_losses(self.fm_reference, points, x1, x0, t)
+            ref_loss = self._pair_losses(self.reference, points, x1, x0, t)
         # r = −ℓ, so m = (r_θ^w − r_θ^l) − (r_ref^w − r_ref^l) = (ℓ_θ^l − ℓ_θ^w) − (ℓ_ref^l − ℓ_ref^w)
         margin = (policy_loss[1] - policy_loss[0]) - (ref_loss[1] - ref_loss[0])
         loss_dpo = -F.logsigmoid(self.beta * margin).mean()
         delta = (policy_loss - ref_loss).detach()
+        dtype = x1.dtype
         return TensorDict({
             "loss_dpo": loss_dpo,
             "loss_fm": expert_out["loss_fm"],

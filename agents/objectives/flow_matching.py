@@ -15,7 +15,6 @@ chosen to match L_KIN's form. λ = ``kin_weight`` (paper: 1).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -23,9 +22,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from agents.flow import (TIME_DISTRIBUTIONS, check_anchors, gaussian_noise, noisy_anchors, pin_endpoints,
-                         sample_flow_time, velocity)
-from raft_gym.robot import JOINT_LIMITS, jacobian, normalize_joints, unnormalize_joints
+from agents.flow import TIME_DISTRIBUTIONS, check_anchors
+from agents.objectives.common import (anchor_mean, check_points, flow_matching_terms, kinematic_errors, read_inputs,
+                                      velocity_errors)
+from raft_gym.robot import normalize_joints
+from raft_gym.validate import check_choice, check_number
 
 
 class FlowMatchingLoss(LossModule):
@@ -38,7 +39,7 @@ class FlowMatchingLoss(LossModule):
     loop checkpoints for an exact resume) and returns, with batch_size []:
     ``loss_fm``, ``loss_kin`` (= λ·kin; a zero tensor when ``use_kin`` is False, no Jacobian evaluated), and the
     detached diagnostics ``fm``, ``kin`` (unweighted), ``anchor_error`` (N,) = E_b ||e_i||² per anchor (its mean is
-    ``fm``) and ``t_mean`` (mean interior time).
+    ``fm``) and ``t_mean`` (mean interior time). The maths is :func:`agents.objectives.common.flow_matching_terms`.
     """
 
     @dataclass
@@ -54,15 +55,12 @@ class FlowMatchingLoss(LossModule):
     def __init__(self, model: torch.nn.Module, use_kin: bool = True, kin_weight: float = 1.0, eps: float = 0.05,
                  time_distribution: str = "uniform", *, seed: int = 0, generator: torch.Generator | None = None):
         super().__init__()
-        if time_distribution not in TIME_DISTRIBUTIONS:
-            raise ValueError(f"time_distribution must be one of {TIME_DISTRIBUTIONS}, got {time_distribution!r}")
+        check_choice("time_distribution", time_distribution, TIME_DISTRIBUTIONS)
         if not (isinstance(eps, (int, float)) and 0 < eps < 1):
             raise ValueError(f"eps must be in (0, 1), got {eps!r}")
-        if not (isinstance(kin_weight, (int, float)) and math.isfinite(kin_weight) and kin_weight >= 0):
-            raise ValueError(f"kin_weight must be a finite float >= 0, got {kin_weight!r}")
         self.model = model
         self.use_kin = bool(use_kin)
-        self.register_coeff_buffer("kin_weight", float(kin_weight))
+        self.register_coeff_buffer("kin_weight", check_number("kin_weight", kin_weight, 0))
         self.eps = float(eps)
         self.time_distribution = time_distribution
         self.set_generator(generator if generator is not None else torch.Generator().manual_seed(seed))
@@ -84,27 +82,11 @@ class FlowMatchingLoss(LossModule):
             raise ValueError(f"generator must be a torch.Generator, got {type(generator).__name__}")
         self._generator = generator
 
-    def _squared_errors(self, feature: torch.Tensor, x1: torch.Tensor, x0: torch.Tensor, t_interior: torch.Tensor,
-                        with_kin: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Per-anchor ||e_i||² (B, N) and, if ``with_kin``, ||J(a_i) D e_i||² (B, N)."""
-        x_t, t = noisy_anchors(x1, x0, t_interior)
-        u_hat = velocity(self.model(x_t, t, feature), x_t, t, self.eps)
-        zero = torch.zeros_like(x1[:, 0])
-        e = u_hat - pin_endpoints(x1 - x0, zero, zero)
-        fm = e.square().sum(-1)
-        if not with_kin:
-            return fm, None
-        lim = JOINT_LIMITS.to(dtype=x1.dtype, device=x1.device)
-        e_rad = e * (lim[:, 1] - lim[:, 0]) / 2
-        j = jacobian(unnormalize_joints(x1))
-        kin = (j @ e_rad[..., None]).squeeze(-1).square().sum(-1)
-        return fm, kin
-
     def _feature(self, feature: torch.Tensor | None, points: torch.Tensor | None, batch: int) -> torch.Tensor:
         if (feature is None) == (points is None):
             raise ValueError("pass exactly one of feature (B, F) or points (B, P, 4)")
         if points is not None:
-            _check_points(points, batch)
+            check_points(points, batch)
             return self.model.encode(points)
         if not isinstance(feature, torch.Tensor) or feature.ndim != 2 or feature.shape[0] != batch:
             raise ValueError(f"feature must be (B={batch}, F), got {getattr(feature, 'shape', type(feature))}")
@@ -116,10 +98,10 @@ class FlowMatchingLoss(LossModule):
         """(B,) per-sample loss Σ_i m_i ||e_i||² / Σ_i m_i on the selected anchors (keyword-only arguments).
 
         x1 (B, N, 7) normalised clean anchors (its endpoints are the clean q_s / q_g), x0 (B, N, 7) noise and t (B,)
-        interior times are given so several evaluations (e.g. DPO's policy / reference × winner / loser) can share
-        them. Conditioning: ``feature`` (B, F) or ``points`` (B, P, 4). ``anchor_mask`` (N,) or (B, N) bool selects
-        anchors (None: all N; interior only: mask[1:-1] = True). ``kin=True`` adds λ·(the same mean of
-        ||J D e_i||²) when the loss was built with ``use_kin``. Differentiable with respect to the model.
+        interior times are given so several evaluations can share them. Conditioning: ``feature`` (B, F) or
+        ``points`` (B, P, 4). ``anchor_mask`` (N,) or (B, N) bool selects anchors (None: all N; interior only:
+        mask[1:-1] = True). ``kin=True`` adds λ·(the same mean of ||J D e_i||²) when the loss was built with
+        ``use_kin``. Differentiable with respect to the model.
         """
         check_anchors(x1, "x1")
         batch, n = x1.shape[:2]
@@ -134,40 +116,17 @@ class FlowMatchingLoss(LossModule):
                 raise ValueError("anchor_mask selects no anchor for some sample")
             weight = anchor_mask.to(dtype=x1.dtype, device=x1.device)
         weight = weight.expand(batch, n)
-        fm, kn = self._squared_errors(feat, x1, x0, t, kin and self.use_kin)
-        out = (fm * weight).sum(-1) / weight.sum(-1)
-        if kn is not None:
-            out = out + self.kin_weight * (kn * weight).sum(-1) / weight.sum(-1)
+        errors = velocity_errors(self.model, feat, x1, x0, t, self.eps)
+        out = anchor_mean(errors.square().sum(-1), weight)
+        if kin and self.use_kin:
+            out = out + self.kin_weight * (kinematic_errors(errors, x1) * weight).sum(-1) / weight.sum(-1)
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        points, anchors = (tensordict.get(k, None) for k in (self.tensor_keys.points, self.tensor_keys.anchors))
-        for key, value in zip(self.in_keys, (points, anchors)):
-            if value is None:
-                raise KeyError(f"input tensordict has no {key!r} entry (see set_keys)")
+        points, anchors = read_inputs(tensordict, self.in_keys)
         check_anchors(anchors, "anchors")
-        batch = anchors.shape[0]
-        _check_points(points, batch)
-        x1 = normalize_joints(anchors)
-        x0 = gaussian_noise(x1.shape, self._generator, x1.device, x1.dtype)
-        t = sample_flow_time(batch, self._generator, self.time_distribution, device=x1.device, dtype=x1.dtype)
-        fm, kn = self._squared_errors(self.model.encode(points), x1, x0, t, self.use_kin)
-        loss_fm = fm.mean()
-        kin = kn.mean() if kn is not None else torch.zeros((), dtype=x1.dtype, device=x1.device)
-        return TensorDict({
-            "loss_fm": loss_fm,
-            "loss_kin": self.kin_weight * kin if kn is not None else kin,
-            "fm": loss_fm.detach(),
-            "kin": kin.detach(),
-            "anchor_error": fm.detach().mean(0),
-            "t_mean": t.mean().detach(),
-        }, batch_size=[])
-
-
-def _check_points(points: torch.Tensor, batch: int) -> None:
-    if not isinstance(points, torch.Tensor) or not points.is_floating_point():
-        raise ValueError("points must be a floating torch.Tensor of shape (B, P, 4)")
-    if points.ndim != 3 or points.shape[-1] != 4 or points.shape[0] != batch:
-        raise ValueError(f"points must have shape (B={batch}, P, 4), got {tuple(points.shape)}")
-    if not torch.isfinite(points).all():
-        raise ValueError("points contains NaN or inf")
+        check_points(points, anchors.shape[0])
+        out = flow_matching_terms(self.model, self.model.encode(points), normalize_joints(anchors), self._generator,
+                                  eps=self.eps, time_distribution=self.time_distribution, use_kin=self.use_kin,
+                                  kin_weight=self.kin_weight)
+        return TensorDict(out, batch_size=[])

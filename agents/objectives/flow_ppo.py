@@ -34,10 +34,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from agents.objectives.dpo import frozen_copy
+from agents.objectives.common import check_rewards, frozen_copy, group_advantages, read_inputs
 from agents.objectives.flow_chain import (check_chain, check_sigma, gaussian_kl, gaussian_log_prob,
                                           num_stochastic_dims, sample_noisy_chain, step_means)
-from agents.objectives.rwr import check_float, check_rewards, group_advantages, read_inputs
+from raft_gym.validate import check_choice, check_number, check_positive
 
 LOG_PROB_REDUCTIONS = ("mean", "sum")
 
@@ -85,14 +85,12 @@ class FlowPPOLoss(LossModule):
         if not any(s > 0 for s in self.sigma):
             raise ValueError(f"at least one step needs sigma > 0 for a policy gradient, got {sigma!r}")
         self.num_steps = num_steps
-        self.clip_epsilon = check_float("clip_epsilon", clip_epsilon, low_open=True)
-        self.register_coeff_buffer("kl_coef", check_float("kl_coef", kl_coef))
-        if log_prob_reduction not in LOG_PROB_REDUCTIONS:
-            raise ValueError(f"log_prob_reduction must be one of {LOG_PROB_REDUCTIONS}, got {log_prob_reduction!r}")
-        self.log_prob_reduction = log_prob_reduction
-        self.advantage_clip = check_float("advantage_clip", advantage_clip, low_open=True)
-        self.std_eps = check_float("std_eps", std_eps, low_open=True)
-        self.eps = check_float("eps", eps, low_open=True)
+        self.clip_epsilon = check_positive("clip_epsilon", clip_epsilon)
+        self.register_coeff_buffer("kl_coef", check_number("kl_coef", kl_coef, 0))
+        self.log_prob_reduction = check_choice("log_prob_reduction", log_prob_reduction, LOG_PROB_REDUCTIONS)
+        self.advantage_clip = check_positive("advantage_clip", advantage_clip)
+        self.std_eps = check_positive("std_eps", std_eps)
+        self.eps = check_positive("eps", eps)
         self.policy = model
         self.reference = frozen_copy(model) if kl_coef > 0 else None
 

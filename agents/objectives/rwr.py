@@ -8,10 +8,11 @@ For samples A_b of the policy itself, grouped by problem (G samples of the same 
     w_b   = w̃_b / mean_g w̃                                      self-normalised: weights average 1 in every group
     L_RWR = (1/B) Σ_b w_b ℓ_θ(A_b; c_b)                         weights detached
 
-ℓ_θ is the per-sample flow-matching loss of agents.objectives.flow_matching on the interior anchors (the pinned
-endpoints are the sample's conditioning q_s / q_g, not drawn by the flow, so they carry no reward signal), averaged
-over ``num_mc`` draws of (t, x_0) — the surrogate NLL (reference rl-finetuning §1.6). No log-probability is needed,
-so the samples may come from any sampler (e.g. the deterministic Euler sampler of agents.flow).
+ℓ_θ is the flow-matching likelihood surrogate of agents.objectives.common (the per-sample error on the interior
+anchors, averaged over ``num_mc`` draws of (t, x_0); the pinned endpoints are the sample's conditioning q_s / q_g,
+not drawn by the flow, so they carry no reward signal): the surrogate NLL (reference rl-finetuning §1.6). No
+log-probability is needed, so the samples may come from any sampler (e.g. the deterministic Euler sampler of
+agents.flow).
 
 Choices where the references are silent: the per-group normalisation of the weights (w̃ alone, as in DPPO, makes
 the loss scale follow exp(β z)); δ = 0.01 (metres for the clearance reward: the paper's preference margin, so that
@@ -19,7 +20,6 @@ groups whose spread is far below 1 cm get small advantages); β = 1 and w_max = 
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -27,62 +27,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from agents.flow import check_anchors, gaussian_noise, sample_flow_time
-from agents.objectives.flow_matching import FlowMatchingLoss
+from agents.flow import TIME_DISTRIBUTIONS, check_anchors
+from agents.objectives.common import (check_rewards, group_advantages, group_mean, read_inputs, shared_draws,
+                                      surrogate_nll)
 from raft_gym.robot import normalize_joints
-
-
-def check_float(name: str, value, low: float = 0, low_open: bool = False) -> float:
-    """``value`` as a float; ValueError unless it is a finite number (not a bool) ≥ ``low`` (> when ``low_open``)."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or value < low or (low_open and value == low):
-        raise ValueError(f"{name} must be a finite float {'>' if low_open else '>='} {low}, got {value!r}")
-    return float(value)
-
-
-def check_positive_int(name: str, value) -> int:
-    """``value`` itself; ValueError unless it is an int ≥ 1 (not a bool)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
-    return value
-
-
-def read_inputs(tensordict: TensorDictBase, keys: list) -> list:
-    """The entries ``keys`` of ``tensordict``, in order; KeyError naming the first one missing."""
-    values = [tensordict.get(k, None) for k in keys]
-    for key, value in zip(keys, values):
-        if value is None:
-            raise KeyError(f"input tensordict has no {key!r} entry (see set_keys)")
-    return values
-
-
-def check_rewards(reward: torch.Tensor, group: torch.Tensor, batch: int | None = None) -> None:
-    """reward: finite floating (B,); group: integer (B,) problem ids."""
-    if not isinstance(reward, torch.Tensor) or not reward.is_floating_point() or reward.ndim != 1:
-        raise ValueError(f"reward must be a floating tensor of shape (B,), got {getattr(reward, 'shape', reward)}")
-    if batch is not None and reward.shape[0] != batch:
-        raise ValueError(f"reward must have shape ({batch},), got {tuple(reward.shape)}")
-    if not torch.isfinite(reward).all():
-        raise ValueError("reward contains NaN or inf")
-    if (not isinstance(group, torch.Tensor) or group.dtype.is_floating_point or group.dtype == torch.bool
-            or group.is_complex() or group.shape != reward.shape):
-        raise ValueError(f"group must be an integer tensor of shape {tuple(reward.shape)}, "
-                         f"got {getattr(group, 'dtype', type(group))} {tuple(getattr(group, 'shape', ()))}")
-
-
-def group_mean(values: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
-    """(B,) mean of ``values`` (B,) over the members of each sample's group."""
-    _, inverse, counts = torch.unique(group, return_inverse=True, return_counts=True)
-    sums = values.new_zeros(counts.numel()).index_add_(0, inverse, values)
-    return (sums / counts.to(values.dtype))[inverse]
-
-
-def group_advantages(reward: torch.Tensor, group: torch.Tensor, std_eps: float = 1e-2) -> torch.Tensor:
-    """A_b = (r_b − mean_g r) / (std_g r + δ) (B,), population std within each group; singleton groups get 0."""
-    check_rewards(reward, group)
-    check_float("std_eps", std_eps, low_open=True)
-    centred = reward - group_mean(reward, group)
-    return centred / (group_mean(centred.square(), group).sqrt() + std_eps)
+from raft_gym.validate import check_choice, check_int, check_number, check_positive
 
 
 def rwr_weights(reward: torch.Tensor, group: torch.Tensor, beta: float | torch.Tensor, weight_clip: float = 100.0,
@@ -124,23 +73,17 @@ class RWRLoss(LossModule):
                  normalize_weights: bool = True, num_mc: int = 1, eps: float = 0.05,
                  time_distribution: str = "uniform", *, seed: int = 0, generator: torch.Generator | None = None):
         super().__init__()
-        self.register_coeff_buffer("beta", check_float("beta", beta))
-        self.weight_clip = check_float("weight_clip", weight_clip, low_open=True)
+        self.register_coeff_buffer("beta", check_number("beta", beta, 0))
+        self.weight_clip = check_positive("weight_clip", weight_clip)
         if self.weight_clip < 1:
             raise ValueError(f"weight_clip must be >= 1 (exp(0) = 1 weighs an average sample), got {weight_clip}")
-        self.std_eps = check_float("std_eps", std_eps, low_open=True)
+        self.std_eps = check_positive("std_eps", std_eps)
         self.normalize_weights = bool(normalize_weights)
-        self.num_mc = check_positive_int("num_mc", num_mc)
-        gen = generator if generator is not None else torch.Generator().manual_seed(seed)
-        self.fm = FlowMatchingLoss(model, use_kin=False, eps=eps, time_distribution=time_distribution, generator=gen)
-
-    @property
-    def policy(self) -> torch.nn.Module:
-        return self.fm.model
-
-    @property
-    def generator(self) -> torch.Generator:
-        return self.fm.generator
+        self.num_mc = check_int("num_mc", num_mc, 1)
+        self.eps = check_positive("eps", eps)
+        self.time_distribution = check_choice("time_distribution", time_distribution, TIME_DISTRIBUTIONS)
+        self.policy = model
+        self.generator = generator if generator is not None else torch.Generator().manual_seed(seed)
 
     @property
     def in_keys(self):
@@ -160,14 +103,8 @@ class RWRLoss(LossModule):
         z = group_advantages(reward.detach().to(anchors.dtype), group, self.std_eps)
         w = _weights(z, group, self.beta, self.weight_clip, self.normalize_weights)
         x1 = normalize_joints(anchors)
-        m = self.num_mc
-        x0 = gaussian_noise((m * batch, n, 7), self.generator, x1.device, x1.dtype)
-        t = sample_flow_time(m * batch, self.generator, self.fm.time_distribution, device=x1.device, dtype=x1.dtype)
-        interior = torch.ones(n, dtype=torch.bool, device=x1.device)
-        interior[[0, -1]] = False
-        feature = self.policy.encode(points)
-        losses = self.fm.per_sample_losses(x1=x1.repeat(m, 1, 1), x0=x0, t=t, feature=feature.repeat(m, 1),
-                                           anchor_mask=interior).reshape(m, batch).mean(0)
+        x0, t = shared_draws(self.generator, self.num_mc, batch, n, self.time_distribution, x1.device, x1.dtype)
+        losses = surrogate_nll(self.policy, self.policy.encode(points), x1, x0, t, self.eps)
         return TensorDict({
             "loss_rwr": (w * losses).mean(),
             "fm": losses.detach().mean(),

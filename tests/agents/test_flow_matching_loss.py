@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import LossModule
 
-import agents.objectives.flow_matching as fm_module
+import agents.objectives.common as objectives_common
 from agents.objectives import FlowMatchingLoss
 from raft_gym.robot import JOINT_LIMITS, fk
 
@@ -188,7 +188,7 @@ def test_use_kin_off_skips_the_jacobian(monkeypatch):
     def no_jacobian(q):
         raise AssertionError("jacobian evaluated with use_kin=False")
 
-    monkeypatch.setattr(fm_module, "jacobian", no_jacobian)
+    monkeypatch.setattr(objectives_common, "jacobian", no_jacobian)
     off = FlowMatchingLoss(model, use_kin=False, seed=1)(td)
     assert torch.equal(off["loss_kin"], torch.zeros((), dtype=F64)) and not off["loss_kin"].requires_grad
     assert torch.equal(off["kin"], torch.zeros((), dtype=F64))

@@ -8,7 +8,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from agents.objectives.rwr import RWRLoss, group_advantages, group_mean, rwr_weights
+from agents.objectives.common import group_advantages, group_mean
+from agents.objectives.rwr import RWRLoss, rwr_weights
 from helpers import TinyFlowNet, hand_fm, labelled_points, objective_config, random_q
 from raft_gym.robot import normalize_joints
 
