@@ -30,13 +30,16 @@ it); on the last waypoint the controller runs until the gripper is within ``goal
 ``final_timeout`` s have passed. A problem also ends, not reached, when it stalls before the last waypoint: the
 waypoint nearest the gripper (its progress along the path, a running maximum) has not advanced in
 ``stall_timeout`` s (0 turns this off). A stuck arm otherwise runs to ``max_duration`` (30 s of control) while the
-look-ahead target moves on by timeouts; on 72 tuning problems (seeds 300–305, every family and type, never a
-split's or the bench's default ones), ``benchmarks/bench_experts.py --hybrid-only --seed 300 --per-type 6`` with
-and without ``--controller '{"stall_timeout": 0}'``, see docs/RESULTS.md for the figures. Every problem of a batch runs at once; finished
+look-ahead target moves on by timeouts. Measured with ``benchmarks/bench_experts.py --hybrid-only --seed 300
+--per-type 6`` (72 tuning problems, never a split's; commit d56564c, the shared 2-core dev machine, two runs at
+once): 35 solved in 148 s of expert wall time with the stall rule, 36 in 309 s with ``--controller
+'{"stall_timeout": 0}'`` (the one lost is a cubby problem; tabletop 81 → 15 s, cubby 110 → 24 s, dresser 97 → 87 s,
+whose time is mostly task-space planning). Every problem of a batch runs at once; finished
 ones are frozen. Deterministic: no random numbers.
 
 Default gains: tuned on 84 sampled problems (seeds 100–102 and 200–203 of every family and type; never the
-bench's seeds 0–1) for the hybrid expert's solve rate, 61 % → 90 %: stronger and wider repulsion
+bench's seeds 0–1) for the hybrid expert's solve rate under the validity rule of that time (one low-detail
+bullet Franka, our own sphere fit), 61 % → 90 %; under MπNets' rule they solve 35 of the 72 problems above: stronger and wider repulsion
 (k_rep 2 → 10, ℓ 0.01 → 0.02, w_rep 0.01 → 0.05, d_inf 0.05 → 0.1), a 2 cm scene margin (pybullet contacts
 at positive sphere clearance were the commonest failure) and a 5× stronger posture / damping term λ (stalls at
 joint limits were the next). docs/RESULTS.md has the sweep.
