@@ -52,15 +52,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _png(records: list[dict], problems, path: Path) -> dict:
     """Render the first agent's first success (else its first problem); returns that record."""
-    from raft_gym.envs import common
+    from raft_gym import engine
     from raft_gym.sim.render import save_png
 
     first_agent = records[0]["agent"]
     mine = [r for r in records if r["agent"] == first_agent]
     record = next((r for r in mine if r["success"]), mine[0])
-    verifier = common.SceneVerifier()
+    verifier = engine.SceneVerifier()
     try:
-        image = common.render_image(verifier, problems[record["problem_index"]], record["arrays"]["trajectory"])
+        image = engine.render_image(verifier, problems[record["problem_index"]], record["arrays"]["trajectory"])
     finally:
         verifier.close()
     save_png(image, path)

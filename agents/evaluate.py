@@ -26,14 +26,14 @@ around and the padding dropped); ``agent.plan(obs)`` when the agent has it (else
 ``env.step``. Every agent sees the same observations (same seed, same batches). Privileged agents
 (:class:`agents.baselines.PrivilegedAgent`) get the env's true problems.
 
-**Records** (one per agent × problem): the step's info (:data:`raft_gym.envs.common.INFO_DTYPES`), ``reward``,
+**Records** (one per agent × problem): the step's info (:data:`raft_gym.engine.INFO_DTYPES`), ``reward``,
 ``agent``, ``scene_type``, ``problem_type``, ``problem_index``, ``time`` (s per problem: the plan's own
 ``timings["total"]`` when it reports one, else the batch's wall time / batch size) and ``time_<step>`` for the
 plan's other timings; ``arrays`` (not in the JSON) holds the ``anchors`` (N, 7) as scored (anchor 0 pinned to
 the true q_start) and the scored ``trajectory`` (50, 7). Feasibility (the paper: the fraction of ALL sampled candidates that are entirely collision-free):
 
 * a plan with ``candidates`` (M, N, 7): every candidate is pinned to q_start, splined to 50 waypoints and scored
-  by the env's own scoring (:func:`raft_gym.envs.common.score`, the same ``verify`` mode: pybullet meshes on
+  by the env's own scoring (:func:`raft_gym.engine.score`, the same ``verify`` mode: pybullet meshes on
   the true scene for "bullet", the sphere model for "spheres") — privileged, evaluation only; feasible ⇔ no
   scene collision, no self collision, no joint-limit violation (reaching the goal is not required). The record
   gets ``num_candidates``, ``num_feasible_candidates``, ``chosen``, ``chosen_feasible`` and, when the plan
@@ -75,8 +75,8 @@ import torch
 
 from agents.baselines import PrivilegedAgent, _batched
 from agents.pointcloud_agent import DENSE_WAYPOINTS, DensePlan, PointCloudOMPLAgent, dense_action
+from raft_gym import engine
 from raft_gym.envs import PlanningVectorEnv
-from raft_gym.envs import common
 from raft_gym.metrics import MetricsTable, summarize
 from raft_gym.problems import PlanningProblem, load_problems
 from raft_gym.scene.primitives import Cuboid, Cylinder
@@ -171,29 +171,29 @@ def split_problems(split: str | os.PathLike, num_problems: int | None = None, st
                    ) -> tuple[Path, list[PlanningProblem]]:
     """(problems file, the problems :func:`select_problems` picks from it) of a bundled split name or file; with
     a ``stride`` > 1 item i is NOT the split's problem i (a record's ``problem_index`` is)."""
-    path = common.resolve_split(split)
+    path = engine.resolve_split(split)
     problems = load_problems(path)
     return path, [problems[i] for i in select_problems(len(problems), num_problems, stride)]
 
 
 def score_candidates(candidates, problem: PlanningProblem, verify: str = "bullet",
-                     verifier: common.SceneVerifier | None = None, num_waypoints: int = DENSE_WAYPOINTS,
+                     verifier: engine.SceneVerifier | None = None, num_waypoints: int = DENSE_WAYPOINTS,
                      device: str | torch.device = "cpu") -> np.ndarray:
     """(M,) bool ``feasible`` of candidate anchor sequences (M, N, 7) of one problem, each pinned to q_start and
     splined to ``num_waypoints``: no scene collision, self collision or joint-limit violation — MπNets' rule
     at the waypoints (``verify="bullet"``, early exit at the first violation) or the env's sphere scores
     (``"spheres"``). PRIVILEGED (true scene)."""
-    cands = common.check_actions(candidates, np.shape(candidates))
+    cands = engine.check_actions(candidates, np.shape(candidates))
     if cands.ndim != 3 or cands.shape[0] < 1 or cands.shape[2] != 7:
         raise ValueError(f"candidates must have shape (M, N, 7), M >= 1, got {cands.shape}")
-    batch = common.ProblemBatch(len(cands), device)
+    batch = engine.ProblemBatch(len(cands), device)
     for i in range(len(cands)):
         batch.set(i, problem)
-    traj, _ = common.trajectories(cands, batch.tensors()["q_start"], num_waypoints)
+    traj, _ = engine.trajectories(cands, batch.tensors()["q_start"], num_waypoints)
     if verify == "bullet":
-        rule = (verifier or common.SceneVerifier()).get(problem)
+        rule = (verifier or engine.SceneVerifier()).get(problem)
         return np.array([rule.all_valid(t) for t in traj.cpu().numpy()])
-    out = common.score(traj, batch, verify)
+    out = engine.score(traj, batch, verify)
     return ~(out["collision"] | out["self_collision"] | out["joint_limit_violation"])
 
 
@@ -263,15 +263,15 @@ def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", nu
 
     if not agents:
         raise ValueError("evaluate needs at least one agent")
-    if verify not in common.VERIFY_MODES:
-        raise ValueError(f"verify must be one of {common.VERIFY_MODES}, got {verify!r}")
+    if verify not in engine.VERIFY_MODES:
+        raise ValueError(f"verify must be one of {engine.VERIFY_MODES}, got {verify!r}")
     if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
         raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-    path = common.resolve_split(split)
+    path = engine.resolve_split(split)
     problems = load_problems(path)
     selected = select_problems(len(problems), num_problems, stride)
     n, width = len(selected), min(int(num_envs), len(selected))
-    verifier = common.SceneVerifier()
+    verifier = engine.SceneVerifier()
     records = []
     try:
         for name, agent in agents.items():
@@ -291,7 +291,7 @@ def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", nu
                     trajectories = env.trajectories
                     for k in range(min(width, n - start)):
                         problem = problems[indices[k]]
-                        record = {key: info[key][k].item() for key in common.INFO_DTYPES}
+                        record = {key: info[key][k].item() for key in engine.INFO_DTYPES}
                         record.update(agent=name, reward=float(rewards[k]), scene_type=problem.scene_type,
                                       problem_type=problem.problem_type, problem_index=indices[k],
                                       time=elapsed / width)
@@ -470,7 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--seed", type=int, default=0, help="env observations and every agent's stream")
     parser.add_argument("--num-envs", type=int, default=8, help="problems per batch")
-    parser.add_argument("--verify", default="bullet", choices=common.VERIFY_MODES,
+    parser.add_argument("--verify", default="bullet", choices=engine.VERIFY_MODES,
                         help="the env's success check (and the candidates' feasibility check)")
     parser.add_argument("--time-limit", type=float, default=1.0, help="pointcloud_ompl: OMPL seconds per problem")
     parser.add_argument("--expert-time-limit", type=float, default=2.0, help="expert: OMPL seconds per problem")
@@ -524,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name) is not None and getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     try:
-        path = common.resolve_split(args.split)
+        path = engine.resolve_split(args.split)
     except ValueError as e:
         parser.error(str(e))
     if args.threads:
@@ -548,9 +548,9 @@ def main(argv: list[str] | None = None) -> int:
         from raft_gym.sim.render import save_png
 
         first = records[0]
-        verifier = common.SceneVerifier()
+        verifier = engine.SceneVerifier()
         try:
-            save_png(common.render_image(verifier, problems[first["problem_index"]], first["arrays"]["trajectory"]),
+            save_png(engine.render_image(verifier, problems[first["problem_index"]], first["arrays"]["trajectory"]),
                      args.png)
         finally:
             verifier.close()

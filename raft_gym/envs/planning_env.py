@@ -4,6 +4,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
+from raft_gym import engine
 from raft_gym.envs import common
 from raft_gym.problems import PlanningProblem
 
@@ -122,8 +123,8 @@ class PlanningEnv(gym.Env):
         self.observation_space = common.observation_space(self.config)
         self.action_space = common.action_space(self.config)
         self._source = common.ProblemSource(self.config)
-        self._batch = common.ProblemBatch(1, "cpu")
-        self._verifier = common.SceneVerifier()
+        self._batch = engine.ProblemBatch(1, "cpu")
+        self._verifier = engine.SceneVerifier()
         self._obs: dict[str, np.ndarray] | None = None
         self._trajectory: np.ndarray | None = None
         self.problem_index = -1
@@ -169,9 +170,9 @@ class PlanningEnv(gym.Env):
     def step(self, action):
         if self._obs is None:
             raise ValueError("call reset() before step()")
-        anchors = common.check_actions(action, self.action_space.shape)[None]
-        traj, pin_error = common.trajectories(anchors, self._batch.tensors()["q_start"], self.config.num_waypoints)
-        scores = common.score(traj, self._batch, self.config.verify, self._verifier)
+        anchors = engine.check_actions(action, self.action_space.shape)[None]
+        traj, pin_error = engine.trajectories(anchors, self._batch.tensors()["q_start"], self.config.num_waypoints)
+        scores = engine.score(traj, self._batch, self.config.verify, self._verifier)
         scores["start_pin_error"] = pin_error.astype(np.float32)
         info = {k: v[0] for k, v in scores.items()}
         self._trajectory = traj[0].cpu().numpy()
@@ -183,7 +184,7 @@ class PlanningEnv(gym.Env):
             return None
         if self.problem is None:
             raise ValueError("call reset() before render()")
-        return common.render_image(self._verifier, self.problem, self._trajectory)
+        return engine.render_image(self._verifier, self.problem, self._trajectory)
 
     def close(self):
         self._verifier.close()

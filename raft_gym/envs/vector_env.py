@@ -8,6 +8,7 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from raft_gym import engine
 from raft_gym.envs import common
 from raft_gym.problems import PlanningProblem
 
@@ -39,7 +40,7 @@ class PlanningVectorEnv(VectorEnv):
 
     Step: actions (B, num_anchors, 7) → anchor 0 of every env pinned to its q_start → one spline call on
     (B, N, 7) → one :func:`~raft_gym.geometry.clearance.min_clearance` over the stacked scenes
-    (``Primitives.stack``) and batched FK for the errors, in chunks of ``common.SCORE_CHUNK`` envs. With
+    (``Primitives.stack``) and batched FK for the errors, in chunks of ``engine.SCORE_CHUNK`` envs. With
     ``verify="spheres"`` every flag is batched too; with ``verify="bullet"`` (default) the pybullet check loops a
     single reused :class:`~raft_gym.sim.BulletVerifier` over the envs (≈ 10–20 ms per env on a CPU core).
 
@@ -51,7 +52,7 @@ class PlanningVectorEnv(VectorEnv):
     ``"problem"`` (one PlanningProblem for all of them — G samples of one problem for group-relative RL),
     ``"problems"`` (one each) or ``"problem_index"`` (an int or one per env; split only).
 
-    ``info`` is a dict of (B,) arrays with the keys of :data:`common.INFO_DTYPES`, each with an all-True
+    ``info`` is a dict of (B,) arrays with the keys of :data:`engine.INFO_DTYPES`, each with an all-True
     ``"_key"`` mask. ``render()`` returns a :class:`RenderedFrames` sequence (Gymnasium's one frame per env)
     that renders lazily, from the env state at indexing time: ``env.render()[0]`` is the first env's (H, W, 3)
     uint8 image.
@@ -59,7 +60,7 @@ class PlanningVectorEnv(VectorEnv):
     Memory, bounded and linear in B (measured at B = 1024, P = 6144: ≈ 0.55 GiB over the process baseline):
     the observation buffer B · (P · 4 + 14) · 4 bytes (96 MiB) and one copy per returned observation; the
     batched observation space, whose gymnasium Box stores low / high arrays of the buffer's size plus bool
-    masks (≈ 2.5 × the buffer); a step's temporaries, bounded by scoring ``common.SCORE_CHUNK`` trajectories at
+    masks (≈ 2.5 × the buffer); a step's temporaries, bounded by scoring ``engine.SCORE_CHUNK`` trajectories at
     a time (≈ 30 MiB for the sphere self-collision check of 16 × 50 configurations; the spline of all B,
     (B, H, 7) float64, is 2.8 MiB at H = 50); a reset's point-cloud draw, ``common.OBS_CHUNK`` scenes at a time
     (≈ 100 MiB), written straight into the buffer. Procedural problem sampling (``split=None``) runs per env
@@ -84,8 +85,8 @@ class PlanningVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._source = common.ProblemSource(self.config)
-        self._batch = common.ProblemBatch(self.num_envs, self.device)
-        self._verifier = common.SceneVerifier()
+        self._batch = engine.ProblemBatch(self.num_envs, self.device)
+        self._verifier = engine.SceneVerifier()
         n, P = self.num_envs, self.config.num_points
         self._obs = {"points": np.zeros((n, P, 4), np.float32), "q_start": np.zeros((n, 7), np.float32),
                      "goal_pose": np.zeros((n, 7), np.float32)}
@@ -151,10 +152,10 @@ class PlanningVectorEnv(VectorEnv):
         return mask
 
     def step(self, actions):
-        anchors = common.check_actions(actions, self.action_space.shape)
+        anchors = engine.check_actions(actions, self.action_space.shape)
         t = self._batch.tensors()
-        traj, pin_error = common.trajectories(anchors, t["q_start"], self.config.num_waypoints)
-        scores = common.score(traj, self._batch, self.config.verify, self._verifier)
+        traj, pin_error = engine.trajectories(anchors, t["q_start"], self.config.num_waypoints)
+        scores = engine.score(traj, self._batch, self.config.verify, self._verifier)
         scores["start_pin_error"] = pin_error.astype(np.float32)
         info = {}
         for k, v in scores.items():
@@ -171,7 +172,7 @@ class PlanningVectorEnv(VectorEnv):
         if problem is None:
             raise ValueError("call reset() before render()")
         traj = self._trajectories[index] if self._stepped[index] else None
-        return common.render_image(self._verifier, problem, traj)
+        return engine.render_image(self._verifier, problem, traj)
 
     def render(self) -> RenderedFrames | None:
         if self.render_mode is None:

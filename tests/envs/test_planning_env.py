@@ -6,8 +6,8 @@ import pytest
 import torch
 
 import raft_gym  # noqa: F401  (registers the id)
+from raft_gym.engine import INFO_DTYPES, resolve_split
 from raft_gym.envs import ENV_ID, PlanningEnv
-from raft_gym.envs.common import INFO_DTYPES, resolve_split
 from raft_gym.geometry.clearance import min_clearance
 from raft_gym.geometry.spline import interpolate
 from raft_gym.problems import PlanningProblem, matrix_to_quat, sample_problem

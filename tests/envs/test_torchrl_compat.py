@@ -9,8 +9,9 @@ from torchrl.envs import GymEnv, GymWrapper
 from torchrl.envs.utils import check_env_specs
 
 import raft_gym  # noqa: F401
+from raft_gym.engine import INFO_DTYPES
 from raft_gym.envs import ENV_ID
-from raft_gym.envs.common import INFO_DTYPES, torchrl_info_reader
+from raft_gym.envs.common import torchrl_info_reader
 
 PROBLEM_SEEDS = [("cubby", "task_oriented", 0), ("tabletop", "neutral_start", 3), ("merged_cubby", "neutral_goal", 2),
                  ("cubby", "neutral_start", 1)]

@@ -9,8 +9,8 @@ import torch
 from gymnasium.vector import AutoresetMode
 
 import raft_gym  # noqa: F401
+from raft_gym.engine import INFO_DTYPES
 from raft_gym.envs import ENV_ID, PlanningEnv, PlanningVectorEnv
-from raft_gym.envs.common import INFO_DTYPES
 
 PROBLEM_SEEDS = [("cubby", "task_oriented", 0), ("tabletop", "neutral_start", 3), ("merged_cubby", "neutral_goal", 2),
                  ("cubby", "neutral_start", 1), ("tabletop", "task_oriented", 1), ("dresser", "neutral_start", 1),
