@@ -131,13 +131,16 @@ def shared_draws(generator: torch.Generator, draws: int, batch: int, num_anchors
 
 def surrogate_nll(model, feature: torch.Tensor, x1: torch.Tensor, x0: torch.Tensor, t: torch.Tensor,
                   eps: float) -> torch.Tensor:
-    """(B,) ℓ_θ averaged over the M draws: for clean normalised anchors x1 (B, N ≥ 3, 7) with conditioning
-    ``feature`` (B, F), the shared draws x0 (M, B, N, 7) and t (M, B) (:func:`shared_draws`), the mean over the
-    interior anchors of ||e_i||², then over m (module docstring). Differentiable with respect to the model."""
+    """(B,) ℓ_θ averaged over the M draws: for clean normalised anchors x1 (B, N ≥ 3, 7), the shared draws x0
+    (M, B, N, 7) and t (M, B) (:func:`shared_draws`), the mean over the interior anchors of ||e_i||², then over m
+    (module docstring). ``feature`` (B', F), B' dividing B, conditions row b of x1 on its row b mod B' (e.g. the
+    winner and the loser rows of the same pairs: x1 = [winners; losers], feature of the pairs' contexts).
+    Differentiable with respect to the model and ``feature``."""
     m, batch, n = x0.shape[:3]
-    x1m = x1.expand(m, batch, n, 7).reshape(-1, n, 7)
-    fm = velocity_errors(model, feature.expand(m, *feature.shape).reshape(-1, feature.shape[-1]), x1m,
-                         x0.reshape(-1, n, 7), t.reshape(-1), eps).square().sum(-1)
+    copies = m * (batch // feature.shape[0])
+    fm = velocity_errors(model, feature.expand(copies, *feature.shape).reshape(-1, feature.shape[-1]),
+                         x1.expand(m, batch, n, 7).reshape(-1, n, 7), x0.reshape(-1, n, 7), t.reshape(-1),
+                         eps).square().sum(-1)
     weight = interior_mask(n, x1.device).to(x1.dtype).expand(m * batch, n)
     return anchor_mean(fm, weight).reshape(m, batch).mean(0)
 

@@ -113,9 +113,8 @@ class DPOLoss(LossModule):
         """(2, B) ℓ of winner (row 0) and loser (row 1) averaged over the M draws; x1 (2, B, N, 7), x0 (M, B, N, 7)
         and t (M, B) shared by the winner and the loser of a pair."""
         m, batch, n = x0.shape[:3]
-        feature = model.encode(points)
-        losses = surrogate_nll(model, feature.expand(2, *feature.shape).reshape(2 * batch, -1),
-                               x1.reshape(2 * batch, n, 7), x0[:, None].expand(m, 2, batch, n, 7).reshape(m, -1, n, 7),
+        losses = surrogate_nll(model, model.encode(points), x1.reshape(2 * batch, n, 7),
+                               x0[:, None].expand(m, 2, batch, n, 7).reshape(m, -1, n, 7),
                                t[:, None].expand(m, 2, batch).reshape(m, -1), self.eps)
         return losses.reshape(2, batch)
 
