@@ -76,7 +76,9 @@ def _parse_counts(text: str) -> dict[str, int]:
 
 
 def _cmd_make_split(args: argparse.Namespace) -> int:
-    from raft_gym.data.splits import DEFAULT_EXPERT, DEFAULT_HYBRID_EXPERT, make_split, split_info
+    from raft_gym.data.classify import DEFAULT_EXPERT, DEFAULT_HYBRID_EXPERT
+    from raft_gym.data.split_build import make_split
+    from raft_gym.data.splits import split_info
 
     expert = {**DEFAULT_EXPERT, **({"planner": args.planner} if args.planner else {}),
               **({"time_limit": args.time_limit} if args.time_limit else {})}
@@ -115,7 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", default=None, help="also write the results to this JSON file")
     bench.set_defaults(func=_cmd_bench)
 
-    from raft_gym.data.generate import BACKENDS, EXPERTS, PROBLEM_TYPES, SCENE_TYPES
+    from raft_gym.data.generate import BACKENDS, EXPERTS
+    from raft_gym.problems import PROBLEM_TYPES
+    from raft_gym.scene.scenes import SCENE_TYPES
     from raft_gym.experts.ompl_tools import PLANNERS
 
     gen = sub.add_parser("generate", help="expert demos in resumable HDF5 shards (rerun to resume)",
@@ -145,7 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
     merge.add_argument("--out", required=True, help="merged .h5 file")
     merge.set_defaults(func=_cmd_merge)
 
-    from raft_gym.data.splits import DEFINITIONS, HYBRID_BATCH
+    from raft_gym.data.split_build import HYBRID_BATCH
+    from raft_gym.data.splits import DEFINITIONS
 
     split = sub.add_parser("make-split", help="build, checksum and register a frozen benchmark split",
                            description="Sampled problems that meet a definition (global: the global expert joins "

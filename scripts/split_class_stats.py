@@ -4,7 +4,7 @@
 
 Reads every ``split-classes-*.jsonl`` in the work dir (one line per classified problem: key = (family, type,
 seed), class, seconds of CPU) and prints, per scene family and problem type, how many problems fell in each
-outcome of :data:`raft_gym.data.splits.CLASSES` (logs with the old class names are read as the new ones), the
+outcome of :data:`raft_gym.data.classify.CLASSES` (logs with the old class names are read as the new ones), the
 hybrid expert's success rate (hybrid_only + both), the mean CPU seconds per classified problem, and for every
 classified definition (:data:`raft_gym.data.splits.ACCEPTED`) the CPU hours a full build (FULL_COUNTS, thirds
 of types) would need from scratch: Σ over (family, type) of slots / fraction × CPU s per problem (∞ where the
@@ -20,7 +20,8 @@ import math
 from collections import Counter, defaultdict
 from pathlib import Path
 
-from raft_gym.data.splits import ACCEPTED, CLASSES, FULL_COUNTS, LEGACY_CLASSES, type_counts
+from raft_gym.data.classify import CLASSES, LEGACY_CLASSES
+from raft_gym.data.splits import ACCEPTED, FULL_COUNTS, type_counts
 from raft_gym.problems import PROBLEM_TYPES
 
 OUTCOMES = tuple(c for c in CLASSES if c != "unsampled")

@@ -1,8 +1,26 @@
 """Datasets: demonstration files in MπNets' HDF5 layout with raft_gym's extras (``raft_gym.data.hdf5``), their
-sharded generation (``raft_gym.data.generate``) and the frozen benchmark splits (``raft_gym.data.splits``)."""
-from raft_gym.data.hdf5 import (  # noqa: F401
-    EXPERT_KEYS, FORMAT_NAME, FORMAT_VERSION, PRIMITIVE_FIELDS, SEQUENCE_LENGTH, DatasetReader, DatasetWriter,
-    DemoRecord, Layout, merge, write_shard,
-)
-from raft_gym.data.generate import GenerateConfig, generate, merge_run  # noqa: F401,E402
-from raft_gym.data.splits import available_splits, build_split, load_split, make_split  # noqa: F401,E402
+sharded generation (``raft_gym.data.generate``) and the frozen benchmark splits (reading:
+``raft_gym.data.splits``; building: ``raft_gym.data.split_build``).
+
+The names below load their module on first use, so that importing one submodule (an env reading a bundled
+split, say) does not import the generators and the experts.
+"""
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    **{name: "raft_gym.data.hdf5" for name in ("EXPERT_KEYS", "FORMAT_NAME", "FORMAT_VERSION", "PRIMITIVE_FIELDS",
+                                               "SEQUENCE_LENGTH", "DatasetReader", "DatasetWriter", "DemoRecord",
+                                               "Layout", "merge", "write_shard")},
+    "GenerateConfig": "raft_gym.data.generate", "merge_run": "raft_gym.data.generate",
+    "available_splits": "raft_gym.data.splits", "load_split": "raft_gym.data.splits",
+    "build_split": "raft_gym.data.split_build", "make_split": "raft_gym.data.split_build",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -41,35 +41,31 @@ import json
 import math
 import multiprocessing as mp
 import os
+import queue
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-import numpy as np
+import torch
 
 from raft_gym import __version__
+from raft_gym.data.hdf5 import merge
+from raft_gym.data.shards import (ShardTask, empty_stats, init_worker, read_shard_summary, run_shard, same_settings,
+                                  shard_path)
+from raft_gym.data.workers import worker_pool
+from raft_gym.experts.ompl_tools import PLANNERS
+from raft_gym.files import write_json_atomic
 from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.scene.scenes import SCENE_TYPES
+from raft_gym.validate import check_choice, check_int, check_positive
 
-__all__ = ["SCENE_MIX", "PROBLEM_MIX", "BACKENDS", "EXPERTS", "MANIFEST_NAME", "GenerateConfig", "ShardTask",
-           "shard_tasks",
-           "shard_path", "run_shard", "read_shard_summary", "generate", "merge_run", "worker_pool", "write_json_atomic"]
+__all__ = ["BACKENDS", "EXPERTS", "MANIFEST_NAME", "GenerateConfig", "shard_tasks", "generate", "merge_run"]
 
-SCENE_MIX = {"tabletop": 1 / 3, "cubby": 1 / 6, "merged_cubby": 1 / 6, "dresser": 1 / 3}
-PROBLEM_MIX = {"task_oriented": 1 / 2, "neutral_start": 1 / 4, "neutral_goal": 1 / 4}
 BACKENDS = ("mp", "ray")
 EXPERTS = ("global", "hybrid", "both")
 MANIFEST_NAME = "manifest.json"
-SHARD_ATTR = "raft_gym_shard"
 RAY_MISSING = "backend 'ray' needs the optional ray extra, which is not installed: pip install 'raft-gym[ray]'"
 SHORT = {"tabletop": "tab", "cubby": "cub", "merged_cubby": "mcub", "dresser": "dre"}
-
-
-def _int(name: str, value, minimum: int) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-    return int(value)
 
 
 @dataclass(frozen=True)
@@ -95,19 +91,13 @@ class GenerateConfig:
     def __post_init__(self):
         object.__setattr__(self, "out", os.fspath(self.out))
         for name, lo in (("num_demos", 1), ("workers", 1), ("shard_size", 1), ("seed", 0), ("max_attempts", 1)):
-            object.__setattr__(self, name, _int(name, getattr(self, name), lo))
-        from raft_gym.experts.ompl_tools import PLANNERS
-
+            object.__setattr__(self, name, check_int(name, getattr(self, name), lo))
         for name, value, allowed in (("scene", self.scene, (*SCENE_TYPES, "mixed")),
                                      ("problem_type", self.problem_type, (*PROBLEM_TYPES, "mixed")),
                                      ("planner", self.planner, PLANNERS), ("backend", self.backend, BACKENDS),
                                      ("expert", self.expert, EXPERTS)):
-            if value not in allowed:
-                raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
-        t = self.time_limit
-        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and t > 0):
-            raise ValueError(f"time_limit must be a positive number of seconds, got {t!r}")
-        object.__setattr__(self, "time_limit", float(t))
+            check_choice(name, value, allowed)
+        object.__setattr__(self, "time_limit", check_positive("time_limit", self.time_limit))
 
     def fingerprint(self) -> dict:
         """The settings that decide the rows (everything but ``out``, ``workers``, ``backend``, ``progress``).
@@ -117,257 +107,16 @@ class GenerateConfig:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
 
 
-def _same_settings(stored, settings: dict) -> bool:
-    """Stored shard / manifest settings equal ``settings``, a missing ``expert`` key counting as "global"."""
-    if not isinstance(stored, dict):
-        return False
-    norm = lambda s: {k: v for k, v in s.items() if not (k == "expert" and v == "global")}  # noqa: E731
-    return norm(stored) == norm(settings)
-
-
-@dataclass(frozen=True)
-class ShardTask:
-    """One shard's work: slots ``[0, num_slots)`` of shard ``index`` (picklable; sent to workers)."""
-
-    index: int
-    num_slots: int
-    path: str
-    settings: dict  # GenerateConfig.fingerprint()
-
-
-def shard_path(out: str | os.PathLike, index: int) -> str:
-    return os.path.join(os.fspath(out), f"shard_{index:05d}.h5")
-
-
 def shard_tasks(cfg: GenerateConfig) -> list[ShardTask]:
     n = math.ceil(cfg.num_demos / cfg.shard_size)
     return [ShardTask(k, min(cfg.shard_size, cfg.num_demos - k * cfg.shard_size), shard_path(cfg.out, k),
                       cfg.fingerprint()) for k in range(n)]
 
 
-def _draw(rng: np.random.Generator, choice: str, mix: dict) -> str:
-    names = list(mix)
-    return names[int(rng.choice(len(names), p=list(mix.values())))] if choice == "mixed" else choice
-
-
-# ---------------------------------------------------------------------------------------------- workers
-_WORKER: dict = {"events": None, "experts": {}}
-
-
-def _init_worker(events=None) -> None:
-    """Worker initialiser: one torch thread, the optional progress queue."""
-    import torch
-
-    torch.set_num_threads(1)
-    _WORKER["events"] = events
-
-
-def _expert(planner: str, time_limit: float, kind: str = "global"):
-    """This process's GlobalExpert (``kind`` "global") or HybridExpert ("hybrid") for (planner, time_limit),
-    created on first use."""
-    key = (os.getpid(), planner, time_limit, kind)
-    if key not in _WORKER["experts"]:
-        from raft_gym.experts.global_expert import GlobalExpert
-        from raft_gym.experts.hybrid_expert import HybridExpert
-
-        _WORKER["experts"] = {k: v for k, v in _WORKER["experts"].items() if k[0] == os.getpid()}
-        _WORKER["experts"][key] = (GlobalExpert if kind == "global" else HybridExpert)(planner=planner,
-                                                                                        time_limit=time_limit)
-    return _WORKER["experts"][key]
-
-
-def _empty_stats() -> dict:
-    return {"attempts": 0, "demos": 0, "sample_s": 0.0, "plan_s": 0.0, "failures": {}}
-
-
-def run_shard(task: ShardTask) -> dict:
-    """Fill the slots of ``task`` (module docstring), write the shard atomically and return its summary
-    (the ``raft_gym_shard`` attribute: index, settings, slots, demos, empty slots, per-family stats, wall_s)."""
-    from raft_gym.data.hdf5 import DemoRecord, write_shard
-    from raft_gym.problems import sample_problem
-
-    s = task.settings
-    if s.get("expert", "global") != "global":
-        return _run_hybrid_shard(task)
-    expert = _expert(s["planner"], s["time_limit"])
-    t0 = time.perf_counter()
-    stats: dict = {}
-    records, empty = [], []
-    for j in range(task.num_slots):
-        rng = np.random.default_rng([s["seed"], task.index, j])
-        scene, kind = _draw(rng, s["scene"], SCENE_MIX), _draw(rng, s["problem_type"], PROBLEM_MIX)
-        st = stats.setdefault(scene, {}).setdefault(kind, _empty_stats())
-        for _ in range(s["max_attempts"]):
-            seed = int(rng.integers(2**62))
-            st["attempts"] += 1
-            t = time.perf_counter()
-            try:
-                problem = sample_problem(scene, kind, seed)
-            except RuntimeError:
-                problem, reason = None, "sampling: no valid problem in the scenes tried"
-            st["sample_s"] += time.perf_counter() - t
-            result = None
-            if problem is not None:
-                t = time.perf_counter()
-                result = expert.plan(problem, seed=seed)
-                st["plan_s"] += time.perf_counter() - t
-                reason = None if result is not None else (expert.last_result.reason or "expert failed")
-            if _WORKER["events"] is not None:
-                _WORKER["events"].put((scene, kind, result is not None))
-            if result is not None:
-                st["demos"] += 1
-                records.append(DemoRecord.from_problem(problem, result.trajectory, expert="global",
-                                                       planning_time=float(result.planning_time)))
-                break
-            st["failures"][reason] = st["failures"].get(reason, 0) + 1
-        else:
-            empty.append(j)
-    summary = {"index": task.index, "settings": s, "slots": task.num_slots, "demos": len(records),
-               "empty_slots": empty, "stats": stats, "wall_s": time.perf_counter() - t0}
-    write_shard(task.path, records, attrs={SHARD_ATTR: json.dumps(summary)})
-    return summary
-
-
-def _run_hybrid_shard(task: ShardTask) -> dict:
-    """:func:`run_shard` for ``expert`` "hybrid" / "both", in rounds: round r gives every slot still empty its
-    r-th attempt (the same problem seeds as the global run), plans the attempts' task-space paths, and tracks
-    them in one batched controller run. "hybrid": the first attempt the hybrid expert solves fills the slot
-    (global_solutions zeros). "both": the first attempt the global expert solves fills it, as upstream (a pair
-    whose global plan fails is dropped) and the hybrid expert's demo of it is stored when it passes
-    (hybrid_solutions zeros otherwise). Rows keep the sampled problem; the hybrid demo's target is FK of its
-    last configuration (hindsight goal revision, spec §4.2)."""
-    from raft_gym.data.hdf5 import SEQUENCE_LENGTH, DemoRecord, write_shard
-    from raft_gym.problems import sample_problem
-
-    s = task.settings
-    mode = s["expert"]
-    hybrid = _expert(s["planner"], s["time_limit"], "hybrid")
-    glob = _expert(s["planner"], s["time_limit"]) if mode == "both" else None
-    t0 = time.perf_counter()
-    stats: dict = {}
-    rngs, families = [], []
-    for j in range(task.num_slots):
-        rng = np.random.default_rng([s["seed"], task.index, j])
-        families.append((_draw(rng, s["scene"], SCENE_MIX), _draw(rng, s["problem_type"], PROBLEM_MIX)))
-        rngs.append(rng)
-    filled: dict = {}
-    for _ in range(s["max_attempts"]):
-        open_slots = [j for j in range(task.num_slots) if j not in filled]
-        if not open_slots:
-            break
-        batch = []  # (slot, problem, seed, global result or None)
-        for j in open_slots:
-            scene, kind = families[j]
-            st = stats.setdefault(scene, {}).setdefault(kind, {**_empty_stats(), "hybrid_demos": 0})
-            seed = int(rngs[j].integers(2**62))
-            st["attempts"] += 1
-            t = time.perf_counter()
-            try:
-                problem = sample_problem(scene, kind, seed)
-            except RuntimeError:
-                problem = None
-            st["sample_s"] += time.perf_counter() - t
-            if problem is None:
-                reason = "sampling: no valid problem in the scenes tried"
-                st["failures"][reason] = st["failures"].get(reason, 0) + 1
-                continue
-            g = None
-            if glob is not None:
-                t = time.perf_counter()
-                g = glob.plan(problem, seed=seed)
-                st["plan_s"] += time.perf_counter() - t
-                if g is None:
-                    reason = glob.last_result.reason or "expert failed"
-                    st["failures"][reason] = st["failures"].get(reason, 0) + 1
-                    if _WORKER["events"] is not None:
-                        _WORKER["events"].put((scene, kind, False))
-                    continue
-            batch.append((j, problem, seed, g))
-        if not batch:
-            continue
-        t = time.perf_counter()
-        results = hybrid.solve_batch([b[1] for b in batch], [b[2] for b in batch])
-        share = (time.perf_counter() - t) / len(batch)
-        for (j, problem, seed, g), h in zip(batch, results):
-            scene, kind = families[j]
-            st = stats[scene][kind]
-            st["plan_s"] += share
-            ok = h.success or g is not None
-            if not h.success:
-                reason = f"hybrid: {h.reason or 'failed'}"
-                st["failures"][reason] = st["failures"].get(reason, 0) + 1
-            if _WORKER["events"] is not None:
-                _WORKER["events"].put((scene, kind, ok))
-            if not ok:
-                continue
-            st["demos"] += 1
-            st["hybrid_demos"] += int(h.success)
-            global_traj = g.trajectory if g is not None else np.zeros((SEQUENCE_LENGTH, 7))
-            filled[j] = DemoRecord.from_problem(
-                problem, global_traj, h.trajectory if h.success else None, expert=mode,
-                planning_time=float((g.planning_time if g is not None else 0.0) + h.planning_time))
-    empty = [j for j in range(task.num_slots) if j not in filled]
-    records = [filled[j] for j in sorted(filled)]
-    summary = {"index": task.index, "settings": s, "slots": task.num_slots, "demos": len(records),
-               "empty_slots": empty, "stats": stats, "wall_s": time.perf_counter() - t0}
-    write_shard(task.path, records, attrs={SHARD_ATTR: json.dumps(summary)})
-    return summary
-
-
 def _ray_shard(task: ShardTask) -> dict:
-    _init_worker(None)
+    init_worker(None)
     return run_shard(task)
 
-
-def read_shard_summary(path: str, settings: dict) -> dict | None:
-    """The summary of the finished shard at ``path``, None if there is none yet; ValueError if the file is not
-    a shard of a run with these settings (shards are renamed into place complete, so a killed run leaves none
-    half written)."""
-    from raft_gym.data.hdf5 import DatasetReader
-
-    if not os.path.exists(path):
-        return None
-    try:
-        summary = json.loads(DatasetReader(path).attrs[SHARD_ATTR])
-        reader = DatasetReader(path, expert="hybrid" if summary.get("settings", {}).get("expert") == "hybrid"
-                               else "global")
-    except (ValueError, KeyError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path} is not a finished raft-gym generate shard ({type(e).__name__}: {e}); remove it "
-                         f"or use another --out directory") from None
-    if not _same_settings(summary.get("settings"), settings):
-        raise ValueError(f"{path} was written with settings {summary.get('settings')}, this run has {settings}; "
-                         f"use another --out directory")
-    if len(reader) != summary["demos"]:
-        raise ValueError(f"{path} holds {len(reader)} demos, its summary says {summary['demos']}")
-    return summary
-
-
-@contextmanager
-def worker_pool(workers: int, initializer, initargs=()):
-    """A spawn-context Pool of ``workers`` processes started with OMP_NUM_THREADS=1 and passive OpenMP
-    waiting (torch in a child reads them at import; spinning OpenMP threads slow shared cores down)."""
-    saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY")}
-    os.environ.update(OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
-    try:
-        pool = mp.get_context("spawn").Pool(workers, initializer=initializer, initargs=initargs)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-    with pool:
-        yield pool
-
-
-def write_json_atomic(path: str | os.PathLike, data) -> None:
-    """Write ``data`` as indented JSON to ``path`` via ``<path>.tmp`` + fsync + rename."""
-    path = os.fspath(path)
-    with open(path + ".tmp", "w", encoding="utf-8") as f:
-        json.dump(data, f, indent=1, allow_nan=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(path + ".tmp", path)
 
 
 # ---------------------------------------------------------------------------------------------- the run
@@ -427,7 +176,7 @@ def _totals(summaries: list[dict]) -> dict:
     for summary in summaries:
         for scene, kinds in summary["stats"].items():
             for kind, v in kinds.items():
-                acc = by_family.setdefault(scene, {}).setdefault(kind, _empty_stats())
+                acc = by_family.setdefault(scene, {}).setdefault(kind, empty_stats())
                 for key in ("attempts", "demos", "sample_s", "plan_s"):
                     acc[key] += v[key]
                 if "hybrid_demos" in v:  # expert "hybrid" / "both"
@@ -468,7 +217,7 @@ def _load_runs(path: str, settings: dict) -> list:
             old = json.load(f)
     except (OSError, json.JSONDecodeError):
         return []
-    if not _same_settings(old.get("settings"), settings):
+    if not same_settings(old.get("settings"), settings):
         raise ValueError(f"{path} belongs to a run with settings {old.get('settings')}, this run has {settings}; "
                          f"use another --out directory")
     return list(old.get("runs", []))
@@ -490,12 +239,8 @@ def _run_tasks(cfg: GenerateConfig, todo: list[ShardTask], progress: _Progress, 
             on_done(summary)
         return
     if cfg.workers == 1:
-        import queue
-
-        import torch
-
         events, threads = queue.SimpleQueue(), torch.get_num_threads()
-        _init_worker(events)
+        init_worker(events)
         try:
             for task in todo:
                 summary = run_shard(task)
@@ -505,13 +250,11 @@ def _run_tasks(cfg: GenerateConfig, todo: list[ShardTask], progress: _Progress, 
                 progress.shard(summary, live=True)
                 on_done(summary)
         finally:
-            _WORKER["events"] = None
+            init_worker(None)
             torch.set_num_threads(threads)
         return
-    import queue
-
     events = mp.get_context("spawn").Queue()
-    with worker_pool(cfg.workers, _init_worker, (events,)) as pool:
+    with worker_pool(cfg.workers, init_worker, (events,)) as pool:
         pending = [pool.apply_async(run_shard, (t,)) for t in todo]
         while pending:
             try:
@@ -574,8 +317,6 @@ def generate(cfg: GenerateConfig) -> dict:
 def merge_run(run_dir: str | os.PathLike, out_path: str | os.PathLike) -> str:
     """Concatenate the shards of a finished run (in shard order) into ``out_path`` (atomic); ValueError if the
     directory has no manifest or shards are missing."""
-    from raft_gym.data.hdf5 import merge
-
     manifest_path = Path(run_dir) / MANIFEST_NAME
     try:
         manifest = json.loads(manifest_path.read_text(encoding="utf-8"))

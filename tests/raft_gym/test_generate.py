@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from raft_gym.cli import main
-from raft_gym.data.generate import (PROBLEM_MIX, RAY_MISSING, GenerateConfig, generate, merge_run, shard_path)
+from raft_gym.data.generate import RAY_MISSING, GenerateConfig, generate, merge_run
+from raft_gym.data.shards import PROBLEM_MIX, shard_path
 from raft_gym.data.hdf5 import DatasetReader
 from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.robot import fk

@@ -14,14 +14,17 @@ import torch
 from scipy.spatial.transform import Rotation
 
 import raft_gym  # noqa: F401  (registers the env)
-import raft_gym.data.splits as splits_module
+import raft_gym.data.split_build as split_build_module
+import raft_gym.data.split_classified as split_classified_module
+import raft_gym.data.split_global as split_global_module
 from raft_gym.cli import main as cli_main
-from raft_gym.data.splits import (DEFAULT_EXPERT, FULL_COUNTS, MINI_COUNTS, PAPER_SPLITS, RECIPES,
-                                  SPLITS_DIR, available_splits,
-                                  build_split, checksum, defined_splits, load_split, make_split, revise_goal,
-                                  split_info, type_counts, write_split)
+from raft_gym.data.classify import DEFAULT_EXPERT, revise_goal
+from raft_gym.data.split_build import build_split, make_split
+from raft_gym.data.splits import (FULL_COUNTS, MINI_COUNTS, PAPER_SPLITS, RECIPES, SPLITS_DIR, available_splits,
+                                  checksum, defined_splits, load_split, split_info, type_counts, write_split)
 from raft_gym.experts.global_expert import GlobalExpert
-from raft_gym.envs.common import BUNDLED_SPLITS, EnvConfig, resolve_split
+from raft_gym.engine import BUNDLED_SPLITS, resolve_split
+from raft_gym.envs.common import EnvConfig
 from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, sample_problem
 from raft_gym.robot import JOINT_LIMITS, fk
 from raft_gym.robot.spheres import self_collision
@@ -296,7 +299,8 @@ def fake_sampler(monkeypatch, mini):
             raise RuntimeError("no valid problem")
         return PlanningProblem.from_dict({**by_kind[kind].to_dict(), "seed": seed})
 
-    monkeypatch.setattr(splits_module, "sample_problem", sample)
+    for module in (split_global_module, split_classified_module):
+        monkeypatch.setattr(module, "sample_problem", sample)
     return by_kind
 
 
@@ -510,7 +514,7 @@ def test_cli_make_split_passes_the_definition(monkeypatch):
         seen.update(args=args, **kwargs)
         raise SystemExit(7)
 
-    monkeypatch.setattr(splits_module, "make_split", fake)
+    monkeypatch.setattr(split_build_module, "make_split", fake)
     with pytest.raises(SystemExit) as exc:
         cli_main(["make-split", "both_solvable_mini", "--definition", "both", "--hybrid-time-limit", "2",
                   "--batch-size", "4", "--no-progress"])
