@@ -11,10 +11,10 @@ import yaml
 from agents.checkpoint import load_checkpoint, load_model
 from agents.train.common import file_sha256
 from agents.train.finetune import LOSS_TERMS, METHODS, TAGS, FinetuneConfig, finetune, load_config, main
-from agents.train.prefs import PrefsConfig, build_preferences
+from agents.train.pairs import PrefsConfig, build_preferences
 from helpers import REPO, same_state, scalars, sigkill_mid_run, write_base
 from raft_gym.data import DemoRecord, write_shard
-from raft_gym.envs.common import resolve_split
+from raft_gym.engine import resolve_split
 from raft_gym.problems import load_problems
 
 R, S = 12, 4   # the equal budget: 4 contexts × 3 candidates = 2 iterations × 2 problems × 3 samples; 4 steps
@@ -102,9 +102,9 @@ def test_sigkill_then_resume(world, tmp_path):
     path.write_text(yaml.safe_dump(cfg))
     last = tmp_path / "killed" / "last.pt"
     sigkill_mid_run("agents.train.finetune", path, """
-        import agents.train.prefs as prefs
-        score = prefs.RewardScorer.score  # each reward evaluation 0.3 s slower
-        prefs.RewardScorer.score = lambda self, *a, **k: (time.sleep(0.3), score(self, *a, **k))[1]
+        import agents.train.rewards as rewards
+        score = rewards.RewardScorer.score  # each reward evaluation 0.3 s slower
+        rewards.RewardScorer.score = lambda self, *a, **k: (time.sleep(0.3), score(self, *a, **k))[1]
     """, last)
     killed_at = load_checkpoint(last)["counters"]["iteration"]
     assert 1 <= killed_at < 6

@@ -1,4 +1,4 @@
-"""agents.train.prefs: the winner / loser / margin rule by hand, the scorer = the vector env's step, problems from the
+"""agents.train.pairs / rewards / prefs: the winner / loser / margin rule by hand, the scorer = the vector env's step, problems from the
 shards (stored and rebuilt), a pass on 4 mini problems (rule re-checked against an independent re-scoring, stride,
 resume after an interruption gives the same pairs), the planner source (IK goals reach the goal pose), and stored
 pairs reloading to the same DPO loss."""
@@ -12,12 +12,13 @@ import torch
 import yaml
 
 from agents.objectives import DPOLoss
-from agents.train.prefs import (DatasetProblems, PreferencePairs, PrefsConfig, RewardScorer, build_preferences,
-                                context_indices, demo_goal_samples, main, select_pair)
+from agents.train.pairs import PreferencePairs, PrefsConfig, build_preferences, select_pair
+from agents.train.prefs import main
+from agents.train.rewards import DatasetProblems, RewardScorer, context_indices, demo_goal_samples
 from agents.data import DemoDataset
 from helpers import TRAIN_TINY, write_base
 from raft_gym.data import DemoRecord, write_shard
-from raft_gym.envs.common import resolve_split
+from raft_gym.engine import resolve_split
 from raft_gym.problems import load_problems
 from raft_gym.robot import fk
 

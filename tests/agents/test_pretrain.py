@@ -12,7 +12,8 @@ import torch
 import yaml
 
 from agents.checkpoint import load_checkpoint, load_model
-from agents.train.pretrain import TAGS, PretrainConfig, learning_rate, load_config, main, pretrain
+from agents.train.common import learning_rate
+from agents.train.pretrain import TAGS, PretrainConfig, load_config, main, pretrain
 from helpers import REPO, same_state, scalars, sigkill_mid_run
 from raft_gym.data import DemoRecord, write_shard
 from raft_gym.robot import JOINT_LIMITS, fk
@@ -182,7 +183,7 @@ def test_ddp_two_gloo_ranks_average_their_slices(demo_dir, tmp_path):
     from agents.data import BatchSchedule, DemoDataset, derive_seed
     from agents.models.anchor_flow import AnchorFlowModel
     from agents.objectives.flow_matching import FlowMatchingLoss
-    from agents.train.pretrain import _param_groups
+    from agents.train.common import param_groups
 
     cfg = tiny(demo_dir, tmp_path / "ddp", max_steps=2)
     config = tmp_path / "ddp.yaml"
@@ -207,7 +208,7 @@ def test_ddp_two_gloo_ranks_average_their_slices(demo_dir, tmp_path):
                      num_obstacle_points=mcfg.num_obstacle_points)
     model = AnchorFlowModel(mcfg, generator=torch.Generator().manual_seed(derive_seed(cfg.seed, 0x1417)))
     loss = FlowMatchingLoss(model, use_kin=cfg.use_kin, kin_weight=cfg.kin_weight, eps=cfg.eps)
-    opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), betas=tuple(cfg.betas))
+    opt = torch.optim.AdamW(param_groups(model, cfg.weight_decay), betas=tuple(cfg.betas))
     sched = BatchSchedule(len(ds), cfg.batch_size, cfg.seed)
     model.train()
     for step in range(2):
