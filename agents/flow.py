@@ -15,11 +15,10 @@ so a CPU generator gives the same numbers on CPU and CUDA and its state can be c
 """
 from __future__ import annotations
 
-import math
-
 import torch
 
 from raft_gym.robot import check_q, normalize_joints, unnormalize_joints
+from raft_gym.validate import check_choice, check_int, check_number, check_positive
 
 TIME_DISTRIBUTIONS = ("uniform", "logit_normal")
 LOGIT_NORMAL_MEAN = -0.8  # JiT (Li & He 2025) P_mean: t = sigmoid(N(μ, σ²)), biased towards noise (t = 1 is data)
@@ -62,15 +61,13 @@ def sample_flow_time(batch: int, generator: torch.Generator | None = None, distr
     "logit_normal": t = sigmoid(z), z ~ N(logit_mean, logit_std²); defaults μ = −0.8, σ = 0.8 are the JiT
     (Li & He 2025, x1-prediction) values, with the same convention t = 1 ⇔ data (mean t ≈ 0.32).
     """
-    if distribution not in TIME_DISTRIBUTIONS:
-        raise ValueError(f"distribution must be one of {TIME_DISTRIBUTIONS}, got {distribution!r}")
-    if batch < 1:
-        raise ValueError(f"batch must be >= 1, got {batch}")
+    check_choice("distribution", distribution, TIME_DISTRIBUTIONS)
+    check_int("batch", batch, 1)
     src = generator.device if generator is not None else device
     if distribution == "uniform":
         return torch.rand(batch, generator=generator, device=src, dtype=dtype).to(device)
-    if not (math.isfinite(logit_mean) and math.isfinite(logit_std) and logit_std > 0):
-        raise ValueError(f"logit_normal needs finite logit_mean and logit_std > 0, got {logit_mean}, {logit_std}")
+    check_number("logit_mean", logit_mean)
+    check_positive("logit_std", logit_std)
     z = torch.randn(batch, generator=generator, device=src, dtype=dtype) * logit_std + logit_mean
     return torch.sigmoid(z).to(device)
 
@@ -105,8 +102,7 @@ def noisy_anchors(x1: torch.Tensor, x0: torch.Tensor, t_interior: torch.Tensor) 
 
 def velocity(x1_hat: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor, eps: float = 0.05) -> torch.Tensor:
     """û = (Â^(1) − A^(t)) / max(1 − t, ε); x1_hat, x_t (..., N, 7), per-anchor t (..., N)."""
-    if not eps > 0:
-        raise ValueError(f"eps must be > 0, got {eps}")
+    check_positive("eps", eps)
     return (x1_hat - x_t) / (1 - t).clamp(min=eps)[..., None]
 
 
@@ -146,8 +142,7 @@ def sample_anchors(model, feature: torch.Tensor, q_start: torch.Tensor, q_goal: 
     batch = q_start.shape[0]
     if feature.ndim != 2 or feature.shape[0] != batch:
         raise ValueError(f"feature must be (B, F) with B = {batch}, got {tuple(feature.shape)}")
-    if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
-        raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
+    check_int("num_steps", num_steps, 1)
     dtype, device = feature.dtype, feature.device
     if noise is None:
         if num_anchors is None:

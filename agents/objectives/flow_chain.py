@@ -25,20 +25,18 @@ import torch
 
 from agents.flow import euler_step, gaussian_noise, pin_endpoints
 from raft_gym.robot import JOINT_LIMITS, check_q, normalize_joints, unnormalize_joints
+from raft_gym.validate import check_fraction, check_int
 
-MAX_SIGMA = 1.0
 
 
 def check_sigma(sigma: float | Sequence[float], num_steps: int) -> tuple[float, ...]:
-    """Per-step noise scales (σ_0, …, σ_{K−1}) from one float or K floats, each in [0, MAX_SIGMA]."""
-    if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
-        raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
+    """Per-step noise scales (σ_0, …, σ_{K−1}) from one float or K floats, each in [0, 1]."""
+    check_int("num_steps", num_steps, 1)
     values = (sigma,) * num_steps if isinstance(sigma, (int, float)) else tuple(sigma)
     if len(values) != num_steps:
         raise ValueError(f"sigma needs one value per step ({num_steps}), got {len(values)}")
     for s in values:
-        if isinstance(s, bool) or not isinstance(s, (int, float)) or not (0 <= s <= MAX_SIGMA):
-            raise ValueError(f"every sigma must be a float in [0, {MAX_SIGMA}], got {sigma!r}")
+        check_fraction("sigma", s, open_low=False)
     return tuple(float(s) for s in values)
 
 
