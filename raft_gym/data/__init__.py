@@ -1,4 +1,5 @@
-"""Datasets: demonstration files in MπNets' HDF5 layout with raft_gym's extras (``raft_gym.data.hdf5``), their
+"""Datasets: demonstration files in MπNets' HDF5 layout with raft_gym's extras (reading ``raft_gym.data.hdf5``, writing
+``raft_gym.data.hdf5_write``), their
 sharded generation (``raft_gym.data.generate``) and the frozen benchmark splits (reading:
 ``raft_gym.data.splits``; building: ``raft_gym.data.split_build``).
 
@@ -11,8 +12,8 @@ import importlib
 
 _EXPORTS = {
     **{name: "raft_gym.data.hdf5" for name in ("EXPERT_KEYS", "FORMAT_NAME", "FORMAT_VERSION", "PRIMITIVE_FIELDS",
-                                               "SEQUENCE_LENGTH", "DatasetReader", "DatasetWriter", "DemoRecord",
-                                               "Layout", "merge", "write_shard")},
+                                               "SEQUENCE_LENGTH", "DatasetReader", "Layout")},
+    **{name: "raft_gym.data.hdf5_write" for name in ("DatasetWriter", "DemoRecord", "merge", "write_shard")},
     "GenerateConfig": "raft_gym.data.generate", "merge_run": "raft_gym.data.generate",
     "available_splits": "raft_gym.data.splits", "load_split": "raft_gym.data.splits",
     "build_split": "raft_gym.data.split_build", "make_split": "raft_gym.data.split_build",

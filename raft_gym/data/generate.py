@@ -22,10 +22,11 @@ cubby 1/6, dresser 1/3; problem types task-oriented 1/2, neutral start 1/4, neut
 planned both ways upstream, so start / goal are equally frequent).
 
 Files in ``out``. Shard k is written once its slots are done, as ``shard_{k:05d}.h5``
-(:func:`raft_gym.data.hdf5.write_shard`: ``.tmp`` then rename, so a killed worker leaves no partial file), with
-its settings and per-family attempt statistics as the JSON file attribute ``raft_gym_shard``. Run again with
-the same settings (``workers`` / ``backend`` may differ), a run skips every shard file that opens and carries
-the same settings and redoes the others: no corrupt, duplicated or missing rows after any number of kills.
+(:func:`raft_gym.data.hdf5_write.write_shard`: a temporary file then a rename, so a killed worker leaves no
+partial file), with its settings and per-family attempt statistics as the JSON file attribute
+``raft_gym_shard``. Run again with the same settings (``workers`` / ``backend`` may differ), a run skips every
+shard file that opens and carries the same settings, removes the temporaries killed workers left and redoes
+the others: no corrupt, duplicated or missing rows after any number of kills.
 ``manifest.json`` (written atomically after every shard) holds the settings, the seed derivation, the shard
 list, the counts and the timings; ``demos_per_s_per_core`` per family is demos / (sampling + planning seconds)
 of that family, each worker running on one core (one torch thread).
@@ -49,7 +50,7 @@ from pathlib import Path
 import torch
 
 from raft_gym import __version__
-from raft_gym.data.hdf5 import merge
+from raft_gym.data.hdf5_write import merge
 from raft_gym.data.shards import (ShardTask, empty_stats, init_worker, read_shard_summary, run_shard, same_settings,
                                   shard_path)
 from raft_gym.data.workers import worker_pool
@@ -269,6 +270,15 @@ def _run_tasks(cfg: GenerateConfig, todo: list[ShardTask], progress: _Progress, 
                 on_done(summary)
 
 
+def _remove_stale_temporaries(todo: list[ShardTask]) -> None:
+    """Delete the temporaries that killed writers of the unfinished shards left beside them (named by
+    :func:`raft_gym.files.atomic_path`: ``.<stem>.<random>.tmp<suffix>``)."""
+    for task in todo:
+        path = Path(task.path)
+        for stale in path.parent.glob(f".{path.stem}.*.tmp{path.suffix}"):
+            stale.unlink(missing_ok=True)
+
+
 def generate(cfg: GenerateConfig) -> dict:
     """Run (or resume) the generation job of ``cfg``; returns the final manifest (also in ``out``)."""
     if not isinstance(cfg, GenerateConfig):
@@ -288,6 +298,7 @@ def generate(cfg: GenerateConfig) -> dict:
         if found is not None:
             summaries[t.index] = found
     todo = [t for t in tasks if t.index not in summaries]
+    _remove_stale_temporaries(todo)
     run = {"started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
            "workers": cfg.workers, "backend": cfg.backend, "shards_skipped": len(summaries), "shards_done": 0,
            "demos": 0, "wall_s": 0.0}

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from raft_gym.data.hdf5 import SEQUENCE_LENGTH, DatasetReader, DemoRecord, write_shard
+from raft_gym.data.hdf5 import SEQUENCE_LENGTH, DatasetReader
+from raft_gym.data.hdf5_write import DemoRecord, write_shard
 from raft_gym.problems import sample_problem
 
 __all__ = ["SCENE_MIX", "PROBLEM_MIX", "SHARD_ATTR", "ShardTask", "shard_path", "init_worker", "run_shard",

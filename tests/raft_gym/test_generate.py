@@ -108,7 +108,7 @@ def test_sigkill_then_rerun_gives_the_same_rows(reference, tmp_path):
     first = (out / "shard_00000.h5").stat()
     assert main(["generate", "--out", str(out), *CLI_ARGS]) == 0
     assert (out / "shard_00000.h5").stat().st_mtime_ns == first.st_mtime_ns  # finished shards are not redone
-    assert not list(out.glob("*.tmp"))
+    assert not list(out.glob("*.tmp*"))  # the killed writers' temporaries are gone too
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["status"] == "complete" and len(manifest["runs"]) == 2
     assert manifest["runs"][1]["shards_skipped"] == len(present)

@@ -12,14 +12,22 @@ import numpy as np
 import pytest
 import torch
 
+from pathlib import Path
+
 from raft_gym.data import DatasetReader, DatasetWriter, DemoRecord, merge, write_shard
-from raft_gym.data.hdf5 import _records_to_columns
+from raft_gym.data.hdf5_write import records_to_columns
 from raft_gym.problems import PlanningProblem
 from raft_gym.robot import JOINT_LIMITS, fk
 from raft_gym.scene.primitives import Cuboid, Cylinder, quat_to_rotation
 
 LO, HI = JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def temporaries(path) -> list:
+    """The temporary files a writer of ``path`` leaves beside it (raft_gym.files.atomic_path's names)."""
+    path = Path(path)
+    return sorted(path.parent.glob(f".{path.stem}.*.tmp{path.suffix}"))
 
 
 def unit(rng, n=4):
@@ -79,7 +87,7 @@ def test_round_trip_padding_zero_volume_and_hybrid_selection(tmp_path):
     with DatasetWriter(path, chunk_rows=3, attrs={"generator": "test"}) as w:
         w.append(recs[0])
         w.append(recs[1:])
-    assert not os.path.exists(f"{path}.tmp")
+    assert not temporaries(path)
 
     with h5py.File(path, "r") as f:  # raw layout: MπNets names at the root, float32, C / Y trimmed
         assert f["cuboid_centers"].shape == (7, 5, 3) and f["cylinder_radii"].shape == (7, 3, 1)
@@ -145,7 +153,7 @@ def test_writer_rejects_bad_records(tmp_path):
         with DatasetWriter(tmp_path / "b.hdf5") as w:
             w.append(record(rng))
             raise RuntimeError("generator crashed")
-    assert not os.path.exists(tmp_path / "b.hdf5") and not os.path.exists(tmp_path / "b.hdf5.tmp")
+    assert not os.path.exists(tmp_path / "b.hdf5") and not temporaries(tmp_path / "b.hdf5")
 
 
 # ---------------------------------------------------------------------------------------------- MπNets files
@@ -288,7 +296,7 @@ def test_nan_in_solutions_rejected(tmp_path, mpinets_file):
     rng = np.random.default_rng(8)
     with pytest.raises(ValueError, match="hybrid_solution"):
         DemoRecord(**{**record(rng).__dict__, "hybrid_solution": h[2]})
-    cols = _records_to_columns([record(rng)])
+    cols = records_to_columns([record(rng)])
     cols["hybrid_solutions"][0, 3, 3] = np.nan
     with DatasetWriter(tmp_path / "w.hdf5") as w:
         with pytest.raises(ValueError, match="'hybrid_solutions' contains NaN"):
@@ -314,27 +322,31 @@ WRITER_SCRIPT = textwrap.dedent("""
 """)
 
 
-def kill_mid_write(path):
+def kill_mid_write(path) -> Path:
+    """Kill a writer of ``path`` after its first flush; returns the temporary it leaves."""
     script = WRITER_SCRIPT.format(repo=REPO, tests=os.path.dirname(os.path.abspath(__file__)))
+    before = set(temporaries(path))
     proc = subprocess.Popen([sys.executable, "-c", script, str(path)], stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "flushed"
-        assert os.path.getsize(f"{path}.tmp") > 0
+        (tmp,) = set(temporaries(path)) - before
+        assert os.path.getsize(tmp) > 0
         os.kill(proc.pid, signal.SIGKILL)
         assert proc.wait(timeout=30) == -signal.SIGKILL
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    return tmp
 
 
 def test_atomic_writer_survives_sigkill(tmp_path):
     path = tmp_path / "shard.hdf5"
-    kill_mid_write(path)
+    left = kill_mid_write(path)
     assert not os.path.exists(path)  # the killed writer left only its temporary
     rng = np.random.default_rng(5)
     write_shard(path, [record(rng) for _ in range(5)])
-    assert len(DatasetReader(path)) == 5 and not os.path.exists(f"{path}.tmp")
+    assert len(DatasetReader(path)) == 5 and temporaries(path) == [left]  # the finished writer left none
     kill_mid_write(path)  # a second killed writer leaves the previous complete file intact
     assert len(DatasetReader(path)) == 5
 
@@ -365,7 +377,7 @@ def test_merge_shards_with_different_widths(tmp_path, mpinets_file):
     cut.write_bytes(open(pb, "rb").read()[:-64])
     with pytest.raises(ValueError, match=str(cut)):
         merge([pa, cut], tmp_path / "bad.hdf5")
-    assert not os.path.exists(tmp_path / "bad.hdf5") and not os.path.exists(tmp_path / "bad.hdf5.tmp")
+    assert not os.path.exists(tmp_path / "bad.hdf5") and not temporaries(tmp_path / "bad.hdf5")
 
 
 # ---------------------------------------------------------------------------------------------- workers
