@@ -9,6 +9,7 @@ compared, as an object graph, with the fixture unpickled onto the same stand-ins
 from __future__ import annotations
 
 import importlib.util
+import os
 import pickle
 import pickletools
 import uuid
@@ -122,10 +123,9 @@ def test_refuses_os_system(tmp_path, marker):
 
     class Evil:
         def __reduce__(self):
-            import os
             return os.system, (f"touch {marker}",)
     (tmp_path / "b.pkl").write_bytes(pickle.dumps({"tabletop": {"task_oriented": [Evil()]}}))
-    _refusal(tmp_path / "b.pkl", f"{Evil.__reduce__(None)[0].__module__}.system")  # posix.system
+    _refusal(tmp_path / "b.pkl", f"{os.system.__module__}.system")  # pickled as posix.system
 
 
 def test_refuses_eval_and_other_callables(tmp_path, marker):
