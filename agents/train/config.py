@@ -34,6 +34,11 @@ def fail(key: str, msg: str):
     raise ValueError(f"config key {key!r}: {msg}")
 
 
+def _rule(key: str, error: ValueError) -> str:
+    """raft_gym.validate's message without the leading name (the config key is named once, by :func:`fail`)."""
+    return str(error).removeprefix(f"{key} ")
+
+
 def check_int(key: str, v, lo: int, none: bool = False):
     """``v`` as an int >= ``lo`` (None allowed with ``none``)."""
     if v is None and none:
@@ -41,7 +46,7 @@ def check_int(key: str, v, lo: int, none: bool = False):
     try:
         return validate.check_int(key, v, lo)
     except ValueError as e:
-        fail(key, f"{e}{' (or null)' if none else ''}")
+        fail(key, f"{_rule(key, e)}{' (or null)' if none else ''}")
 
 
 def check_float(key: str, v, lo: float | None = None, hi: float | None = None, none: bool = False):
@@ -68,7 +73,7 @@ def check_choice(key: str, v, options):
     try:
         return validate.check_choice(key, v, options)
     except ValueError as e:
-        fail(key, str(e))
+        fail(key, _rule(key, e))
 
 
 def check_bool(key: str, v):
