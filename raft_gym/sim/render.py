@@ -18,8 +18,6 @@ pixels (segmentation mask) are in front of the last frame's depth, earlier frame
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from functools import lru_cache
 from pathlib import Path
 
@@ -28,7 +26,9 @@ import torch
 
 from raft_gym.scene.scenes import SCENE_TYPES
 from raft_gym.sim.camera import CameraConfig
-from raft_gym.sim.verifier import BulletVerifier, _as_configs, _target_matrix
+from raft_gym.files import atomic_path
+from raft_gym.sim.verdicts import as_configs, target_matrix
+from raft_gym.sim.verifier import BulletVerifier
 
 __all__ = ["render_rgb", "render_trajectory", "frame_indices", "save_png", "default_camera", "ROBOT_COLOR",
            "OBSTACLE_COLORS", "DEFAULT_VIEW_POSITIONS", "DEFAULT_VIEW_TARGET"]
@@ -207,10 +207,10 @@ def render_rgb(verifier: BulletVerifier, q, camera: CameraConfig, *, target_pose
     shadows (about twice the rendering time). The arm is left where it was.
     """
     _check_inputs(verifier, camera)
-    qs = _as_configs(q)
+    qs = as_configs(q)
     if qs.shape[0] != 1:
         raise ValueError(f"render_rgb takes one configuration (7,), got shape {tuple(np.shape(q))}")
-    target = None if target_pose is None else _target_matrix(target_pose)
+    target = None if target_pose is None else target_matrix(target_pose)
     rgb, depth, _ = _render_frames(verifier, qs, camera, shadow)[0]
     if target is not None:
         _draw_target(rgb, depth, camera, target)
@@ -242,11 +242,11 @@ def render_trajectory(verifier: BulletVerifier, trajectory, camera: CameraConfig
     ndim = trajectory.ndim if isinstance(trajectory, torch.Tensor) else np.ndim(trajectory)
     if ndim != 2:
         raise ValueError(f"trajectory must have shape (T, 7), got {ndim} dimensions")
-    traj = _as_configs(trajectory, "trajectory")
+    traj = as_configs(trajectory, "trajectory")
     if mode not in ("filmstrip", "overlay"):
         raise ValueError(f"mode must be 'filmstrip' or 'overlay', got {mode!r}")
     picks = frame_indices(len(traj), num_frames)
-    target = None if target_pose is None else _target_matrix(target_pose)
+    target = None if target_pose is None else target_matrix(target_pose)
     frames = _render_frames(verifier, traj[picks], camera, shadow)
     if mode == "filmstrip":
         if target is not None:
@@ -276,15 +276,6 @@ def save_png(image: np.ndarray, path) -> Path:
         raise ValueError(f"image must be a non-empty (H, W, 3) or (H, W, 4) uint8 array, got {image.dtype} "
                          f"{image.shape}")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            Image.fromarray(np.ascontiguousarray(image)).save(fh, format="PNG")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        Image.fromarray(np.ascontiguousarray(image)).save(tmp, format="PNG")
     return path

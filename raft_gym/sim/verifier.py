@@ -40,7 +40,6 @@ evaluator uses the two bullet checks, as here).
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -52,11 +51,12 @@ from raft_gym.robot.hd_model import require_hd_model
 from raft_gym.robot.spheres import SELF_SPHERES_PATH
 from raft_gym.robot.spheres import self_collision as sphere_self_collision
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
-from raft_gym.scene.primitives import quat_to_rotation as quat_wxyz_to_matrix
 from raft_gym.sim.bullet_world import BulletWorld
+from raft_gym.sim.verdicts import ConfigFlags, TrajectoryCheck, as_configs, target_matrix
+from raft_gym.validate import check_positive
 
-__all__ = ["BulletVerifier", "TrajectoryCheck", "ConfigFlags", "DENSE_RESOLUTION", "RULE_NAME", "rule_fingerprint",
-           "primitive_sdf", "orientation_error_deg", "quat_wxyz_to_matrix"]
+__all__ = ["BulletVerifier", "DENSE_RESOLUTION", "RULE_NAME", "rule_fingerprint", "primitive_sdf",
+           "orientation_error_deg", "interpolate_segments"]
 
 DENSE_RESOLUTION = 0.01  # rad: max joint step of the dense check between waypoints
 RULE_NAME = "mpinets-evaluator"  # recorded with every split built under this rule
@@ -71,91 +71,6 @@ def rule_fingerprint() -> str:
     return digest.hexdigest()[:16]
 
 
-@dataclass(frozen=True)
-class ConfigFlags:
-    """Per-configuration verdicts of N configurations, each (N,): ``scene`` (low AND high detail penetrate),
-    ``self`` (high-detail self contact OR spheres), ``limits`` (published limits ± 1e−5 violated), ``depth``
-    (m, high-detail penetration where ``scene``, else 0), ``low_contact`` (any low-detail scene penetration or
-    filtered self contact: the generator's extra test)."""
-
-    scene: np.ndarray
-    self: np.ndarray
-    limits: np.ndarray
-    depth: np.ndarray
-    low_contact: np.ndarray
-
-    @property
-    def violation(self) -> np.ndarray:
-        return self.scene | self.self | self.limits
-
-
-@dataclass(frozen=True)
-class TrajectoryCheck:
-    """Per-waypoint verdicts of a trajectory of H waypoints (:class:`ConfigFlags` as (H,) arrays).
-
-    ``scene_collision``, ``self_collision``, ``joint_limit_violation``, ``low_detail_contact`` (H,) bool and
-    ``collision_depth`` (H,) metres. When a ``resolution`` was given, the ``segment_*`` arrays (H−1,) report
-    the configurations interpolated strictly between waypoints h and h+1 (linear in joint space, max joint
-    step ≤ resolution); otherwise they are None. Joint limits need no segment check: the limits are a box,
-    so segments between valid waypoints stay valid.
-    """
-
-    scene_collision: np.ndarray
-    self_collision: np.ndarray
-    joint_limit_violation: np.ndarray
-    collision_depth: np.ndarray
-    low_detail_contact: np.ndarray
-    resolution: float | None = None
-    segment_scene_collision: np.ndarray | None = None
-    segment_self_collision: np.ndarray | None = None
-    segment_collision_depth: np.ndarray | None = None
-    segment_low_detail_contact: np.ndarray | None = None
-
-    def _any(self, waypoints: np.ndarray, segments: np.ndarray | None) -> bool:
-        return bool(waypoints.any() or (segments is not None and segments.any()))
-
-    @property
-    def in_collision(self) -> bool:
-        return self._any(self.scene_collision, self.segment_scene_collision)
-
-    @property
-    def in_self_collision(self) -> bool:
-        return self._any(self.self_collision, self.segment_self_collision)
-
-    @property
-    def violates_joint_limits(self) -> bool:
-        return bool(self.joint_limit_violation.any())
-
-    @property
-    def physical_violation(self) -> bool:
-        """A violation of MπNets' evaluator rule (at the waypoints and, if checked, between them)."""
-        return self.in_collision or self.in_self_collision or self.violates_joint_limits
-
-    @property
-    def generator_violation(self) -> bool:
-        """A violation of the generator's rule: the evaluator's, or any low-detail bullet contact."""
-        return self.physical_violation or self._any(self.low_detail_contact, self.segment_low_detail_contact)
-
-    @property
-    def max_collision_depth(self) -> float:
-        depth = float(self.collision_depth.max(initial=0.0))
-        if self.segment_collision_depth is not None:
-            depth = max(depth, float(self.segment_collision_depth.max(initial=0.0)))
-        return depth
-
-
-def _as_configs(q, name: str = "q") -> np.ndarray:
-    """(7,) or (H, 7) numpy / torch → (H, 7) float64, validated."""
-    if isinstance(q, torch.Tensor):
-        q = q.detach().cpu().double().numpy()
-    q = np.asarray(q, dtype=np.float64)
-    if q.ndim == 1:
-        q = q[None]
-    if q.ndim != 2 or q.shape[-1] != 7 or q.shape[0] == 0:
-        raise ValueError(f"{name} must have shape (7,) or (H, 7) with H >= 1, got {q.shape}")
-    if not np.isfinite(q).all():
-        raise ValueError(f"{name} contains NaN or inf")
-    return q
 
 
 def primitive_sdf(primitive: Cuboid | Cylinder, point) -> float:
@@ -177,25 +92,6 @@ def orientation_error_deg(rot_a: np.ndarray, rot_b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(np.linalg.norm(vee, axis=-1) / 2, cos))
 
 
-def _target_matrix(target_pose) -> np.ndarray:
-    """(4, 4) homogeneous matrix, or (position (3,), quaternion wxyz (4,)) → (4, 4) float64."""
-    if isinstance(target_pose, (tuple, list)) and len(target_pose) == 2:
-        pos = np.asarray(torch.as_tensor(target_pose[0]).cpu(), dtype=np.float64).reshape(-1)
-        quat = np.asarray(torch.as_tensor(target_pose[1]).cpu(), dtype=np.float64).reshape(-1)
-        if pos.shape != (3,) or quat.shape != (4,):
-            raise ValueError(f"target (position, quaternion) needs shapes (3,), (4,), got {pos.shape}, {quat.shape}")
-        if not (np.isfinite(pos).all() and np.isfinite(quat).all()) or np.linalg.norm(quat) < 1e-12:
-            raise ValueError("target position / quaternion must be finite and the quaternion non-zero")
-        mat = np.eye(4)
-        mat[:3, :3], mat[:3, 3] = quat_wxyz_to_matrix(quat), pos
-        return mat
-    mat = np.asarray(torch.as_tensor(target_pose).cpu(), dtype=np.float64)
-    if mat.shape != (4, 4) or not np.isfinite(mat).all():
-        raise ValueError(f"target_pose must be a finite (4, 4) matrix or (position, quaternion), got {mat.shape}")
-    if not np.allclose(mat[:3, :3] @ mat[:3, :3].T, np.eye(3), atol=1e-4) or not np.allclose(mat[3], [0, 0, 0, 1]):
-        raise ValueError("target_pose is not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
-    return mat
-
 
 def interpolate_segments(q: np.ndarray, resolution: float) -> tuple[np.ndarray, np.ndarray]:
     """Configurations strictly inside each segment of q (H, 7) (max joint step ≤ resolution) and their segment
@@ -210,12 +106,6 @@ def interpolate_segments(q: np.ndarray, resolution: float) -> tuple[np.ndarray, 
     if not configs:
         return np.zeros((0, 7)), np.zeros(0, dtype=int)
     return np.concatenate(configs), np.concatenate(owner)
-
-
-def _check_resolution(resolution) -> float:
-    if not (isinstance(resolution, (int, float)) and np.isfinite(resolution) and resolution > 0):
-        raise ValueError(f"resolution must be a positive number of radians, got {resolution!r}")
-    return float(resolution)
 
 
 class BulletVerifier:
@@ -295,7 +185,7 @@ class BulletVerifier:
         so only "some configuration violates" is exact; the flags are partial (``all_valid`` uses this).
         """
         self._require_open()
-        qs = _as_configs(q)
+        qs = as_configs(q)
         n = len(qs)
         limits = ~within_limits(torch.as_tensor(qs)).numpy()
         spheres = sphere_self_collision(torch.as_tensor(qs)).numpy()
@@ -351,7 +241,7 @@ class BulletVerifier:
         """Link-name pairs in filtered penetrating self contact of the ``"low"`` / ``"high"`` detail model at
         one configuration (7,)."""
         self._require_open()
-        qs = _as_configs(q)
+        qs = as_configs(q)
         if qs.shape[0] != 1:
             raise ValueError(f"self_contact_pairs takes one configuration (7,), got {qs.shape[0]}")
         if model not in ("low", "high"):
@@ -365,16 +255,16 @@ class BulletVerifier:
         self._require_open()
         if not cap > 0:
             raise ValueError(f"clearance cap must be > 0, got {cap}")
-        return self._low.min_clearance(_as_configs(q), float(cap))
+        return self._low.min_clearance(as_configs(q), float(cap))
 
     # ------------------------------------------------------------------ trajectories
     def check_trajectory(self, traj, resolution: float | None = None) -> TrajectoryCheck:
         """Per-waypoint verdicts of traj (H, 7); with ``resolution`` (rad) also the interpolated segments."""
-        q = _as_configs(traj, "traj")
+        q = as_configs(traj, "traj")
         w = self.config_flags(q)
         if resolution is None:
             return TrajectoryCheck(w.scene, w.self, w.limits, w.depth, w.low_contact)
-        inner, owner = interpolate_segments(q, _check_resolution(resolution))
+        inner, owner = interpolate_segments(q, check_positive("resolution", resolution))
         s = self.config_flags(inner)
         n_seg = len(q) - 1
         seg_scene, seg_self, seg_low, seg_depth = (np.zeros(n_seg, bool), np.zeros(n_seg, bool),
@@ -388,8 +278,8 @@ class BulletVerifier:
 
     def dense_valid(self, traj, resolution: float = DENSE_RESOLUTION) -> bool:
         """No rule violation at the waypoints of traj (H, 7) nor between them at ``resolution`` (early exit)."""
-        q = _as_configs(traj, "traj")
-        inner, _ = interpolate_segments(q, _check_resolution(resolution))
+        q = as_configs(traj, "traj")
+        inner, _ = interpolate_segments(q, check_positive("resolution", resolution))
         return self.all_valid(q) and (len(inner) == 0 or self.all_valid(inner))
 
     def evaluate(self, traj, target_pose, target_volume: Cuboid | Cylinder | None = None,
@@ -410,11 +300,10 @@ class BulletVerifier:
         fs = 1/dt), ``num_waypoints``.
         """
         self._require_open()
-        q = _as_configs(traj, "traj")
-        target = _target_matrix(target_pose)
-        _check_resolution(dense_resolution)
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be > 0 seconds, got {dt}")
+        q = as_configs(traj, "traj")
+        target = target_matrix(target_pose)
+        check_positive("dense_resolution", dense_resolution)
+        check_positive("dt", dt)
         volumes = [] if target_volume is None else [target_volume]
         for v in [*volumes, *negative_volumes]:
             if not isinstance(v, (Cuboid, Cylinder)):
