@@ -43,8 +43,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from raft_gym.scene.primitives import Cuboid
-from raft_gym.scene.scenes import yaw_matrix, yaw_quat
+from raft_gym.scene.primitives import Cuboid, yaw_matrix, yaw_quat
 
 __all__ = ["sample_dresser", "split_front", "BOARDS_PER_DRAWER"]
 

@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-__all__ = ["Cuboid", "Cylinder", "Primitives", "quat_to_matrix", "quat_to_rotation"]
+__all__ = ["Cuboid", "Cylinder", "Primitives", "quat_to_matrix", "quat_to_rotation", "yaw_quat", "yaw_matrix"]
 
 
 def _unit_quat(q) -> np.ndarray:
@@ -35,6 +35,24 @@ def quat_to_rotation(quat) -> np.ndarray:
     return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
                      2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
                      2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(*q.shape[:-1], 3, 3)
+
+
+def yaw_quat(theta: float) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of Rz(theta), returned as a fixed point of ``Cuboid``'s
+    normalisation so that a primitive rebuilt from its own stored quaternion is bit-identical."""
+    q = np.array([np.cos(theta / 2.0), 0.0, 0.0, np.sin(theta / 2.0)])
+    for _ in range(8):
+        q_next = q / np.linalg.norm(q)
+        if np.array_equal(q_next, q):
+            break
+        q = q_next
+    return q
+
+
+def yaw_matrix(theta: float) -> np.ndarray:
+    """(3, 3) rotation about the world z axis."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _box_sdf(q: np.ndarray) -> float:

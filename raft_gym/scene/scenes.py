@@ -19,32 +19,18 @@ from typing import Any
 import numpy as np
 import torch
 
+from raft_gym.scene.cubby import sample_cubby, sample_merged_cubby
+from raft_gym.scene.dresser import sample_dresser
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
+from raft_gym.scene.tabletop import sample_tabletop
+from raft_gym.validate import check_choice, check_seed
 
-__all__ = ["SCENE_TYPES", "MAX_CUBOIDS", "MAX_CYLINDERS", "Scene", "generate_scene", "yaw_quat",
-           "yaw_matrix", "primitive_to_dict", "primitive_from_dict"]
+__all__ = ["SCENE_TYPES", "MAX_CUBOIDS", "MAX_CYLINDERS", "Scene", "generate_scene", "primitive_to_dict",
+           "primitive_from_dict"]
 
 SCENE_TYPES = ("tabletop", "cubby", "merged_cubby", "dresser")
 MAX_CUBOIDS = 40  # pipeline cut-offs (spec §0.2): a scene needs fewer than these
 MAX_CYLINDERS = 40
-
-
-def yaw_quat(theta: float) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of Rz(theta), returned as a fixed point of ``Cuboid``'s
-    normalisation so that a primitive rebuilt from its own stored quaternion is bit-identical."""
-    q = np.array([np.cos(theta / 2.0), 0.0, 0.0, np.sin(theta / 2.0)])
-    for _ in range(8):
-        q_next = q / np.linalg.norm(q)
-        if np.array_equal(q_next, q):
-            break
-        q = q_next
-    return q
-
-
-def yaw_matrix(theta: float) -> np.ndarray:
-    """(3, 3) rotation about the world z axis."""
-    c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def primitive_to_dict(p: Cuboid | Cylinder) -> dict:
@@ -163,17 +149,10 @@ class Scene:
 
 def generate_scene(scene_type: str, seed: int) -> Scene:
     """Draw a ``scene_type`` scene from ``np.random.default_rng(seed)`` (same seed ⇒ same scene)."""
-    # Imported here: the family modules use the helpers of this module.
-    from raft_gym.scene.cubby import sample_cubby, sample_merged_cubby
-    from raft_gym.scene.dresser import sample_dresser
-    from raft_gym.scene.tabletop import sample_tabletop
-
     samplers = {"tabletop": sample_tabletop, "cubby": sample_cubby,
                 "merged_cubby": sample_merged_cubby, "dresser": sample_dresser}
-    if scene_type not in samplers:
-        raise ValueError(f"scene_type must be one of {SCENE_TYPES}, got {scene_type!r}")
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    check_choice("scene_type", scene_type, SCENE_TYPES)
+    seed = check_seed(seed)
     rng = np.random.default_rng(int(seed))
     while True:
         parts = samplers[scene_type](rng)

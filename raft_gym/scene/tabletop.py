@@ -27,8 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from raft_gym.scene.primitives import Cuboid, Cylinder
-from raft_gym.scene.scenes import yaw_quat
+from raft_gym.scene.primitives import Cuboid, Cylinder, yaw_quat
 
 __all__ = ["sample_tabletop", "OBJECT_SPACING", "MAX_FOOTPRINT", "TARGET_BAND"]
 
