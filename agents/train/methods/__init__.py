@@ -12,4 +12,4 @@ from agents.train.methods.pretrain import FlowPretraining
 __all__ = ["FINETUNE_METHODS", "FlowPretraining", "DPO", "RWR", "PPO", "DPOSettings", "RWRSettings", "PPOSettings"]
 
 #: fine-tuning config ``method`` → method class
-FINETUNE_METHODS = {"dpo": DPO, "rwr": RWR, "ppo": PPO}
+FINETUNE_METHODS = {method.name: method for method in (DPO, RWR, PPO)}

@@ -38,6 +38,7 @@ class DPOSettings:
 class DPO(FineTuning):
     """Offline preference tuning on stored pairs (module docstring)."""
 
+    name = "dpo"
     Settings = DPOSettings
     LOSS_TERMS = ("dpo", "fm", "kin")
 

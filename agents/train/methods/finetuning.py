@@ -43,11 +43,13 @@ def settings_section(key: str, value, settings_cls):
 
 class FineTuning:
     """Base of the fine-tuning methods (module docstring): ``cfg`` a FinetuneConfig, ``device`` a torch device.
-    Subclasses set ``LOSS_TERMS``, ``Settings`` (their config section's dataclass), ``loss``, ``total_steps`` and
-    ``iterations``, and implement ``round`` and ``compute_loss``."""
+    Subclasses set ``name``, ``LOSS_TERMS``, ``Settings`` (the dataclass of their config section ``name``), ``loss``,
+    ``total_steps`` and ``iterations``, and implement ``check_config``, ``round`` and ``compute_loss``."""
 
     kind = "finetune"
     distributed = False
+    #: the registry name, also the config section of the method's settings (``dpo``, ``rwr``, ``ppo``)
+    name = ""
     LOSS_TERMS: tuple = ()
 
     def __init__(self, cfg, device: torch.device):
@@ -72,11 +74,6 @@ class FineTuning:
         self.eval_every = cfg.monitor["every"]
         self.iterations = None
         self._monitor_inputs = None
-
-    @property
-    def name(self) -> str:
-        """The method's registry name, also its config section (``dpo``, ``rwr``, ``ppo``)."""
-        return self.cfg.method
 
     @property
     def beta(self) -> float | None:
@@ -132,7 +129,7 @@ class FineTuning:
         return {"model_config": self.model_config, "counters": {"grad_steps": step, **self.counters},
                 "rng": {"scheme": "derive_seed(seed, step or iteration, 0, stream)", "seed": cfg.seed},
                 "data": self.data_info,
-                "finetune": {"method": cfg.method, "beta": self.beta, "base_checkpoint": str(cfg.base),
+                "finetune": {"method": self.name, "beta": self.beta, "base_checkpoint": str(cfg.base),
                              "base_sha256": self.base_sha256, "prefs": self.prefs_record(), "budget": cfg.budget,
                              "total_grad_steps": self.total_steps, "iterations": self.iterations}}
 
@@ -145,7 +142,7 @@ class FineTuning:
         self.counters.update({k: v for k, v in ckpt["counters"].items() if k != "grad_steps"})
 
     def summary(self, step: int) -> dict:
-        return {"method": self.cfg.method, "grad_steps": step, "total_grad_steps": self.total_steps,
+        return {"method": self.name, "grad_steps": step, "total_grad_steps": self.total_steps,
                 "env_reward_evals": self.counters["env_reward_evals"], "iteration": self.counters["iteration"],
                 "iterations": self.iterations}
 

@@ -144,6 +144,7 @@ class RWRSettings:
 class RWR(OnlineFineTuning):
     """Reward-weighted flow matching on deterministic-sampler samples (module docstring)."""
 
+    name = "rwr"
     Settings = RWRSettings
     LOSS_TERMS = ("rwr", "fm", "kin")
 
@@ -191,6 +192,7 @@ class PPOSettings:
 class PPO(OnlineFineTuning):
     """PPO-clip over the noisy flow chain with group-relative advantages (module docstring)."""
 
+    name = "ppo"
     Settings = PPOSettings
     LOSS_TERMS = ("objective", "kl", "fm", "kin")
 
