@@ -1,1 +1,93 @@
-"""Problem files in the formats the field uses: robometrics / cuRobo YAML, MπNets test pickles."""
+"""Problem files in the formats the field uses, read by content and written by name.
+
+=================  ==========================================  =====================================================
+format             read                                        write
+=================  ==========================================  =====================================================
+``raft-gym``       :func:`raft_gym.problems.load_problems`     :func:`raft_gym.problems.save_problems` (``.gz``: gzip)
+``robometrics``    :func:`.robometrics.read_robometrics`       :func:`.robometrics.write_robometrics`
+``mpinets-json``   :func:`.mpinets_json.read_mpinets_json`     :func:`.mpinets_json.write_mpinets_json`
+``mpinets-pickle`` :func:`.mpinets_pickle.read_mpinets_pickle` :func:`.mpinets_pickle.write_mpinets_pickle`
+=================  ==========================================  =====================================================
+
+:func:`read_problem_file` looks at the bytes, not the name: gzip or a JSON object with our ``format`` tag →
+ours; a JSON object tagged ``mpinets-json`` → that; a pickle stream (protocol ≥ 2 header) → MπNets' pickle,
+through the restricted unpickler (written opcode by opcode: nothing is ever pickled); anything else is parsed as YAML (safe loader) and must have robometrics'
+layout. Every reader raises one ValueError line naming the file, the problem and the field.
+"""
+from __future__ import annotations
+
+import gzip
+import os
+from pathlib import Path
+from typing import Sequence
+
+from raft_gym.files import atomic_path
+from raft_gym.formats.mpinets_json import FORMAT_NAME as MPINETS_JSON, read_mpinets_json, write_mpinets_json
+from raft_gym.formats.mpinets_pickle import read_mpinets_pickle, write_mpinets_pickle
+from raft_gym.formats.robometrics import GOAL_FRAMES, read_robometrics, write_robometrics
+from raft_gym.problems import PlanningProblem, load_problems, save_problems
+from raft_gym.validate import check_choice
+
+__all__ = ["READ_FORMATS", "WRITE_FORMATS", "detect_format", "read_problem_file", "write_problem_file"]
+
+READ_FORMATS = ("raft-gym", "robometrics", "mpinets-json", "mpinets-pickle")
+WRITE_FORMATS = ("raft-gym", "robometrics", "robometrics-extras", "mpinets-json", "mpinets-pickle")
+_HEAD = 4096  # bytes looked at to tell the formats apart
+
+
+def _json_format(head: bytes) -> str | None:
+    text = head.lstrip()
+    if not text.startswith(b"{"):
+        return None
+    return MPINETS_JSON if f'"format": "{MPINETS_JSON}"'.encode() in text or f'"format":"{MPINETS_JSON}"'.encode() in text \
+        else "raft-gym"
+
+
+def detect_format(path: str | os.PathLike) -> str:
+    """The format of the file at ``path`` (one of :data:`READ_FORMATS`), from its first bytes."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(_HEAD)
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read ({e.strerror or type(e).__name__})") from None
+    if head[:2] == b"\x1f\x8b":
+        try:
+            with gzip.open(path, "rb") as f:
+                head = f.read(_HEAD)
+        except (OSError, EOFError) as e:
+            raise ValueError(f"{path}: a gzip file that cannot be decompressed ({e})") from None
+        return _json_format(head) or "raft-gym"
+    if head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05"):
+        return "mpinets-pickle"
+    return _json_format(head) or "robometrics"
+
+
+def read_problem_file(path: str | os.PathLike, goal_frame: str = "auto") -> list[PlanningProblem]:
+    """Every problem of a problem file of any :data:`READ_FORMATS` (detected by content); ``goal_frame`` is
+    the frame of a robometrics file's goal poses (:data:`raft_gym.formats.robometrics.GOAL_FRAMES`)."""
+    check_choice("goal_frame", goal_frame, GOAL_FRAMES)
+    fmt = detect_format(path)
+    if fmt == "robometrics":
+        return read_robometrics(path, goal_frame)
+    if fmt == MPINETS_JSON:
+        return read_mpinets_json(path)
+    if fmt == "mpinets-pickle":
+        return read_mpinets_pickle(path)
+    return load_problems(path)
+
+
+def write_problem_file(path: str | os.PathLike, problems: Sequence[PlanningProblem], fmt: str = "raft-gym",
+                       goal_frame: str = "panda_hand") -> Path:
+    """Write ``problems`` in ``fmt`` (:data:`WRITE_FORMATS`; ``robometrics-extras`` = robometrics plus our
+    region rule, seeds and info, an exact round trip), atomically. ``goal_frame`` for the robometrics ones."""
+    check_choice("format", fmt, WRITE_FORMATS)
+    if fmt.startswith("robometrics"):
+        return write_robometrics(path, problems, goal_frame=goal_frame, extras=fmt == "robometrics-extras")
+    if fmt == MPINETS_JSON:
+        return write_mpinets_json(path, problems)
+    if fmt == "mpinets-pickle":
+        return write_mpinets_pickle(path, problems)
+    with atomic_path(path) as tmp:
+        save_problems(tmp, problems)
+    return Path(path)

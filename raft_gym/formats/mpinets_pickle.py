@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from raft_gym.files import write_atomic
 from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, matrix_to_quat
 from raft_gym.scene.primitives import Cuboid, Cylinder, quat_to_rotation
 from raft_gym.scene.scenes import SCENE_TYPES
@@ -388,7 +389,7 @@ def _geo_primitive(p: Cuboid | Cylinder) -> _Obj:
                            "height": float(p.height)})
 
 
-def write_mpinets_pickle(path: str | os.PathLike, problems) -> None:
+def write_mpinets_pickle(path: str | os.PathLike, problems) -> Path:
     """Write problems as an MπNets test pickle (protocol 3, numpy 1.x class paths, geometrout 0.0.3.4 state).
 
     The stream is emitted opcode by opcode from the problems' values, so it holds exactly the class paths that
@@ -411,4 +412,4 @@ def write_mpinets_pickle(path: str | os.PathLike, problems) -> None:
     out = [pickle.PROTO + b"\x03"]
     _emit(out, data)
     out.append(pickle.STOP)
-    Path(path).write_bytes(b"".join(out))
+    return write_atomic(path, b"".join(out))
