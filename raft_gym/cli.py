@@ -8,12 +8,84 @@
 
 The learning subcommands (demo, pretrain, evaluate, prefs, finetune) are added on top of this parser by
 :mod:`agents.cli`, the console script, since ``raft_gym`` never imports ``agents``.
+
+File arguments are checked before the work starts, and a bad one (missing, the wrong kind, unwritable,
+corrupt) ends the command with ``raft-gym <command>: error: <file>: <what is wrong>`` on stderr, exit status 2
+and no traceback: the library reports such files as a ValueError or OSError naming them.
 """
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import os
 import sys
+from pathlib import Path
+
+
+def _one_line(error: Exception) -> str:
+    """An error as one line; an OSError as ``<file>: <reason>``."""
+    if isinstance(error, OSError) and error.filename is not None:
+        text = f"{error.filename}: {error.strerror or error}"
+    else:
+        text = str(error)
+    return " ".join(text.split())
+
+
+def _reporting_file_errors(command):
+    """``command(args)`` with a ValueError / OSError (a bad argument or file) reported in one line, status 2."""
+    @functools.wraps(command)
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return command(args)
+        except (ValueError, OSError) as e:
+            print(f"raft-gym {args.command}: error: {_one_line(e)}", file=sys.stderr)
+            return 2
+
+    return run
+
+
+def _writable_parent(option: str, path: Path) -> None:
+    """ValueError unless the nearest existing ancestor of ``path`` is a directory this process may write in."""
+    ancestor = path.absolute().parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise ValueError(f"{option} {path}: {ancestor} is a file, not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {path}: no permission to write in {ancestor}")
+
+
+def _output_file(option: str, path: str) -> Path:
+    """``path`` if a file can be written there; ValueError naming ``option`` and the path otherwise."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{option} {path}: is a directory, not a file")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ValueError(f"{option} {path}: no permission to overwrite it")
+    _writable_parent(option, path)
+    return path
+
+
+def _output_directory(option: str, path: str) -> Path:
+    """``path`` if it is, or can be made, a writable directory; ValueError naming ``option`` otherwise."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{option} {path}: is a file, not a directory")
+    if path.is_dir() and not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {path}: no permission to write in it")
+    _writable_parent(option, path)
+    return path
+
+
+def _input_directory(option: str, path: str) -> Path:
+    """``path`` if it is an existing directory; ValueError naming ``option`` otherwise."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{option} {path}: no such directory")
+    if not path.is_dir():
+        raise ValueError(f"{option} {path}: is a file, not a directory")
+    return path
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -26,6 +98,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from raft_gym.bench import format_results, run_benchmarks
 
+    if args.json:
+        _output_file("--json", args.json)
     results = run_benchmarks(device=args.device, quick=args.quick, seed=args.seed, threads=args.threads,
                              compare_ik=args.compare_ik)
     print(format_results(results))
@@ -39,6 +113,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_generate(args: argparse.Namespace) -> int:
     from raft_gym.data.generate import GenerateConfig, generate
 
+    _output_directory("--out", args.out)
     cfg = GenerateConfig(out=args.out, num_demos=args.num_demos, scene=args.scene, problem_type=args.problem_type,
                          workers=args.workers, shard_size=args.shard_size, planner=args.planner,
                          time_limit=args.time_limit, seed=args.seed, backend=args.backend,
@@ -61,6 +136,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 def _cmd_merge(args: argparse.Namespace) -> int:
     from raft_gym.data.generate import merge_run
 
+    _input_directory("dir", args.dir)
+    _output_file("--out", args.out)
     print(f"wrote {merge_run(args.dir, args.out)}")
     return 0
 
@@ -80,6 +157,10 @@ def _cmd_make_split(args: argparse.Namespace) -> int:
     from raft_gym.data.split_build import make_split
     from raft_gym.data.splits import split_info
 
+    if args.work_dir is not None:
+        _output_directory("--work-dir", args.work_dir)
+    if args.root is not None:
+        _output_directory("--root", args.root)
     expert = {**DEFAULT_EXPERT, **({"planner": args.planner} if args.planner else {}),
               **({"time_limit": args.time_limit} if args.time_limit else {})}
     hybrid = {**DEFAULT_HYBRID_EXPERT, **({"planner": args.hybrid_planner} if args.hybrid_planner else {}),
@@ -115,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--compare-ik", action="store_true",
                        help="also time pytorch-kinematics' PseudoInverseIK on the same targets (slow)")
     bench.add_argument("--json", default=None, help="also write the results to this JSON file")
-    bench.set_defaults(func=_cmd_bench)
+    bench.set_defaults(func=_reporting_file_errors(_cmd_bench))
 
     from raft_gym.data.generate import BACKENDS, EXPERTS
     from raft_gym.problems import PROBLEM_TYPES
@@ -142,12 +223,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="global: OMPL joint-space demos (default); hybrid: task-space plan + reactive controller "
                           "demos in hybrid_solutions; both: global-solved problems with their hybrid demo too")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
-    gen.set_defaults(func=_cmd_generate)
+    gen.set_defaults(func=_reporting_file_errors(_cmd_generate))
 
     merge = sub.add_parser("merge", help="concatenate the shards of a generate run into one HDF5 file")
     merge.add_argument("dir", help="a raft-gym generate --out directory")
     merge.add_argument("--out", required=True, help="merged .h5 file")
-    merge.set_defaults(func=_cmd_merge)
+    merge.set_defaults(func=_reporting_file_errors(_cmd_merge))
 
     from raft_gym.data.split_build import HYBRID_BATCH
     from raft_gym.data.splits import DEFINITIONS
@@ -184,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "between builds: each problem is classified once)")
     split.add_argument("--root", default=None, help="splits directory (default: the bundled raft_gym/data/splits)")
     split.add_argument("--no-progress", action="store_true")
-    split.set_defaults(func=_cmd_make_split)
+    split.set_defaults(func=_reporting_file_errors(_cmd_make_split))
     return parser
 
 

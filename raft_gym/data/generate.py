@@ -216,7 +216,9 @@ def _load_runs(path: str, settings: dict) -> list:
     try:
         with open(path, encoding="utf-8") as f:
             old = json.load(f)
-    except (OSError, json.JSONDecodeError):
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return []
+    if not isinstance(old, dict):  # not a manifest (or a corrupt one): rewritten by this run
         return []
     if not same_settings(old.get("settings"), settings):
         raise ValueError(f"{path} belongs to a run with settings {old.get('settings')}, this run has {settings}; "
@@ -270,11 +272,10 @@ def _run_tasks(cfg: GenerateConfig, todo: list[ShardTask], progress: _Progress, 
                 on_done(summary)
 
 
-def _remove_stale_temporaries(todo: list[ShardTask]) -> None:
-    """Delete the temporaries that killed writers of the unfinished shards left beside them (named by
-    :func:`raft_gym.files.atomic_path`: ``.<stem>.<random>.tmp<suffix>``)."""
-    for task in todo:
-        path = Path(task.path)
+def _remove_stale_temporaries(paths: list[str]) -> None:
+    """Delete the temporaries that killed writers of ``paths`` (the manifest, unfinished shards) left beside
+    them (named by :func:`raft_gym.files.atomic_path`: ``.<stem>.<random>.tmp<suffix>``)."""
+    for path in map(Path, paths):
         for stale in path.parent.glob(f".{path.stem}.*.tmp{path.suffix}"):
             stale.unlink(missing_ok=True)
 
@@ -298,7 +299,7 @@ def generate(cfg: GenerateConfig) -> dict:
         if found is not None:
             summaries[t.index] = found
     todo = [t for t in tasks if t.index not in summaries]
-    _remove_stale_temporaries(todo)
+    _remove_stale_temporaries([manifest_path, *(t.path for t in todo)])
     run = {"started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
            "workers": cfg.workers, "backend": cfg.backend, "shards_skipped": len(summaries), "shards_done": 0,
            "demos": 0, "wall_s": 0.0}
@@ -331,12 +332,15 @@ def merge_run(run_dir: str | os.PathLike, out_path: str | os.PathLike) -> str:
     manifest_path = Path(run_dir) / MANIFEST_NAME
     try:
         manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{run_dir}: no readable {MANIFEST_NAME} ({e}); is it a raft-gym generate directory?"
                          ) from None
-    paths = [Path(run_dir) / s["file"] for s in manifest["shards"]]
+    try:
+        paths, settings = [Path(run_dir) / s["file"] for s in manifest["shards"]], manifest["settings"]
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"{manifest_path}: not a raft-gym generate manifest (no {e})") from None
     missing = [p.name for p in paths if not p.exists()]
     if missing:
         raise ValueError(f"{run_dir}: {len(missing)} shard(s) not finished ({', '.join(missing[:5])}"
                          f"{', …' if len(missing) > 5 else ''}); run the same raft-gym generate command again first")
-    return merge(paths, out_path, attrs={"generate_settings": json.dumps(manifest["settings"])})
+    return merge(paths, out_path, attrs={"generate_settings": json.dumps(settings)})

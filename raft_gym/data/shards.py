@@ -220,13 +220,14 @@ def read_shard_summary(path: str, settings: dict) -> dict | None:
         summary = json.loads(DatasetReader(path).attrs[SHARD_ATTR])
         reader = DatasetReader(path, expert="hybrid" if summary.get("settings", {}).get("expert") == "hybrid"
                                else "global")
-    except (ValueError, KeyError, json.JSONDecodeError) as e:
+        demos = summary["demos"]
+    except (ValueError, KeyError, TypeError, AttributeError, json.JSONDecodeError) as e:
         raise ValueError(f"{path} is not a finished raft-gym generate shard ({type(e).__name__}: {e}); remove it "
                          f"or use another --out directory") from None
     if not same_settings(summary.get("settings"), settings):
         raise ValueError(f"{path} was written with settings {summary.get('settings')}, this run has {settings}; "
                          f"use another --out directory")
-    if len(reader) != summary["demos"]:
-        raise ValueError(f"{path} holds {len(reader)} demos, its summary says {summary['demos']}")
+    if len(reader) != demos:
+        raise ValueError(f"{path} holds {len(reader)} demos, its summary says {demos}")
     return summary
 

@@ -1,9 +1,14 @@
 """The command line: help, the demo and a quick benchmark run end to end."""
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
 from raft_gym.cli import build_parser, main
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_help_lists_subcommands(capsys):
@@ -32,3 +37,60 @@ def test_bench_quick_writes_json(tmp_path, capsys):
     # The sphere model is conservative: it never reports fewer collisions than pybullet's meshes.
     assert results["spheres_collision_fraction"] >= results["bullet_collision_fraction"]
     assert "sphere clearance vs 30 primitives" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------- bad files
+def _fails_in_one_line(capsys, argv, *words) -> str:
+    """``main(argv)`` exits with status 2 and one stderr line naming the command and containing ``words``."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"raft-gym {argv[0]}: error: "), err
+    for word in words:
+        assert str(word) in err, (word, err)
+    return err
+
+
+def test_bad_output_paths_fail_before_the_work(tmp_path, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    _fails_in_one_line(capsys, ["bench", "--quick", "--json", str(tmp_path)], "--json", tmp_path, "is a directory")
+    _fails_in_one_line(capsys, ["bench", "--quick", "--json", str(a_file / "b.json")], a_file, "is a file")
+    _fails_in_one_line(capsys, ["generate", "--out", str(a_file), "--num-demos", "1"], "--out", a_file,
+                       "is a file, not a directory")
+    _fails_in_one_line(capsys, ["make-split", "x", "--counts", "tabletop=1", "--work-dir", str(a_file)],
+                       "--work-dir", a_file)
+    _fails_in_one_line(capsys, ["make-split", "x", "--counts", "tabletop=1", "--root", str(a_file)], "--root", a_file)
+
+
+def test_corrupt_inputs_are_named(tmp_path, capsys):
+    run = tmp_path / "run"
+    _fails_in_one_line(capsys, ["merge", str(run), "--out", str(tmp_path / "m.h5")], run, "no such directory")
+    run.mkdir()
+    _fails_in_one_line(capsys, ["merge", str(run), "--out", str(tmp_path / "m.h5")], run, "manifest.json")
+    (run / "manifest.json").write_text("[1, 2")
+    _fails_in_one_line(capsys, ["merge", str(run), "--out", str(tmp_path / "m.h5")], "manifest.json")
+    (run / "manifest.json").write_text("{}")
+    _fails_in_one_line(capsys, ["merge", str(run), "--out", str(tmp_path / "m.h5")], "manifest.json",
+                       "not a raft-gym generate manifest")
+    (run / "manifest.json").write_text(json.dumps({"shards": [{"file": "shard_00000.h5"}], "settings": {}}))
+    (run / "shard_00000.h5").write_bytes(b"not hdf5")
+    _fails_in_one_line(capsys, ["merge", str(run), "--out", str(tmp_path / "m.h5")], "shard_00000.h5",
+                       "not a readable HDF5 file")
+    _fails_in_one_line(capsys, ["merge", str(run), "--out", str(run)], "--out", run, "is a directory")
+    out = tmp_path / "gen"
+    out.mkdir()
+    (out / "shard_00000.h5").write_bytes(b"\x89HDF\r\n\x1a\n truncated")
+    _fails_in_one_line(capsys, ["generate", "--out", str(out), "--num-demos", "1", "--no-progress"],
+                       "shard_00000.h5", "not a finished raft-gym generate shard")
+    root = tmp_path / "root"
+    root.mkdir()
+    (root / "index.json").write_text("{not json")
+    _fails_in_one_line(capsys, ["make-split", "x", "--counts", "tabletop=1", "--root", str(root)], "index.json",
+                       "unreadable split registry")
+
+
+def test_a_bad_file_prints_no_traceback(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "raft_gym.cli", "merge", str(tmp_path / "nope"), "--out",
+                          str(tmp_path / "m.h5")], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr and out.stderr.strip().endswith("no such directory"), out.stderr
