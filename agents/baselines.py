@@ -40,20 +40,17 @@ from raft_gym.robot import JOINT_LIMITS, NEUTRAL, within_limits
 from raft_gym.robot.ik import solve_ik
 from raft_gym.robot.spheres import self_collision
 from raft_gym.scene.primitives import Primitives, quat_to_matrix
+from raft_gym.validate import check_int
 
 __all__ = ["BaselineAgent", "RandomAnchorAgent", "StraightLineIKAgent", "PrivilegedIKAgent", "AGENTS",
-           "goal_matrices", "segment_anchors", "via_anchors"]
+           "batched_observation", "goal_matrices", "segment_anchors", "via_anchors"]
 
 _LO, _HI = JOINT_LIMITS[:, 0].numpy(), JOINT_LIMITS[:, 1].numpy()
 
 
-def _count(name: str, value, minimum: int) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-    return int(value)
-
-
-def _batched(obs, key: str, width: int) -> np.ndarray:
+def batched_observation(obs, key: str, width: int) -> np.ndarray:
+    """``obs[key]`` of a batched env observation as (B, width) float64; ValueError naming the key when ``obs`` is
+    not a dict holding it, the entry is not batched (the single env's needs a batch axis) or not finite."""
     if not isinstance(obs, dict) or key not in obs:
         raise ValueError(f"obs must be a dict with a {key!r} entry (the env's observation), got "
                          f"{sorted(obs) if isinstance(obs, dict) else type(obs).__name__}")
@@ -89,7 +86,7 @@ def via_anchors(q_start: np.ndarray, via: np.ndarray, q_goal: np.ndarray, num_an
     """(..., N, 7): anchors on the polyline q_start → via → q_goal with the via itself an anchor, at index
     m = clip(round((N−1)·L₁/(L₁+L₂)), 1, N−2) (L₁, L₂ the joint-space segment lengths), the others evenly spaced
     on each segment. Needs N ≥ 3."""
-    n = _count("num_anchors", num_anchors, 3)
+    n = check_int("num_anchors", num_anchors, 3)
     l1 = np.linalg.norm(via - q_start, axis=-1)
     l2 = np.linalg.norm(q_goal - via, axis=-1)
     m = np.clip(np.rint((n - 1) * l1 / np.maximum(l1 + l2, 1e-12)), 1, n - 2)[..., None]  # (..., 1)
@@ -106,13 +103,13 @@ class BaselineAgent:
     name = "baseline"
 
     def __init__(self, num_anchors: int = 8, seed: int = 0):
-        self.num_anchors = _count("num_anchors", num_anchors, 2)
+        self.num_anchors = check_int("num_anchors", num_anchors, 2)
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
         """Restart the random stream at ``seed`` (None: the constructor's seed)."""
         if seed is not None:
-            self.seed = _count("seed", seed, 0)
+            self.seed = check_int("seed", seed, 0)
         self.rng = np.random.default_rng(self.seed)
 
     def predict_action(self, obs: dict) -> np.ndarray:
@@ -128,7 +125,7 @@ class RandomAnchorAgent(BaselineAgent):
     name = "random"
 
     def predict_action(self, obs: dict) -> np.ndarray:
-        q_start = _batched(obs, "q_start", 7)
+        q_start = batched_observation(obs, "q_start", 7)
         anchors = self.rng.uniform(_LO, _HI, size=(len(q_start), self.num_anchors, 7))
         anchors[:, 0] = q_start
         return anchors.astype(np.float32)
@@ -148,20 +145,20 @@ class StraightLineIKAgent(BaselineAgent):
     def __init__(self, num_anchors: int = 8, seed: int = 0, num_ik_solutions: int = 8,
                  self_collision_filter: bool = True):
         super().__init__(num_anchors, seed)
-        self.num_ik_solutions = _count("num_ik_solutions", num_ik_solutions, 1)
+        self.num_ik_solutions = check_int("num_ik_solutions", num_ik_solutions, 1)
         self.self_collision_filter = bool(self_collision_filter)
 
     def goal_configurations(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
         """(B, 7) chosen goal configurations and (B,) bool: an IK solution was found (else q_start)."""
-        q_start = _batched(obs, "q_start", 7)
-        goal = goal_matrices(_batched(obs, "goal_pose", 7))
+        q_start = batched_observation(obs, "q_start", 7)
+        goal = goal_matrices(batched_observation(obs, "goal_pose", 7))
         ik = solve_ik(goal, self.num_ik_solutions, reference=torch.as_tensor(q_start),
                       collision_fn=self_collision if self.self_collision_filter else None, seed=self._ik_seed())
         found = ik.valid[:, 0].numpy()
         return np.where(found[:, None], ik.q[:, 0].numpy(), q_start), found
 
     def predict_action(self, obs: dict) -> np.ndarray:
-        q_start = _batched(obs, "q_start", 7)
+        q_start = batched_observation(obs, "q_start", 7)
         q_goal, _ = self.goal_configurations(obs)
         anchors = segment_anchors(q_start, q_goal, self.num_anchors)
         anchors[:, 0] = q_start
@@ -223,13 +220,13 @@ class PrivilegedIKAgent(PrivilegedAgent):
         super().__init__(num_anchors, seed, env)
         if num_waypoints is None:
             num_waypoints = self.env_config.num_waypoints if self.env_config is not None else 50
-        self.num_waypoints = _count("num_waypoints", num_waypoints, 2)
-        self.num_ik_solutions = _count("num_ik_solutions", num_ik_solutions, 1)
-        self.num_vias = _count("num_vias", num_vias, 0) if self.num_anchors >= 3 else 0
+        self.num_waypoints = check_int("num_waypoints", num_waypoints, 2)
+        self.num_ik_solutions = check_int("num_ik_solutions", num_ik_solutions, 1)
+        self.num_vias = check_int("num_vias", num_vias, 0) if self.num_anchors >= 3 else 0
         if not via_scales or any(not np.isfinite(s) or s <= 0 for s in via_scales):
             raise ValueError(f"via_scales must be positive finite radii (rad), got {via_scales!r}")
         self.via_scales = tuple(float(s) for s in via_scales)
-        self.num_checked = _count("num_checked", num_checked, 1)
+        self.num_checked = check_int("num_checked", num_checked, 1)
 
     def _goals(self, problem: PlanningProblem, seed: int) -> np.ndarray:
         """(G, 7) goal configurations of one problem (step 1), G ≥ 1 (q_start if nothing reaches the pose)."""
@@ -259,7 +256,7 @@ class PrivilegedIKAgent(PrivilegedAgent):
         return np.concatenate(out)
 
     def predict_action(self, obs: dict, problems: list[PlanningProblem] | None = None) -> np.ndarray:
-        q_start = _batched(obs, "q_start", 7)
+        q_start = batched_observation(obs, "q_start", 7)
         problems = self._problems(problems, q_start)
         cands = [self._candidates(p.q_start, self._goals(p, self._ik_seed())) for p in problems]
         width = max(len(c) for c in cands)
@@ -301,7 +298,7 @@ class ExpertAgent(PrivilegedAgent):
         self.failures = 0
 
     def predict_action(self, obs: dict, problems: list[PlanningProblem] | None = None) -> np.ndarray:
-        q_start = _batched(obs, "q_start", 7)
+        q_start = batched_observation(obs, "q_start", 7)
         out = []
         for problem in self._problems(problems, q_start):
             result = self.expert.plan(problem, seed=int(self.rng.integers(2**31)))

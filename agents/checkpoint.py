@@ -8,41 +8,31 @@ numbers, strings, bools, None, lists / tuples / dicts of those), so loading one 
      "step": int, "epoch": int, "rng": {...}, "train_config": dict, "metrics": dict,
      "torch_version": str, "created_utc": str}
 
-:func:`save_checkpoint` writes ``<path>.tmp``, fsyncs it, ``os.replace``-s it onto ``path`` and fsyncs the
-directory, so a process killed at any instant (SIGKILL included) leaves either the previous complete file or
-the new one at ``path``, never a partial one. :func:`load_checkpoint` turns every way a file can be unusable —
-truncated, not a torch file, unsafe pickle, another format or version — into a ValueError naming the file.
+:func:`save_checkpoint` writes through :func:`raft_gym.files.atomic_path` (a temporary file beside ``path``,
+fsynced, ``os.replace``-d onto it), so a process killed at any instant (SIGKILL included) leaves either the
+previous complete file or the new one at ``path``, never a partial one. :func:`load_checkpoint` turns every way
+a file can be unusable — empty, truncated, not a torch file (text, JSON, HDF5, …), unsafe pickle, another format
+or version — into a one-line ValueError naming the file (a missing file or a directory: an OSError naming it).
 """
 from __future__ import annotations
 
 import collections
 import datetime
 import os
-import pickle
-import zipfile
+import warnings
 from pathlib import Path
 
 import torch
+
+from raft_gym.files import atomic_path
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "save_checkpoint", "load_checkpoint", "load_model"]
 
 FORMAT_NAME = "raft_gym.checkpoint"
 FORMAT_VERSION = 1
 REQUIRED = ("model_config", "model", "step")
+ZIP_MAGIC = b"PK\x03\x04"  # torch.save writes a zip archive
 PLAIN = (int, float, bool, str, type(None), torch.Tensor, torch.dtype, torch.Size)
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # directories cannot be opened / fsync'ed on every platform
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _check_plain(obj, where: str) -> None:
@@ -69,40 +59,45 @@ def save_checkpoint(path: str | os.PathLike, state: dict) -> Path:
         raise ValueError(f"checkpoint state is missing {missing}")
     _check_plain(state, "state")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     payload = {**state, "format": FORMAT_NAME, "version": FORMAT_VERSION, "torch_version": str(torch.__version__),
                "created_utc": now}
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    _fsync_dir(path.parent)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        torch.save(payload, f)
     return path
+
+
+def _unreadable(path: Path, error: Exception) -> str:
+    """Why ``torch.load`` refused ``path``, in one line naming the file."""
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not head:
+        return f"{path}: not a checkpoint: the file is empty"
+    if head != ZIP_MAGIC:
+        return f"{path}: not a checkpoint: not a torch.save file (it starts with {head!r}; checkpoints are zip archives)"
+    text = str(error).split("WeightsUnpickler error:")[-1]
+    line = next((ln.strip() for ln in text.splitlines() if ln.strip()), "").split(". ")[0]
+    return (f"{path}: not a readable weights-only checkpoint (truncated, corrupt or unsafe pickle): "
+            f"{type(error).__name__}: {line}")
 
 
 def load_checkpoint(path: str | os.PathLike, map_location=None) -> dict:
     """The checkpoint dict at ``path`` (tensors moved by ``map_location``), loaded with ``weights_only=True``.
 
-    FileNotFoundError if there is no file; ValueError naming the file if it is truncated or corrupt, holds
-    anything but plain data, or is not a raft_gym checkpoint of a supported version."""
+    FileNotFoundError if there is no file, IsADirectoryError for a directory; ValueError naming the file if it is
+    empty, truncated or corrupt, not a torch file, holds anything but plain data, or is not a raft_gym checkpoint
+    of a supported version."""
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a directory, not a checkpoint file")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint file")
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, OSError, ValueError) as e:
-        msg = str(e)
-        detail = msg.split("WeightsUnpickler error:")[-1].strip().split(". ")[0] if "WeightsUnpickler" in msg \
-            else (msg.splitlines() or [""])[0]
-        raise ValueError(f"{path}: not a readable weights-only checkpoint (truncated, corrupt or unsafe "
-                         f"pickle): {type(e).__name__}: {detail}") from None
+        with warnings.catch_warnings():  # torch warns about foreign pickle protocols before failing on them
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001  a foreign file fails in torch.load with any of a dozen types
+        raise ValueError(_unreadable(path, e)) from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT_NAME:
         found = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{path}: not a {FORMAT_NAME} file (format {found!r})")
@@ -124,5 +119,7 @@ def load_model(path: str | os.PathLike, device: torch.device | str = "cpu"):
         model = AnchorFlowModel(cfg)
         model.load_state_dict(ckpt["model"])
     except (ValueError, RuntimeError, TypeError, KeyError) as e:
-        raise ValueError(f"{path}: model does not match its stored config: {e}") from None
+        detail = " ".join(str(e).split())  # load_state_dict lists every key: one line, cut short
+        raise ValueError(f"{path}: model does not match its stored config: "
+                         f"{detail if len(detail) <= 200 else detail[:200] + ' …'}") from None
     return model.to(device).eval(), ckpt

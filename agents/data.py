@@ -43,6 +43,7 @@ from raft_gym.robot.points import RobotPointSampler
 from raft_gym.scene.pointcloud import observation_points_batch
 from raft_gym.scene.primitives import Primitives
 from raft_gym.scene.scenes import SCENE_TYPES
+from raft_gym.validate import check_choice, check_int
 
 __all__ = ["DemoDataset", "BatchSchedule", "resolve_paths", "derive_seed", "epoch_permutation"]
 
@@ -133,13 +134,11 @@ class DemoDataset:
     def __init__(self, paths, num_anchors: int = 8, expert: str = "global", num_robot_points: int = 2048,
                  num_obstacle_points: int = 4096, target_points: bool = False, num_target_points: int = 128,
                  device: torch.device | str = "cpu", block_rows: int = 4096):
-        if expert not in EXPERT_KEYS:
-            raise ValueError(f"expert must be one of {sorted(EXPERT_KEYS)}, got {expert!r}")
+        check_choice("expert", expert, sorted(EXPERT_KEYS))
         for name, v, lo in (("num_anchors", num_anchors, 2), ("num_robot_points", num_robot_points, 1),
                             ("num_obstacle_points", num_obstacle_points, 1), ("num_target_points", num_target_points, 1),
                             ("block_rows", block_rows, 1)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                raise ValueError(f"{name} must be an int >= {lo}, got {v!r}")
+            check_int(name, v, lo)
         self.paths = resolve_paths(paths)
         self.expert, self.num_anchors = expert, int(num_anchors)
         self.num_robot_points, self.num_obstacle_points = int(num_robot_points), int(num_obstacle_points)

@@ -9,7 +9,7 @@ Steps: load the checkpoints (``weights_only``), plan every problem of the split 
 vector env (:func:`agents.evaluate.evaluate`, success verified with pybullet meshes on the true scene), print the
 Markdown table, and write under ``--out``:
 
-* ``results.md`` / ``metrics.json`` — the table and the per-problem records (:func:`agents.evaluate.to_json`);
+* ``results.md`` / ``metrics.json`` — the table and the per-problem records (:func:`agents.eval_report.to_json`);
 * ``trajectory.png`` — the first agent's plan of the first problem it solved (else of the first problem),
   rendered as an overlay of the dense trajectory in the scene with the goal pose;
 * ``tensorboard/`` — one scalar per agent under the fixed tags ``charts/success_rate``,
@@ -25,6 +25,8 @@ import sys
 from pathlib import Path
 
 import torch
+
+from raft_gym.files import write_atomic
 
 BUNDLED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "cpu_small.pt"
 BUNDLED_FINETUNED = Path(__file__).resolve().parent / "checkpoints" / "cpu_small_dpo.pt"
@@ -70,7 +72,7 @@ def _png(records: list[dict], problems, path: Path) -> dict:
 def _tensorboard(records: list[dict], directory: Path) -> None:
     from torch.utils.tensorboard import SummaryWriter
 
-    from agents.evaluate import summarize_records
+    from agents.eval_report import summarize_records
 
     for name, table in summarize_records(records).items():
         overall = table.groups["overall"]
@@ -82,20 +84,28 @@ def _tensorboard(records: list[dict], directory: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from agents.evaluate import build_agents, evaluate, split_problems, to_json, to_markdown
+    from agents.cli_files import fail, output_directory
+    from agents.eval_report import to_json, to_markdown
+    from agents.evaluate import build_agents, evaluate, split_problems
 
     parser = build_parser()
     args = parser.parse_args(argv)
     checkpoints = {"pretrained": args.checkpoint, **({} if args.compare == "none" else {"finetuned": args.compare})}
-    for path in checkpoints.values():
-        if not Path(path).is_file():
-            parser.error(f"checkpoint {path} not found (the bundled ones are {BUNDLED_CHECKPOINT.name} and "
+    for checkpoint in checkpoints.values():
+        if not Path(checkpoint).is_file():
+            what = "is a directory, not a checkpoint file" if Path(checkpoint).is_dir() else "not found"
+            fail(parser, f"checkpoint {checkpoint} {what} (the bundled ones are {BUNDLED_CHECKPOINT.name} and "
                          f"{BUNDLED_FINETUNED.name} in {BUNDLED_CHECKPOINT.parent})")
+    try:
+        path, problems = split_problems(args.split, args.num_problems)
+        out = output_directory("--out", args.out)
+    except ValueError as e:
+        fail(parser, e)
     if args.threads:
         torch.set_num_threads(args.threads)
     agents = {}
-    for label, path in checkpoints.items():
-        planners = build_agents(argparse.Namespace(checkpoint=path, regimes=args.regimes, references="none",
+    for label, checkpoint in checkpoints.items():
+        planners = build_agents(argparse.Namespace(checkpoint=checkpoint, regimes=args.regimes, references="none",
                                                    device=args.device, seed=args.seed), parser)
         agents.update({name.replace("neurraft", label): planner for name, planner in planners.items()})
     if args.references != "none":
@@ -103,19 +113,19 @@ def main(argv: list[str] | None = None) -> int:
                                                       references=args.references, device=args.device,
                                                       seed=args.seed, time_limit=1.0, expert_time_limit=2.0,
                                                       hybrid_time_limit=5.0), parser))
-    path, problems = split_problems(args.split, args.num_problems)
     records = evaluate(agents, args.split, device=args.device, seed=args.seed, progress=not args.quiet,
                        num_problems=args.num_problems)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     names = " vs ".join(Path(p).name for p in checkpoints.values())
     title = f"NeurRAFT demo: {names} on split {args.split} ({len(problems)} problems)"
     markdown = to_markdown(records, title)
     print(markdown)
-    (out / "results.md").write_text(markdown, encoding="utf-8")
     settings = {k: v for k, v in vars(args).items() if k not in ("out", "quiet")}
-    (out / "metrics.json").write_text(json.dumps(to_json(records, args.split, path, settings), indent=2,
-                                                 ensure_ascii=False), encoding="utf-8")
+    try:
+        write_atomic(out / "results.md", markdown)
+        write_atomic(out / "metrics.json", json.dumps(to_json(records, args.split, path, settings), indent=2,
+                                                      ensure_ascii=False))
+    except OSError as e:  # what the check of --out cannot foresee (a full disk)
+        fail(parser, f"--out {out}: cannot write in it ({e.strerror or e})")
     shown = _png(records, problems, out / "trajectory.png")
     _tensorboard(records, out / "tensorboard")
     print(f"wrote {out / 'results.md'}, {out / 'metrics.json'}, {out / 'trajectory.png'} ({shown['agent']} on "

@@ -8,15 +8,15 @@ paper's 1 IK × 1, K IK × 1, 1 IK × 5, K IK × 5 samples), named ``neurraft_<r
 the checkpoint's N anchors. The references (``--references``) plan dense paths:
 
 * ``pointcloud_ompl`` — a classical planner that sees only the observation (points, q_start, goal pose):
-  :class:`agents.pointcloud_agent.PointCloudOMPLAgent` (OMPL on the geometry reconstructed from the observed
+  :class:`agents.references.PointCloudOMPLAgent` (OMPL on the geometry reconstructed from the observed
   points, ``--time-limit`` 1 s per problem);
-* ``expert`` — PRIVILEGED: :class:`DenseExpertAgent`, the global expert on the TRUE scene (and the sampler's
+* ``expert`` — PRIVILEGED: :class:`agents.references.DenseExpertAgent`, the global expert on the TRUE scene (and the sampler's
   goal configuration where the problem has one), its pybullet-verified 50 waypoints;
-* ``hybrid_expert`` — PRIVILEGED: :class:`DenseHybridAgent`, the hybrid expert (task-space plan + reactive
+* ``hybrid_expert`` — PRIVILEGED: :class:`agents.references.DenseHybridAgent`, the hybrid expert (task-space plan + reactive
   controller) on the TRUE scene, to the goal pose, its verified 50 waypoints (the paper's "Hybrid Planner" row).
 
 Dense paths act through an env with ``num_anchors = num_waypoints = 50``: the spline then reproduces the 50
-waypoints bit-exactly, so the env scores exactly the planner's path (:mod:`agents.pointcloud_agent`). A failed
+waypoints bit-exactly, so the env scores exactly the planner's path (:mod:`agents.references`). A failed
 reference plan is the no-motion plan (scored as a failure) with ``plan_found`` False.
 
 **Loop** (:func:`evaluate`). Per agent: one :class:`~raft_gym.envs.PlanningVectorEnv` over the split (its
@@ -44,21 +44,8 @@ the true q_start) and the scored ``trajectory`` (50, 7). Feasibility (the paper:
 * a dense reference plan is its own one candidate (feasible ⇔ a plan was found and has no violation);
 * otherwise :func:`raft_gym.metrics.summarize` counts the record as one candidate.
 
-**Summary.** :func:`summarize_records` → one :class:`~raft_gym.metrics.MetricsTable` per agent (overall, per
-scene family, per problem type and per combination; rates with 95 % Wilson intervals); :func:`to_markdown`
-(headline table, success and feasibility per family / type); :func:`to_json` →
-``{"format": "raft_gym.evaluation", "version": 1, "split", "split_file", "num_problems", "settings",
-"agents": {name: {"num_anchors", "table": MetricsTable.to_dict(), "records": [...]}}}``.
-
-**HDF5** (``--save``, :func:`save_h5`): one row per (agent, problem): the scene in MπNets' key names
-(``cuboid_centers`` / ``cuboid_dims`` (R, C, 3), ``cuboid_quaternions`` (R, C, 4) wxyz, ``cylinder_centers``
-(R, Y, 3), ``cylinder_radii`` / ``cylinder_heights`` (R, Y, 1), ``cylinder_quaternions`` (R, Y, 4); float64 here,
-not MπNets' float32, so a re-check sees the exact scene; zero rows are padding, zero-volume boards kept), ``q_start``
-(R, 7), ``goal_pose`` (R, 7) xyz + wxyz, ``anchors`` (R, N_max, 7) zero-padded with ``num_anchors`` (R,),
-``trajectory`` (R, 50, 7), ``agent`` / ``scene_type`` / ``problem_type`` / ``problem_json`` (UTF-8 strings; the
-problem's JSON carries the target and negative volumes of the success rule), ``problem_index`` (R,), and
-``metrics/<key>`` (R,) for every scalar of the record. File attributes: ``format`` = "raft_gym.evaluation_rows",
-``version``, ``split``, ``verify``.
+**Reports** (:mod:`agents.eval_report`): the Markdown tables, the JSON document and the HDF5 rows of the
+records.
 """
 from __future__ import annotations
 
@@ -73,83 +60,21 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from agents.baselines import PrivilegedAgent, _batched
-from agents.pointcloud_agent import DENSE_WAYPOINTS, DensePlan, PointCloudOMPLAgent, dense_action
+from agents.baselines import PrivilegedAgent
+from agents.cli_files import fail, output_file
+from agents.eval_report import save_h5, to_json, to_markdown
+from agents.references import DENSE_WAYPOINTS, DenseExpertAgent, DenseHybridAgent, PointCloudOMPLAgent
 from raft_gym import engine
 from raft_gym.envs import PlanningVectorEnv
-from raft_gym.metrics import MetricsTable, summarize
+from raft_gym.files import write_atomic
 from raft_gym.problems import PlanningProblem, load_problems
-from raft_gym.scene.primitives import Cuboid, Cylinder
 
-__all__ = ["REGIMES", "REFERENCES", "DEFAULT_REFERENCES", "DenseExpertAgent", "DenseHybridAgent", "select_problems",
-           "split_problems", "score_candidates", "evaluate",
-           "summarize_records", "to_markdown", "to_json", "save_h5", "build_parser", "main"]
+__all__ = ["REGIMES", "REFERENCES", "DEFAULT_REFERENCES", "select_problems", "split_problems", "score_candidates",
+           "evaluate", "build_parser", "build_agents", "main"]
 
 REGIMES = ("1x1", "Kx1", "1x5", "Kx5")
 REFERENCES = ("pointcloud_ompl", "expert", "hybrid_expert")
 DEFAULT_REFERENCES = ("pointcloud_ompl", "expert")
-FORMAT, VERSION = "raft_gym.evaluation", 1
-H5_FORMAT = "raft_gym.evaluation_rows"
-
-
-class _DenseReference(PrivilegedAgent):
-    """A privileged planner of dense paths: ``self.expert`` an ``expert_class`` of :mod:`raft_gym.experts`
-    (``planner`` within ``time_limit`` s, 50 waypoints); ``plan`` → DensePlans, ``predict_action`` their
-    anchors."""
-
-    expert_class = "GlobalExpert"
-
-    def __init__(self, num_anchors: int = DENSE_WAYPOINTS, seed: int = 0, env=None, planner: str = "rrtconnect",
-                 time_limit: float = 2.0, device: str | torch.device = "cpu"):
-        super().__init__(num_anchors, seed, env)
-        from raft_gym import experts
-
-        self.expert = getattr(experts, self.expert_class)(planner=planner, time_limit=time_limit, seed=seed,
-                                                          device=device, num_waypoints=DENSE_WAYPOINTS)
-
-    def predict_action(self, obs: dict, problems: list[PlanningProblem] | None = None) -> np.ndarray:
-        return np.stack([p.anchors for p in self.plan(obs, problems)])
-
-
-class DenseExpertAgent(_DenseReference):
-    """PRIVILEGED reference: :class:`raft_gym.experts.GlobalExpert` on the TRUE scene (RRTConnect, its verified
-    trajectory of 50 waypoints, the sampler's ``q_goal`` when the problem has one, else collision-free IK on the
-    true scene). Unlike :class:`agents.baselines.ExpertAgent` (the expert as an 8-anchor sequence with a
-    straight-line fallback) the env scores the expert's own dense path, and a failure stays a failure."""
-
-    name = "expert"
-
-    def plan(self, obs: dict, problems: list[PlanningProblem] | None = None) -> list[DensePlan]:
-        q_start = _batched(obs, "q_start", 7)
-        out = []
-        for b, problem in enumerate(self._problems(problems, q_start)):
-            t = time.perf_counter()
-            result = self.expert.solve(problem, seed=int(self.rng.integers(2**31)))
-            traj = result.trajectory if result.success else None
-            out.append(DensePlan(dense_action(traj, q_start[b], self.num_anchors), bool(result.success),
-                                 {**{k: float(v) for k, v in result.timings.items()},
-                                  "total": time.perf_counter() - t}, result.reason))
-        return out
-
-
-class DenseHybridAgent(_DenseReference):
-    """PRIVILEGED reference: :class:`raft_gym.experts.HybridExpert` on the TRUE scene (task-space plan to the
-    goal pose within ``time_limit`` s (``raft-gym evaluate --hybrid-time-limit``, default 5), tracked by the batched reactive controller, retimed and verified: its
-    50 waypoints; a rejected demo is the no-motion plan). One batched ``solve_batch`` call per observation
-    batch; a plan's ``total`` time is the batch's wall time / batch size."""
-
-    name = "hybrid_expert"
-    expert_class = "HybridExpert"
-
-    def plan(self, obs: dict, problems: list[PlanningProblem] | None = None) -> list[DensePlan]:
-        q_start = _batched(obs, "q_start", 7)
-        problems = self._problems(problems, q_start)
-        t = time.perf_counter()
-        results = self.expert.solve_batch(problems, [int(self.rng.integers(2**31)) for _ in problems])
-        share = (time.perf_counter() - t) / len(problems)
-        return [DensePlan(dense_action(r.trajectory if r.success else None, q_start[b], self.num_anchors),
-                          bool(r.success), {**{k: float(v) for k, v in r.timings.items()}, "total": share}, r.reason)
-                for b, r in enumerate(results)]
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
@@ -186,15 +111,19 @@ def score_candidates(candidates, problem: PlanningProblem, verify: str = "bullet
     cands = engine.check_actions(candidates, np.shape(candidates))
     if cands.ndim != 3 or cands.shape[0] < 1 or cands.shape[2] != 7:
         raise ValueError(f"candidates must have shape (M, N, 7), M >= 1, got {cands.shape}")
-    batch = engine.ProblemBatch(len(cands), device)
-    for i in range(len(cands)):
-        batch.set(i, problem)
-    traj, _ = engine.trajectories(cands, batch.tensors()["q_start"], num_waypoints)
-    if verify == "bullet":
-        rule = (verifier or engine.SceneVerifier()).get(problem)
+    if verify != "bullet":
+        return engine.feasible(engine.score_anchors([problem] * len(cands), cands, verify, num_waypoints,
+                                                    device=device))
+    q_start = torch.as_tensor(np.repeat(problem.q_start[None], len(cands), 0), device=torch.device(device))
+    traj, _ = engine.trajectories(cands, q_start, num_waypoints)
+    own = verifier is None
+    verifier = engine.SceneVerifier() if own else verifier
+    try:
+        rule = verifier.get(problem)
         return np.array([rule.all_valid(t) for t in traj.cpu().numpy()])
-    out = engine.score(traj, batch, verify)
-    return ~(out["collision"] | out["self_collision"] | out["joint_limit_violation"])
+    finally:
+        if own:
+            verifier.close()
 
 
 def _numpy(x) -> np.ndarray:
@@ -311,145 +240,6 @@ def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", nu
     return records
 
 
-# ---------------------------------------------------------------------------------------------- reports
-def _by_agent(records: Sequence[Mapping]) -> dict[str, list[Mapping]]:
-    out: dict[str, list[Mapping]] = {}
-    for r in records:
-        out.setdefault(r["agent"], []).append(r)
-    return out
-
-
-def summarize_records(records: Sequence[Mapping]) -> dict[str, MetricsTable]:
-    """agent → :func:`raft_gym.metrics.summarize` of its records by scene family and problem type."""
-    if not records:
-        raise ValueError("summarize_records needs at least one record")
-    return {name: summarize(recs) for name, recs in _by_agent(records).items()}
-
-
-def _cell(group: Mapping | None, key: str) -> str:
-    if group is None or group.get(key) is None:
-        return "–"
-    lo, hi = group[key + "_ci95"]
-    return f"{group[key]:.1f} [{lo:.1f}, {hi:.1f}]"
-
-
-def _group(table: MetricsTable, field: str, value: str) -> Mapping | None:
-    return next((table.groups[g] for g, sel in table.filters.items() if sel == {field: value}), None)
-
-
-def to_markdown(records: Sequence[Mapping], title: str = "Evaluation") -> str:
-    """Headline table (one row per agent) and success / feasibility % [95 % CI] per scene family and per
-    problem type (columns in the order first seen in the records)."""
-    tables = summarize_records(records)
-    by_agent = _by_agent(records)
-    lines = [f"# {title}", "", "## Overall", "",
-             "| agent | problems | success % [95 % CI] | success (dense) % [95 % CI] | feasibility % [95 % CI] | "
-             "candidates | success (robometrics) % | env collision % | self collision % | joint-limit % "
-             "| position error mean (cm) | time / problem (ms) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for name, table in tables.items():
-        g = table.groups["overall"]
-        ms = 1e3 * float(np.mean([r["time"] for r in by_agent[name]]))
-        lines.append(f"| {name} | {g['num_problems']} | {_cell(g, 'success_pct')} | {_cell(g, 'success_dense_pct')} | "
-                     f"{_cell(g, 'feasibility_pct')} | "
-                     f"{g['num_candidates']} | {g['success_robometrics_pct']:.1f} | {g['env_collision_pct']:.1f} | "
-                     f"{g['self_collision_pct']:.1f} | {g['joint_limit_violation_pct']:.1f} | "
-                     f"{g['position_error_mean_cm']:.2f} | {ms:.1f} |")
-    columns = [(f, v) for f in ("scene_type", "problem_type")
-               for v in dict.fromkeys(str(r[f]) for r in records)]
-    for key, label in (("success_pct", "Success"), ("feasibility_pct", "Feasibility")):
-        lines += ["", f"## {label} % [95 % CI] by scene family and problem type", "",
-                  "| agent | " + " | ".join(f"{v} (n)" for _, v in columns) + " |",
-                  "|---|" + "---|" * len(columns)]
-        for name, table in tables.items():
-            cells = []
-            for f, v in columns:
-                g = _group(table, f, v)
-                cells.append("–" if g is None else f"{_cell(g, key)} ({g['num_problems']})")
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def _scalars(record: Mapping) -> dict:
-    return {k: v for k, v in record.items() if k != "arrays"}
-
-
-def to_json(records: Sequence[Mapping], split: str, split_file: str | os.PathLike, settings: Mapping) -> dict:
-    """The JSON document of the module doc (plain Python values)."""
-    tables = summarize_records(records)
-    by_agent = _by_agent(records)
-    return {"format": FORMAT, "version": VERSION, "split": str(split), "split_file": str(split_file),
-            "num_problems": len({r["problem_index"] for r in records}), "settings": dict(settings),
-            "agents": {name: {"num_anchors": int(len(by_agent[name][0]["arrays"]["anchors"])),
-                              "table": table.to_dict(), "records": [_scalars(r) for r in by_agent[name]]}
-                       for name, table in tables.items()}}
-
-
-def _scene_columns(problems: Sequence[PlanningProblem]) -> dict[str, np.ndarray]:
-    """MπNets primitive columns (R, C|Y, d) float64 of the problems' obstacles, zero-padded."""
-    cubs = [[o for o in p.obstacles if isinstance(o, Cuboid)] for p in problems]
-    cyls = [[o for o in p.obstacles if isinstance(o, Cylinder)] for p in problems]
-    C, Y, R = max(1, *map(len, cubs)), max(1, *map(len, cyls)), len(problems)
-    out = {"cuboid_centers": np.zeros((R, C, 3)), "cuboid_dims": np.zeros((R, C, 3)),
-           "cuboid_quaternions": np.zeros((R, C, 4)), "cylinder_centers": np.zeros((R, Y, 3)),
-           "cylinder_radii": np.zeros((R, Y, 1)), "cylinder_heights": np.zeros((R, Y, 1)),
-           "cylinder_quaternions": np.zeros((R, Y, 4))}
-    for i in range(R):
-        for j, c in enumerate(cubs[i]):
-            out["cuboid_centers"][i, j], out["cuboid_dims"][i, j], out["cuboid_quaternions"][i, j] = \
-                c.center, c.dims, c.quat
-        for j, c in enumerate(cyls[i]):
-            out["cylinder_centers"][i, j], out["cylinder_quaternions"][i, j] = c.center, c.quat
-            out["cylinder_radii"][i, j], out["cylinder_heights"][i, j] = c.radius, c.height
-    return out
-
-
-def save_h5(path: str | os.PathLike, records: Sequence[Mapping], problems: Sequence[PlanningProblem],
-            attrs: Mapping | None = None) -> Path:
-    """Write the rows of the module doc (``problems[record["problem_index"]]`` is each record's problem);
-    atomic (``<path>.tmp`` renamed). Returns the path."""
-    import h5py
-
-    if not records:
-        raise ValueError("save_h5 needs at least one record")
-    rows = [problems[r["problem_index"]] for r in records]
-    n_max = max(len(r["arrays"]["anchors"]) for r in records)
-    anchors = np.zeros((len(records), n_max, 7))
-    for i, r in enumerate(records):
-        anchors[i, :len(r["arrays"]["anchors"])] = r["arrays"]["anchors"]
-    strings = h5py.string_dtype("utf-8")
-    columns = {**_scene_columns(rows), "q_start": np.stack([p.q_start for p in rows]),
-               "goal_pose": np.stack([p.goal_pose7 for p in rows]), "anchors": anchors,
-               "num_anchors": np.array([len(r["arrays"]["anchors"]) for r in records], np.int64),
-               "trajectory": np.stack([r["arrays"]["trajectory"] for r in records]),
-               "problem_index": np.array([r["problem_index"] for r in records], np.int64)}
-    text = {"agent": [r["agent"] for r in records], "scene_type": [p.scene_type for p in rows],
-            "problem_type": [p.problem_type for p in rows],
-            "problem_json": [json.dumps(p.to_dict(), allow_nan=False) for p in rows]}
-    skip = set(columns) | set(text) | {"arrays"}
-    metric_keys = list(dict.fromkeys(k for r in records for k in r if k not in skip))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with h5py.File(tmp, "w") as f:
-        f.attrs.update({"format": H5_FORMAT, "version": VERSION, **(attrs or {})})
-        for key, value in columns.items():
-            f.create_dataset(key, data=value)
-        for key, value in text.items():
-            f.create_dataset(key, data=np.array(value, dtype=object), dtype=strings)
-        group = f.create_group("metrics")
-        for key in metric_keys:
-            values = [r.get(key) for r in records]
-            if all(isinstance(v, (bool, np.bool_)) for v in values):
-                group.create_dataset(key, data=np.array(values, bool))
-            elif all(isinstance(v, (int, float, np.number)) and not isinstance(v, bool) for v in values):
-                group.create_dataset(key, data=np.array(values, np.float64))
-            else:  # keys only some rows carry (candidate counts, plan timings): NaN where absent
-                group.create_dataset(key, data=np.array([np.nan if v is None else float(v) for v in values]))
-    os.replace(tmp, path)
-    return path
-
-
 # ---------------------------------------------------------------------------------------------- CLI
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="raft-gym evaluate", description=__doc__.split("\n\n")[0],
@@ -498,8 +288,11 @@ def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | Non
         from agents.planner import NeurRAFTPlanner
 
         for regime in regimes:
-            agents[f"neurraft_{regime}"] = NeurRAFTPlanner.from_checkpoint(args.checkpoint, device=args.device,
-                                                                           regime=regime)
+            try:
+                agents[f"neurraft_{regime}"] = NeurRAFTPlanner.from_checkpoint(args.checkpoint, device=args.device,
+                                                                               regime=regime)
+            except (ValueError, OSError) as e:  # an unusable file: agents.checkpoint names it and what is wrong
+                fail(parser, e)
     for ref in _names(args.references, REFERENCES, "--references", parser):
         if ref == "pointcloud_ompl":
             agents[ref] = PointCloudOMPLAgent(seed=args.seed, time_limit=args.time_limit, device=args.device)
@@ -512,9 +305,20 @@ def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | Non
     return agents
 
 
-def _write(path: str, text: str) -> None:
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(text, encoding="utf-8")
+#: output options of ``raft-gym evaluate``, in the order written (each checked before the evaluation starts)
+OUTPUT_OPTIONS = ("markdown", "json", "save", "png")
+
+
+def _save_png(path: str, record: dict, problems: Sequence[PlanningProblem]) -> None:
+    """Render ``record``'s scored trajectory in its problem's scene (:func:`raft_gym.engine.render_image`)."""
+    from raft_gym.sim.render import save_png
+
+    verifier = engine.SceneVerifier()
+    try:
+        save_png(engine.render_image(verifier, problems[record["problem_index"]], record["arrays"]["trajectory"]),
+                 path)
+    finally:
+        verifier.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -525,35 +329,33 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     try:
         path = engine.resolve_split(args.split)
+        problems = load_problems(path)  # record["problem_index"] indexes the whole split
+        for name in OUTPUT_OPTIONS:
+            if getattr(args, name):
+                output_file(f"--{name}", getattr(args, name))
     except ValueError as e:
-        parser.error(str(e))
+        fail(parser, e)
     if args.threads:
         torch.set_num_threads(args.threads)
     agents = build_agents(args, parser)
-    problems = load_problems(path)  # record["problem_index"] indexes the whole split
     selected = select_problems(len(problems), args.num_problems, args.stride)
     records = evaluate(agents, args.split, args.num_envs, args.device, args.seed, args.verify,
                        progress=not args.quiet, num_problems=args.num_problems, stride=args.stride)
-    settings = {k: v for k, v in vars(args).items() if k not in ("json", "markdown", "save", "png", "quiet")}
+    settings = {k: v for k, v in vars(args).items() if k not in (*OUTPUT_OPTIONS, "quiet")}
     title = f"Evaluation: split {args.split} ({len(selected)} problems, verify={args.verify}, seed {args.seed})"
     markdown = to_markdown(records, title)
     print(markdown)
-    if args.markdown:
-        _write(args.markdown, markdown)
-    if args.json:
-        _write(args.json, json.dumps(to_json(records, args.split, path, settings), indent=2, ensure_ascii=False))
-    if args.save:
-        save_h5(args.save, records, problems, {"split": str(args.split), "verify": args.verify})
-    if args.png:
-        from raft_gym.sim.render import save_png
-
-        first = records[0]
-        verifier = engine.SceneVerifier()
-        try:
-            save_png(engine.render_image(verifier, problems[first["problem_index"]], first["arrays"]["trajectory"]),
-                     args.png)
-        finally:
-            verifier.close()
+    writers = {"markdown": lambda out: write_atomic(out, markdown),
+               "json": lambda out: write_atomic(out, json.dumps(to_json(records, args.split, path, settings), indent=2,
+                                                                ensure_ascii=False)),
+               "save": lambda out: save_h5(out, records, problems, {"split": str(args.split), "verify": args.verify}),
+               "png": lambda out: _save_png(out, records[0], problems)}
+    for name in OUTPUT_OPTIONS:
+        if getattr(args, name):
+            try:
+                writers[name](getattr(args, name))
+            except OSError as e:  # what the check before the evaluation cannot foresee (a full disk, /proc)
+                fail(parser, f"--{name} {getattr(args, name)}: cannot write it ({e.strerror or e})")
     return 0
 
 

@@ -56,25 +56,13 @@ from raft_gym.robot import JOINT_LIMITS, NEUTRAL, fk, link_poses, within_limits
 from raft_gym.robot.ik import solve_ik
 from raft_gym.robot.spheres import SphereModel, self_collision
 from raft_gym.scene.pointcloud import LABEL_OBSTACLE, LABEL_ROBOT
+from raft_gym.validate import check_int, check_number, check_positive
 
 __all__ = ["REGIMES", "STAGES", "PlannerConfig", "PlanResult", "NeurRAFTPlanner", "select_candidate",
            "ee_path_length"]
 
 REGIMES = ("1x1", "1x5", "Kx1", "Kx5")
 STAGES = ("ik", "encoder", "flow", "spline", "filter")
-
-
-def _int(name: str, value, minimum: int) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-    return int(value)
-
-
-def _float(name: str, value, minimum: float = 0.0) -> float:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.floating, np.integer)) \
-            or not np.isfinite(value) or value < minimum:
-        raise ValueError(f"{name} must be a finite number >= {minimum}, got {value!r}")
-    return float(value)
 
 
 @dataclass(frozen=True)
@@ -123,13 +111,12 @@ class PlannerConfig:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         for name, low in (("num_ik", 1), ("samples_per_goal", 1), ("num_steps", 1), ("num_waypoints", 2),
                           ("ik_q7_samples", 1), ("ik_oversample", 1), ("densify", 1), ("filter_chunk", 1)):
-            object.__setattr__(self, name, _int(name, getattr(self, name), low))
+            object.__setattr__(self, name, check_int(name, getattr(self, name), low))
         for name in ("ik_min_distance", "margin"):
-            object.__setattr__(self, name, _float(name, getattr(self, name)))
-        if _float("eps", self.eps) == 0:
-            raise ValueError("eps must be > 0")
+            object.__setattr__(self, name, check_number(name, getattr(self, name), 0.0))
+        check_positive("eps", self.eps)
         if self.max_clearance is not None:
-            object.__setattr__(self, "max_clearance", _float("max_clearance", self.max_clearance))
+            object.__setattr__(self, "max_clearance", check_number("max_clearance", self.max_clearance, 0.0))
         for name in ("ik_scene_filter", "early_exit"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
@@ -268,7 +255,7 @@ class NeurRAFTPlanner:
     def reset(self, seed: int | None = None) -> None:
         """Restart the random stream at ``seed`` (None: the last seed given)."""
         if seed is not None:
-            self.seed = _int("seed", seed, 0)
+            self.seed = check_int("seed", seed, 0)
         self.rng = np.random.default_rng(self.seed)
 
     def predict_action(self, obs: dict) -> np.ndarray:

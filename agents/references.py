@@ -1,5 +1,8 @@
-"""Dense-path reference agents for the evaluation: a classical planner that sees only the observation, and the
-shared representation of a dense plan as an env action.
+"""The reference planners of ``raft-gym evaluate``: planners of dense paths, and a dense plan as an env action.
+
+* :class:`PointCloudOMPLAgent` (``pointcloud_ompl``) — a classical planner that sees only the observation;
+* :class:`DenseExpertAgent` (``expert``) — PRIVILEGED: the global expert on the TRUE scene;
+* :class:`DenseHybridAgent` (``hybrid_expert``) — PRIVILEGED: the hybrid expert on the TRUE scene.
 
 Classical planners output dense paths, not anchors. An env made with ``num_anchors == num_waypoints`` (50)
 scores such a path exactly: the spline's weight matrix is then the identity (every anchor is a waypoint,
@@ -19,11 +22,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from agents.baselines import BaselineAgent, _batched
+from agents.baselines import BaselineAgent, PrivilegedAgent, batched_observation
 from raft_gym.geometry.spline import subsample_arc_length
+from raft_gym.problems import PlanningProblem
 from raft_gym.robot import JOINT_LIMITS
 
-__all__ = ["DENSE_WAYPOINTS", "DensePlan", "dense_action", "PointCloudOMPLAgent"]
+__all__ = ["DENSE_WAYPOINTS", "DensePlan", "dense_action", "PointCloudOMPLAgent", "DenseExpertAgent",
+           "DenseHybridAgent"]
 
 DENSE_WAYPOINTS = 50
 _LO, _HI = JOINT_LIMITS[:, 0].numpy(), JOINT_LIMITS[:, 1].numpy()
@@ -76,8 +81,8 @@ class PointCloudOMPLAgent(BaselineAgent):
                                        num_waypoints=DENSE_WAYPOINTS, **expert_kwargs)
 
     def plan(self, obs: dict) -> list[DensePlan]:
-        q_start = _batched(obs, "q_start", 7)
-        goal = _batched(obs, "goal_pose", 7)
+        q_start = batched_observation(obs, "q_start", 7)
+        goal = batched_observation(obs, "goal_pose", 7)
         points = np.asarray(obs.get("points")) if isinstance(obs, dict) else None
         if points is None or points.ndim != 3 or points.shape[0] != len(q_start) or points.shape[2] != 4:
             raise ValueError(f"obs['points'] must be batched (B, P, 4) with B = {len(q_start)}, got "
@@ -95,3 +100,62 @@ class PointCloudOMPLAgent(BaselineAgent):
     def predict_action(self, obs: dict) -> np.ndarray:
         return np.stack([p.anchors for p in self.plan(obs)])
 
+
+class _DenseReference(PrivilegedAgent):
+    """A privileged planner of dense paths: ``self.expert`` an ``expert_class`` of :mod:`raft_gym.experts`
+    (``planner`` within ``time_limit`` s, 50 waypoints); ``plan`` → DensePlans, ``predict_action`` their
+    anchors."""
+
+    expert_class = "GlobalExpert"
+
+    def __init__(self, num_anchors: int = DENSE_WAYPOINTS, seed: int = 0, env=None, planner: str = "rrtconnect",
+                 time_limit: float = 2.0, device: str | torch.device = "cpu"):
+        super().__init__(num_anchors, seed, env)
+        from raft_gym import experts
+
+        self.expert = getattr(experts, self.expert_class)(planner=planner, time_limit=time_limit, seed=seed,
+                                                          device=device, num_waypoints=DENSE_WAYPOINTS)
+
+    def predict_action(self, obs: dict, problems: list[PlanningProblem] | None = None) -> np.ndarray:
+        return np.stack([p.anchors for p in self.plan(obs, problems)])
+
+
+class DenseExpertAgent(_DenseReference):
+    """PRIVILEGED reference: :class:`raft_gym.experts.GlobalExpert` on the TRUE scene (RRTConnect, its verified
+    trajectory of 50 waypoints, the sampler's ``q_goal`` when the problem has one, else collision-free IK on the
+    true scene). Unlike :class:`agents.baselines.ExpertAgent` (the expert as an 8-anchor sequence with a
+    straight-line fallback) the env scores the expert's own dense path, and a failure stays a failure."""
+
+    name = "expert"
+
+    def plan(self, obs: dict, problems: list[PlanningProblem] | None = None) -> list[DensePlan]:
+        q_start = batched_observation(obs, "q_start", 7)
+        out = []
+        for b, problem in enumerate(self._problems(problems, q_start)):
+            t = time.perf_counter()
+            result = self.expert.solve(problem, seed=int(self.rng.integers(2**31)))
+            traj = result.trajectory if result.success else None
+            out.append(DensePlan(dense_action(traj, q_start[b], self.num_anchors), bool(result.success),
+                                 {**{k: float(v) for k, v in result.timings.items()},
+                                  "total": time.perf_counter() - t}, result.reason))
+        return out
+
+
+class DenseHybridAgent(_DenseReference):
+    """PRIVILEGED reference: :class:`raft_gym.experts.HybridExpert` on the TRUE scene (task-space plan to the
+    goal pose within ``time_limit`` s (``raft-gym evaluate --hybrid-time-limit``, default 5), tracked by the batched reactive controller, retimed and verified: its
+    50 waypoints; a rejected demo is the no-motion plan). One batched ``solve_batch`` call per observation
+    batch; a plan's ``total`` time is the batch's wall time / batch size."""
+
+    name = "hybrid_expert"
+    expert_class = "HybridExpert"
+
+    def plan(self, obs: dict, problems: list[PlanningProblem] | None = None) -> list[DensePlan]:
+        q_start = batched_observation(obs, "q_start", 7)
+        problems = self._problems(problems, q_start)
+        t = time.perf_counter()
+        results = self.expert.solve_batch(problems, [int(self.rng.integers(2**31)) for _ in problems])
+        share = (time.perf_counter() - t) / len(problems)
+        return [DensePlan(dense_action(r.trajectory if r.success else None, q_start[b], self.num_anchors),
+                          bool(r.success), {**{k: float(v) for k, v in r.timings.items()}, "total": share}, r.reason)
+                for b, r in enumerate(results)]

@@ -88,6 +88,8 @@ def resolve_split(name_or_path: str | os.PathLike) -> Path:
     path = Path(name_or_path)
     if path.is_file():
         return path
+    if path.is_dir():
+        raise ValueError(f"split {str(name_or_path)!r} is a directory, not a problems file")
     raise ValueError(f"unknown split {str(name_or_path)!r}; bundled splits: {sorted(BUNDLED_SPLITS)}; "
                      f"or pass a path to a problems file")
 

@@ -17,7 +17,6 @@ Inputs are moved to the parameters' device and dtype; shapes and values are chec
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 
@@ -26,6 +25,7 @@ from torch import Tensor, nn
 
 from agents.models.pointnet2 import HEAD_GROUPS, PointNet2Encoder
 from agents.models.transformer import FinalLayer, LongSkipTransformer, TimestepEmbedder, init_linear
+from raft_gym.validate import check_int, check_number, check_positive
 
 __all__ = ["FlowModelConfig", "AnchorFlowModel", "NUM_JOINTS"]
 
@@ -83,15 +83,13 @@ class FlowModelConfig:
             if f.name in _WIDTHS:
                 value = _widths(f.name, value, allow_empty=f.name == "head_mlp")
             elif f.type in ("int", int):
-                value = _int(f.name, value, minimum=2 if f.name == "num_anchors" else 1)
+                value = check_int(f.name, value, 2 if f.name == "num_anchors" else 1)
             elif f.name == "dropout":
-                value = _float(f.name, value)
-                if not 0.0 <= value < 1.0:
+                if check_number(f.name, value, 0.0) >= 1.0:
                     raise ValueError(f"dropout must be in [0, 1), got {value!r}")
+                value = float(value)
             else:
-                value = _float(f.name, value)
-                if not 0.0 < value < math.inf:
-                    raise ValueError(f"{f.name} must be positive and finite, got {value!r}")
+                value = check_positive(f.name, value)
             object.__setattr__(self, f.name, value)
         if self.d_model % self.num_heads:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})")
@@ -119,22 +117,10 @@ class FlowModelConfig:
         return cls(**d)
 
 
-def _int(name: str, value, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-    return int(value)
-
-
-def _float(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    return float(value)
-
-
 def _widths(name: str, value, allow_empty: bool) -> tuple:
     if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list)):
         raise ValueError(f"{name} must be a list of positive ints, got {value!r}")
-    widths = tuple(_int(f"{name}[{i}]", w, 1) for i, w in enumerate(value))
+    widths = tuple(check_int(f"{name}[{i}]", w, 1) for i, w in enumerate(value))
     if not widths and not allow_empty:
         raise ValueError(f"{name} must not be empty")
     return widths

@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from raft_gym.validate import check_int, check_positive
+
 __all__ = ["farthest_point_sample", "ball_pairs", "ball_query", "gather_points", "SetAbstraction",
            "GlobalSetAbstraction", "PointNet2Encoder", "NUM_LABELS", "HEAD_GROUPS"]
 
@@ -81,18 +83,6 @@ def _fps(xyz: Tensor, num_samples: int, generator: torch.Generator | None, radiu
     return out.view(num_samples, B).t(), mask
 
 
-def _count(name: str, value, minimum: int, maximum: float = float("inf")) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not minimum <= value <= maximum:
-        raise ValueError(f"{name} must be an int in [{minimum}, {maximum}], got {value!r}")
-    return value
-
-
-def _radius(radius) -> float:
-    if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not 0 < radius < float("inf"):
-        raise ValueError(f"radius must be a positive finite number, got {radius!r}")
-    return float(radius)
-
-
 @torch.no_grad()
 def farthest_point_sample(xyz: Tensor, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
     """Indices (B, M) of ``num_samples`` farthest points of ``xyz`` (B, P, 3).
@@ -102,7 +92,7 @@ def farthest_point_sample(xyz: Tensor, num_samples: int, generator: torch.Genera
     place (seven kernels per step).
     """
     _check_xyz(xyz, "xyz")
-    return _fps(xyz, _count("num_samples", num_samples, 1, xyz.shape[1]), generator)[0]
+    return _fps(xyz, check_int("num_samples", num_samples, 1, xyz.shape[1]), generator)[0]
 
 
 def _ball_mask(xyz: Tensor, centroids: Tensor, radius: float) -> Tensor:
@@ -141,7 +131,7 @@ def ball_pairs(xyz: Tensor, centroids: Tensor, radius: float, num_neighbours: in
     if centroids.shape[0] != xyz.shape[0]:
         raise ValueError(f"centroids batch {centroids.shape[0]} must match xyz batch {xyz.shape[0]}")
     B, M = centroids.shape[:2]
-    seg, col, rank, _ = _hits(_ball_mask(xyz, centroids, _radius(radius)), _count("num_neighbours", num_neighbours, 1))
+    seg, col, rank, _ = _hits(_ball_mask(xyz, centroids, check_positive("radius", radius)), check_int("num_neighbours", num_neighbours, 1))
     return (seg % B) * M + torch.div(seg, B, rounding_mode="floor"), col, rank
 
 

@@ -70,3 +70,35 @@ def test_unusable_files(tmp_path):
     with pytest.raises(ValueError, match=r"state\['metrics'\]\['path'\] is a PosixPath"):
         ck.save_checkpoint(tmp_path / "x.pt", {**state(), "metrics": {"path": pathlib.Path("x")}})
     assert not (tmp_path / "x.pt").exists()
+
+
+@pytest.mark.parametrize("name, data, why", [
+    ("notes.txt", b"hello notes\n", "not a torch.save file"),          # torch.load: KeyError: 101
+    ("paren.pt", b"(hello\n", "not a torch.save file"),                # torch.load: IndexError
+    ("empty.pt", b"", "the file is empty"),
+    ("config.json", b'{"step": 3}', "not a torch.save file"),
+    ("random.pt", bytes(range(256)) * 4, "not a torch.save file"),
+    ("zip.pt", b"PK\x03\x04" + bytes(100), "truncated, corrupt or unsafe pickle"),
+])
+def test_every_foreign_file_is_a_one_line_value_error_naming_it(tmp_path, name, data, why):
+    path = tmp_path / name
+    path.write_bytes(data)
+    with pytest.raises(ValueError) as error:
+        ck.load_checkpoint(path)
+    message = str(error.value)
+    assert message.startswith(f"{path}: ") and why in message and "\n" not in message
+
+
+def test_a_directory_or_a_missing_file_is_an_os_error_naming_it(tmp_path):
+    with pytest.raises(IsADirectoryError, match=f"{tmp_path}: is a directory"):
+        ck.load_checkpoint(tmp_path)
+    with pytest.raises(FileNotFoundError, match="absent.pt: no such checkpoint file"):
+        ck.load_model(tmp_path / "absent.pt")
+
+
+def test_a_model_that_does_not_match_its_config_is_one_short_line(tmp_path):
+    path = ck.save_checkpoint(tmp_path / "other.pt", state())          # a model_config AnchorFlowModel refuses
+    with pytest.raises(ValueError) as error:
+        ck.load_model(path)
+    assert str(error.value).startswith(f"{path}: model does not match its stored config")
+    assert "\n" not in str(error.value) and len(str(error.value)) < 300 + len(str(path))

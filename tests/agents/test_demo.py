@@ -1,6 +1,7 @@
 """``raft-gym demo``: a checkpoint plans split problems; table, JSON, PNG and TensorBoard scalars are written."""
 import json
 
+import pytest
 import torch
 from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -40,6 +41,20 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
     except SystemExit as e:
         assert e.code == 2
     assert "nope.pt not found" in capsys.readouterr().err
+
+
+def test_unusable_file_arguments_are_one_line_errors(tmp_path, capsys):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes\n")
+    for argv, message in ((["--checkpoint", str(tmp_path)], "is a directory, not a checkpoint file"),
+                          (["--checkpoint", str(notes), "--compare", "none"], "notes.txt: not a checkpoint"),
+                          (["--out", str(notes)], f"--out {notes}: is a file, not a directory"),
+                          (["--split", str(notes)], "notes.txt: not a readable problems file")):
+        with pytest.raises(SystemExit) as exit_:
+            cli_main(["demo", "--quiet", *argv])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exit_.value.code == 2 and len(err) == 1, (argv, err)
+        assert err[0].startswith("raft-gym demo: error: ") and message in err[0], (argv, err)
 
 
 def test_bundled_checkpoints_load_and_the_finetuned_one_names_its_base():

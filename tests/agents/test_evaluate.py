@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from agents.baselines import RandomAnchorAgent, StraightLineIKAgent
-from agents.pointcloud_agent import PointCloudOMPLAgent
-from agents.evaluate import (DenseHybridAgent, build_agents, build_parser, evaluate, main, save_h5, score_candidates,
-                             select_problems, split_problems, summarize_records, to_json, to_markdown)
+from agents.eval_report import save_h5, summarize_records, to_json, to_markdown
+from agents.evaluate import build_agents, build_parser, evaluate, main, score_candidates, select_problems, split_problems
+from agents.references import DenseHybridAgent, PointCloudOMPLAgent
 from raft_gym.envs import PlanningVectorEnv
 from raft_gym.geometry.clearance import min_clearance
 from raft_gym.geometry.spline import interpolate
@@ -322,3 +322,52 @@ def test_a_plan_without_ik_goal_counts_as_one_infeasible_candidate():
                            timings={"total": 0.01})
     out = _plan_fields(plan, None, False, "spheres", None, "cpu", 50)
     assert out["num_candidates"] == 1 and out["num_feasible_candidates"] == 0 and out["plan_found"] is False
+
+
+def test_unusable_file_arguments_are_one_line_errors(subset, tmp_path, capsys):
+    """A checkpoint that is not one (text, truncated, another kind of file, a directory, a missing file), a split
+    that is not a problems file, an output path that cannot be written: exit status 2, one line naming the file,
+    no traceback, before any evaluation starts."""
+    import torch
+
+    from agents.models.anchor_flow import AnchorFlowModel
+    from helpers import planner_config, save_model
+
+    good = save_model(tmp_path / "good.pt", AnchorFlowModel(planner_config(6)))
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes\n")
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[:1000])
+    tensor = tmp_path / "tensor.pt"
+    torch.save(torch.zeros(3), tensor)
+    split = str(subset[0])
+    cases = [(["--checkpoint", str(notes)], "notes.txt: not a checkpoint: not a torch.save file"),
+             (["--checkpoint", str(truncated)], "truncated.pt: not a readable weights-only checkpoint"),
+             (["--checkpoint", str(tensor)], "tensor.pt: not a raft_gym.checkpoint file"),
+             (["--checkpoint", str(tmp_path)], "is a directory, not a checkpoint file"),
+             (["--checkpoint", str(tmp_path / "absent.pt")], "absent.pt: no such checkpoint file"),
+             (["--split", str(notes)], "notes.txt: not a readable problems file"),
+             (["--split", str(tmp_path)], "is a directory, not a problems file"),
+             (["--json", str(tmp_path)], f"--json {tmp_path}: is a directory"),
+             (["--save", str(notes / "rows.h5")], f"{notes} is a file, not a directory")]
+    for argv, message in cases:
+        argv = ["--split", split, "--references", "none", "--checkpoint", str(good), "--quiet", *argv]
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exit_.value.code == 2, argv
+        assert len(err) == 1 and err[0].startswith("raft-gym evaluate: error: ") and message in err[0], (argv, err)
+
+
+def test_the_console_script_reports_a_text_checkpoint_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes\n")
+    run = subprocess.run([sys.executable, "-m", "agents.cli", "evaluate", "--checkpoint", str(notes), "--references",
+                          "none"], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert run.stderr.strip().splitlines()[-1] == (f"raft-gym evaluate: error: {notes}: not a checkpoint: not a "
+                                                   f"torch.save file (it starts with b'my n'; checkpoints are zip "
+                                                   f"archives)")
