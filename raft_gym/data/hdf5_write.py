@@ -21,7 +21,7 @@ from raft_gym.data.hdf5 import (CUBOID_KEYS, CYLINDER_KEYS, EXPERT_KEYS, EXTRA_S
 from raft_gym.files import atomic_path
 from raft_gym.problems import PlanningProblem, matrix_to_quat
 from raft_gym.scene.primitives import Cuboid, Cylinder
-from raft_gym.validate import check_choice, check_int
+from raft_gym.validate import check_choice, check_int, check_seed
 
 __all__ = ["DemoRecord", "records_to_columns", "DatasetWriter", "write_shard", "merge"]
 
@@ -86,8 +86,7 @@ class DemoRecord:
             if not isinstance(v, str) or not v or (vocab is not None and v not in vocab):
                 allowed = f"one of {vocab}" if vocab else "a non-empty string"
                 raise ValueError(f"{name} must be {allowed}, got {v!r}")
-        if isinstance(self.seed, (bool, np.bool_)) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        check_seed(self.seed)
         self.q_start = np.asarray(self.q_start, dtype=np.float64)
         if self.q_start.shape != (7,) or not np.isfinite(self.q_start).all():
             raise ValueError(f"q_start must be a finite (7,) configuration, got shape {self.q_start.shape}")

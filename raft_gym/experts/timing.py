@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from raft_gym.robot import ACCELERATION_LIMITS, VELOCITY_LIMITS
+from raft_gym.validate import check_int
 
 __all__ = ["TimedPath", "drop_redundant", "time_parametrize", "retime"]
 
@@ -81,11 +82,6 @@ def drop_redundant(path, tolerance: float = 1e-9) -> np.ndarray:
             out.append(b)
     out.append(kept[-1])
     return np.stack(out)
-
-
-def _check_count(num_waypoints) -> None:
-    if isinstance(num_waypoints, bool) or not isinstance(num_waypoints, (int, np.integer)) or num_waypoints < 2:
-        raise ValueError(f"num_waypoints must be an int ≥ 2, got {num_waypoints!r}")
 
 
 class _Geometry:
@@ -224,8 +220,7 @@ class TimedPath:
         A section's profile is scaled in time by n_i Δt / D_i ≥ 1 (limits still hold; rest at both ends),
         with n_i intervals given greedily to the section of largest D_i / n_i. Returned unchanged without
         interior stops or with more sections than intervals."""
-        if isinstance(num_intervals, bool) or not isinstance(num_intervals, (int, np.integer)) or num_intervals < 1:
-            raise ValueError(f"num_intervals must be an int ≥ 1, got {num_intervals!r}")
+        check_int("num_intervals", num_intervals, 1)
         if self._geo is None or len(self._stops) <= 2 or len(self._stops) - 1 > num_intervals:
             return self
         spans = np.diff(self.stop_times)
@@ -265,7 +260,7 @@ class TimedPath:
     def resample(self, num_waypoints: int = 50) -> tuple[np.ndarray, np.ndarray]:
         """(trajectory (H, D), times (H,)): H configurations equally spaced in time, ends exact (and any
         stop that falls on a sample time, e.g. after :meth:`aligned`, exactly its waypoint)."""
-        _check_count(num_waypoints)
+        check_int("num_waypoints", num_waypoints, 2)
         times = np.linspace(0.0, self.duration, int(num_waypoints))
         traj = self.sample(times)[0]
         if self.duration > 0:  # a sample at a stop (see aligned) is the stop's waypoint, exactly
@@ -292,8 +287,7 @@ def time_parametrize(path, velocity_limits=VELOCITY_LIMITS, acceleration_limits=
     for name, value in (("max_deviation", max_deviation), ("arc_step", arc_step)):
         if not (math.isfinite(value) and value >= (0 if name == "max_deviation" else 1e-6)):
             raise ValueError(f"{name} must be a finite number ≥ 0 (arc_step > 0), got {value!r}")
-    if isinstance(checks_per_stage, bool) or not isinstance(checks_per_stage, int) or checks_per_stage < 0:
-        raise ValueError(f"checks_per_stage must be an int ≥ 0, got {checks_per_stage!r}")
+    check_int("checks_per_stage", checks_per_stage, 0)
     points = drop_redundant(path)
     if len(points) == 1 or (len(points) == 2 and np.linalg.norm(points[-1] - points[0]) <= 1e-9):  # stay put
         return TimedPath(None, points[[0, -1]])
@@ -348,6 +342,6 @@ def retime(path, num_waypoints: int = 50, velocity_limits=VELOCITY_LIMITS,
     """(trajectory (num_waypoints, D), times (num_waypoints,)): :func:`time_parametrize`, its sharp corners
     aligned to sample times (:meth:`TimedPath.aligned`), sampled equally in time; trajectory[0] = path[0]
     and trajectory[−1] = path[−1] exactly, times[0] = 0."""
-    _check_count(num_waypoints)
+    check_int("num_waypoints", num_waypoints, 2)
     timed = time_parametrize(path, velocity_limits, acceleration_limits, max_deviation)
     return timed.aligned(num_waypoints - 1).resample(num_waypoints)

@@ -23,6 +23,7 @@ from raft_gym.geometry.sdf import PreparedScene, prepare_scene, scene_sdf
 from raft_gym.robot.franka import check_q
 from raft_gym.robot.spheres import SphereModel, load_collision_spheres
 from raft_gym.scene.primitives import Primitives
+from raft_gym.validate import check_int
 
 __all__ = ["config_clearance", "min_clearance", "scene_collision", "DEFAULT_CONFIG_CHUNK"]
 
@@ -58,8 +59,7 @@ def config_clearance(q: torch.Tensor, prims: Primitives | PreparedScene, spheres
                          f"got {tuple(q.shape)}")
     if chunk_size is None:
         chunk_size = DEFAULT_CONFIG_CHUNK.get(q.device.type, DEFAULT_CONFIG_CHUNK["cpu"])
-    if not isinstance(chunk_size, int) or chunk_size < 1:
-        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    check_int("chunk_size", chunk_size, 1)
     radii = model.radii_like(q, include_base=False)
     S = radii.shape[0]
     if nb == 0:

@@ -47,7 +47,6 @@ from the per-query costs above, its build and lookup would cost about what skipp
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
@@ -56,6 +55,7 @@ import torch
 from raft_gym.robot.franka import check_q
 from raft_gym.robot.spheres import SphereModel, load_collision_spheres
 from raft_gym.scene.pointcloud import LABEL_OBSTACLE, LABEL_ROBOT, LABEL_TARGET
+from raft_gym.validate import check_choice, check_int, check_number
 
 __all__ = ["BACKENDS", "PointCloudGeometry", "TrajectoryCollision", "configuration_clearance",
            "trajectory_collision", "densify_trajectories"]
@@ -81,10 +81,7 @@ def _as_tensor(x, name: str, trailing: int | None, device=None, dtype=None) -> t
 def _check_distance(name: str, value, allow_none: bool = True) -> float | None:
     if value is None and allow_none:
         return None
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
-            or not math.isfinite(value) or value < 0:
-        raise ValueError(f"{name} must be a finite number >= 0{' or None' if allow_none else ''}, got {value!r}")
-    return float(value)
+    return check_number(name, value, minimum=0)
 
 
 class PointCloudGeometry:
@@ -101,8 +98,7 @@ class PointCloudGeometry:
         if pts.ndim != 2 or pts.shape[0] < 1:
             raise ValueError(f"points must have shape (P, 3) with P >= 1 obstacle points, got {tuple(pts.shape)}")
         self.margin = _check_distance("margin", margin, allow_none=False)
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        check_choice("backend", backend, BACKENDS)
         self.device = torch.device(device) if device is not None else pts.device
         self.points = pts.to(self.device)
         self.backend = ("cdist" if self.device.type == "cuda" else "kdtree") if backend == "auto" else backend
@@ -203,8 +199,7 @@ class TrajectoryCollision(NamedTuple):
 def densify_trajectories(trajectories: torch.Tensor, densify: int) -> torch.Tensor:
     """(..., (H − 1)·k + 1, 7): ``densify`` = k − 1 configurations inserted linearly (in joint space) into every
     waypoint interval of (..., H, 7); k = 1 returns the input."""
-    if isinstance(densify, bool) or not isinstance(densify, (int, np.integer)) or densify < 1:
-        raise ValueError(f"densify must be an int >= 1, got {densify!r}")
+    densify = check_int("densify", densify, 1)
     if densify == 1 or trajectories.shape[-2] < 2:
         return trajectories
     s = torch.arange(densify, dtype=trajectories.dtype, device=trajectories.device) / densify   # (k,)

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import torch
 
 from raft_gym.scene.primitives import Primitives, quat_to_matrix
+from raft_gym.validate import check_int
 
 __all__ = ["cuboid_sdf", "cylinder_sdf", "scene_sdf", "sphere_sdf", "prepare_scene", "PreparedScene",
            "benchmark_sdf", "DEFAULT_CHUNK_SIZE"]
@@ -228,8 +229,7 @@ def scene_sdf(points: torch.Tensor, prims: Primitives | PreparedScene, chunk_siz
         prims = prims.to(points.device, points.dtype)
     if chunk_size is None:
         chunk_size = DEFAULT_CHUNK_SIZE.get(points.device.type, DEFAULT_CHUNK_SIZE["cpu"])
-    if not isinstance(chunk_size, int) or chunk_size < 1:
-        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    check_int("chunk_size", chunk_size, 1)
     if points.ndim < 2:
         raise ValueError(f"points must have shape (..., P, 3), got {tuple(points.shape)}")
     lead, P = points.shape[:-2], points.shape[-2]

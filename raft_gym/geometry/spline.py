@@ -29,9 +29,9 @@ along its piecewise-linear interpolant, keeping both endpoints exactly (how trai
 from __future__ import annotations
 
 from functools import lru_cache
-from numbers import Integral
 
 import torch
+from raft_gym.validate import check_int
 
 __all__ = ["interpolate", "evaluate", "spline_weights", "subsample_arc_length"]
 
@@ -51,12 +51,6 @@ def _check_points(x: torch.Tensor, name: str, count_name: str) -> torch.Tensor:
     if not torch.isfinite(x).all():
         raise ValueError(f"{name} contains NaN or inf")
     return x
-
-
-def _check_count(value, name: str, minimum: int = 2) -> int:
-    if isinstance(value, bool) or not isinstance(value, Integral) or value < minimum:
-        raise ValueError(f"{name} must be an int ≥ {minimum}, got {value!r}")
-    return int(value)
 
 
 @lru_cache(maxsize=64)
@@ -113,8 +107,8 @@ def spline_weights(num_anchors: int, num_waypoints: int, dtype: torch.dtype = to
                    device: torch.device | str | None = None) -> torch.Tensor:
     """W (H, N) with ``interpolate(A, H) == W @ A``: the natural cubic spline on uniform knots, sampled at
     t_h = h / (H − 1). Rows sum to 1 (the spline reproduces constants). Returns a fresh copy."""
-    num_anchors = _check_count(num_anchors, "num_anchors")
-    num_waypoints = _check_count(num_waypoints, "num_waypoints")
+    num_anchors = check_int("num_anchors", num_anchors, 2)
+    num_waypoints = check_int("num_waypoints", num_waypoints, 2)
     return _grid_weights(num_anchors, num_waypoints, dtype, torch.device(device or "cpu")).clone()
 
 
@@ -122,7 +116,7 @@ def interpolate(anchors: torch.Tensor, num_waypoints: int = 50) -> torch.Tensor:
     """Dense trajectory (..., H, D) of the natural cubic spline through ``anchors`` (..., N, D), N ≥ 2, at
     H = ``num_waypoints`` uniform parameters t_h = h / (H − 1) ∈ [0, 1]. Differentiable; N = 2 is the line."""
     _check_points(anchors, "anchors", "N")
-    num_waypoints = _check_count(num_waypoints, "num_waypoints")
+    num_waypoints = check_int("num_waypoints", num_waypoints, 2)
     w = _grid_weights(anchors.shape[-2], num_waypoints, anchors.dtype, anchors.device)
     return torch.matmul(w, anchors)
 
@@ -150,7 +144,7 @@ def subsample_arc_length(trajectory: torch.Tensor, num_anchors: int = 8) -> torc
     endpoints, copied exactly. A stationary trajectory (L = 0) gives N copies of its point.
     """
     _check_points(trajectory, "trajectory", "H")
-    num_anchors = _check_count(num_anchors, "num_anchors")
+    num_anchors = check_int("num_anchors", num_anchors, 2)
     x = trajectory
     seg_len = torch.linalg.vector_norm(x[..., 1:, :] - x[..., :-1, :], dim=-1)  # (..., H−1)
     cum = torch.cat([torch.zeros_like(seg_len[..., :1]), torch.cumsum(seg_len, dim=-1)], dim=-1)  # (..., H)

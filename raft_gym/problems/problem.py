@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
 from raft_gym.scene.scenes import SCENE_TYPES, Scene, primitive_from_dict, primitive_to_dict
+from raft_gym.validate import check_seed
 
 __all__ = ["PROBLEM_TYPES", "FORMAT_NAME", "FORMAT_VERSION", "TARGET_CUBE", "PlanningProblem", "save_problems",
            "load_problems", "matrix_to_quat"]
@@ -84,9 +85,7 @@ class PlanningProblem:
             raise ValueError(f"scene_type must be one of {SCENE_TYPES}, got {self.scene_type!r}")
         if self.problem_type not in PROBLEM_TYPES:
             raise ValueError(f"problem_type must be one of {PROBLEM_TYPES}, got {self.problem_type!r}")
-        if isinstance(self.seed, (bool, np.bool_)) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        self.seed = int(self.seed)
+        self.seed = check_seed(self.seed)
         for name, items in (("obstacles", self.obstacles), ("negative_volumes", self.negative_volumes),
                             ("target_volume", [self.target_volume])):
             bad = sorted({type(o).__name__ for o in items if not isinstance(o, (Cuboid, Cylinder))})

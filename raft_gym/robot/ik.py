@@ -36,6 +36,7 @@ from typing import Callable
 import torch
 
 from raft_gym.robot.franka import JOINT_LIMITS, RIGHT_GRIPPER_FROM_LINK8, fk, jacobian
+from raft_gym.validate import check_int, check_number
 
 __all__ = ["IKResult", "solve_ik", "analytic_ik", "refine_ik", "pose_error", "benchmark_ik"]
 
@@ -326,10 +327,8 @@ def solve_ik(target: torch.Tensor, num_solutions: int = 8, reference: torch.Tens
     _check_target(target)
     for name, value, low in (("num_solutions", num_solutions, 1), ("num_q7_samples", num_q7_samples, 1),
                              ("retry_q7_samples", retry_q7_samples, 0), ("refine_steps", refine_steps, 0)):
-        if not isinstance(value, int) or value < low:
-            raise ValueError(f"{name} must be an int ≥ {low}, got {value!r}")
-    if not math.isfinite(min_distance) or min_distance < 0:
-        raise ValueError(f"min_distance must be finite and ≥ 0, got {min_distance!r}")
+        check_int(name, value, low)
+    check_number("min_distance", min_distance, minimum=0)
     if collision_fn is not None and not callable(collision_fn):
         raise ValueError("collision_fn must be callable (N, 7) tensor → (N,) bool tensor")
     device = torch.device(device) if device is not None else target.device
@@ -412,8 +411,7 @@ def benchmark_ik(num_targets: int = 256, num_solutions: int = 8, seed: int = 0,
     ``compare_pytorch_kinematics``, also pk_ms_per_target / pk_frac_with_k / pk_mean_solutions for
     pytorch-kinematics' PseudoInverseIK (``pk_retries`` random starts per target, same acceptance rules).
     """
-    if not isinstance(num_targets, int) or num_targets < 1:
-        raise ValueError(f"num_targets must be a positive int, got {num_targets!r}")
+    check_int("num_targets", num_targets, 1)
     _, targets = _random_reachable_targets(num_targets, seed)
     solve_ik(targets[: min(8, num_targets)], num_solutions=num_solutions, seed=seed)
     times = []

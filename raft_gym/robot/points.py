@@ -18,13 +18,13 @@ from __future__ import annotations
 import math
 import xml.etree.ElementTree as ET
 from functools import lru_cache
-from numbers import Integral
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from raft_gym.robot.franka import FINGER_OPENING, LINK_NAMES, NEUTRAL, URDF_PATH, check_q, fk, link_poses
+from raft_gym.validate import check_int
 
 __all__ = ["DATA_PATH", "SURFACE_LINK_NAMES", "GRIPPER_LINK_NAMES", "RobotPointSampler", "link_visual_meshes",
            "sample_surface_points", "load_surface_points"]
@@ -135,9 +135,7 @@ def load_surface_points(path: str | Path = DATA_PATH) -> dict[str, np.ndarray]:
 def _check_count(value, total: int, name: str) -> int | None:
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, Integral) or not 1 <= value <= total:
-        raise ValueError(f"{name} must be an int in [1, {total}] (or None for all points), got {value!r}")
-    return int(value)
+    return check_int(name, value, 1, total)
 
 
 def _check_pose(pose: torch.Tensor, name: str = "target_pose") -> torch.Tensor:

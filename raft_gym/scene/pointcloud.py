@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 from dataclasses import fields
 from functools import lru_cache
-from numbers import Integral
 from typing import Sequence
 
 import numpy as np
@@ -31,6 +30,7 @@ import torch
 
 from raft_gym.robot.points import RobotPointSampler
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives, quat_to_matrix, quat_to_rotation
+from raft_gym.validate import check_int
 
 __all__ = ["POINTS_PER_OBSTACLE", "LABEL_ROBOT", "LABEL_OBSTACLE", "LABEL_TARGET", "surface_area",
            "obstacle_point_counts", "surface_points", "sample_obstacle_points", "sample_obstacle_points_batch",
@@ -38,12 +38,6 @@ __all__ = ["POINTS_PER_OBSTACLE", "LABEL_ROBOT", "LABEL_OBSTACLE", "LABEL_TARGET
 
 POINTS_PER_OBSTACLE = 500  # the upstream floor added to every obstacle's area share
 LABEL_ROBOT, LABEL_OBSTACLE, LABEL_TARGET = 0, 1, 2
-
-
-def _count(value, name: str, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, Integral) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def _as_obstacles(obstacles) -> list[Cuboid | Cylinder]:
@@ -69,7 +63,7 @@ def surface_area(o: Cuboid | Cylinder) -> float:
 def obstacle_point_counts(obstacles: Sequence[Cuboid | Cylinder], num_points: int = 4096
                           ) -> tuple[list[Cuboid | Cylinder], np.ndarray]:
     """(non-zero-volume obstacles in order, their pool counts ⌊Aᵢ/ΣA · N⌋ + 500 (int64))."""
-    num_points = _count(num_points, "num_points")
+    num_points = check_int("num_points", num_points, 1)
     kept = [o for o in _as_obstacles(obstacles) if not o.is_zero_volume]
     if not kept:
         raise ValueError("the scene has no obstacle with non-zero volume to sample points on")
@@ -151,7 +145,7 @@ def sample_obstacle_points_batch(prims: Primitives, num_points: int = 4096,
     dtype and device of ``prims``. Pool counts are computed in float64; the random draws use ``generator``."""
     if not isinstance(prims, Primitives):
         raise ValueError(f"prims must be a Primitives, got {type(prims).__name__}")
-    num_points = _count(num_points, "num_points")
+    num_points = check_int("num_points", num_points, 1)
     batch = prims.batch_shape
     p = Primitives.stack([prims]) if prims.batch_ndim == 0 else Primitives(
         **{f.name: getattr(prims, f.name).flatten(0, prims.batch_ndim - 1) for f in fields(prims)})
@@ -228,7 +222,7 @@ def observation_points(obstacles: Sequence[Cuboid | Cylinder], q_start, goal_pos
     """
     sampler = _default_sampler() if sampler is None else sampler
     rng = np.random.default_rng(rng)
-    num_robot, num_obstacle = _count(num_robot, "num_robot"), _count(num_obstacle, "num_obstacle")
+    num_robot, num_obstacle = check_int("num_robot", num_robot, 1), check_int("num_obstacle", num_obstacle, 1)
     q = torch.as_tensor(np.asarray(q_start.detach().cpu() if isinstance(q_start, torch.Tensor) else q_start,
                                    dtype=np.float64), device=sampler.device)
     if q.shape != (7,):
@@ -251,7 +245,8 @@ def observation_points(obstacles: Sequence[Cuboid | Cylinder], q_start, goal_pos
                                     LABEL_OBSTACLE)]
     if target_points:
         pose = _pose_matrix(goal_pose, torch.float64, sampler.device)
-        parts.append((sampler.gripper_points(pose, _count(num_target, "num_target"), generator=gen), LABEL_TARGET))
+        target = sampler.gripper_points(pose, check_int("num_target", num_target, 1), generator=gen)
+        parts.append((target, LABEL_TARGET))
     return _labelled(parts).to(torch.float32).cpu().numpy()
 
 
@@ -266,12 +261,12 @@ def observation_points_batch(prims: Primitives, q_start: torch.Tensor, goal_pose
         raise ValueError(f"q_start must be a (B, 7) tensor, got {getattr(q_start, 'shape', type(q_start))}")
     if prims.batch_ndim != 1 or prims.batch_shape[0] != q_start.shape[0]:
         raise ValueError(f"prims batch shape {tuple(prims.batch_shape)} must be ({q_start.shape[0]},)")
-    parts = [(sampler.robot_points(q_start, _count(num_robot, "num_robot"), generator=generator), LABEL_ROBOT),
+    parts = [(sampler.robot_points(q_start, check_int("num_robot", num_robot, 1), generator=generator), LABEL_ROBOT),
              (sample_obstacle_points_batch(prims.to(q_start.device, q_start.dtype), num_obstacle, generator),
               LABEL_OBSTACLE)]
     if target_points:
         if goal_pose is None or tuple(goal_pose.shape) != (q_start.shape[0], 4, 4):
             raise ValueError(f"target_points=True needs goal_pose of shape ({q_start.shape[0]}, 4, 4)")
-        parts.append((sampler.gripper_points(goal_pose.to(q_start.dtype), _count(num_target, "num_target"),
+        parts.append((sampler.gripper_points(goal_pose.to(q_start.dtype), check_int("num_target", num_target, 1),
                                              generator=generator), LABEL_TARGET))
     return _labelled(parts)

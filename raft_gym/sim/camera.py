@@ -35,6 +35,7 @@ from typing import Sequence
 import numpy as np
 
 from raft_gym.scene.primitives import Cuboid, Cylinder, quat_to_rotation
+from raft_gym.validate import check_int
 
 __all__ = ["CameraConfig", "NoiseModel", "render_depth", "depth_to_points", "apply_depth_noise",
            "partial_view_points", "MPINETS_CAMERA_POSITIONS", "WORKSPACE_TARGET"]
@@ -98,9 +99,7 @@ class CameraConfig:
         if (self.target is None) == (self.quat is None):
             raise ValueError("CameraConfig needs exactly one of target (look-at) or quat (orientation)")
         for name in ("width", "height"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name} must be a positive int, got {v!r}")
+            check_int(name, getattr(self, name), 1)
         for name in ("fx", "fy", "cx", "cy", "near", "far"):
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be finite, got {getattr(self, name)!r}")

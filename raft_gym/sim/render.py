@@ -29,6 +29,7 @@ from raft_gym.sim.camera import CameraConfig
 from raft_gym.files import atomic_path
 from raft_gym.sim.verdicts import as_configs, target_matrix
 from raft_gym.sim.verifier import BulletVerifier
+from raft_gym.validate import check_int
 
 __all__ = ["render_rgb", "render_trajectory", "frame_indices", "save_png", "default_camera", "ROBOT_COLOR",
            "OBSTACLE_COLORS", "DEFAULT_VIEW_POSITIONS", "DEFAULT_VIEW_TARGET"]
@@ -66,8 +67,7 @@ def default_camera(scene_type: str = "tabletop", width: int = 480, height: int =
     if scene_type not in DEFAULT_VIEW_POSITIONS:
         raise ValueError(f"scene_type must be one of {SCENE_TYPES}, got {scene_type!r}")
     for name, v in (("width", width), ("height", height)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise ValueError(f"{name} must be a positive int, got {v!r}")
+        check_int(name, v, 1)
     scale = width / _SPEC_WIDTH
     return CameraConfig(position=DEFAULT_VIEW_POSITIONS[scene_type], target=DEFAULT_VIEW_TARGET,
                         width=int(width), height=int(height), fx=_SPEC_FX * scale, fy=_SPEC_FY * scale,
@@ -221,8 +221,7 @@ def frame_indices(num_waypoints: int, num_frames: int) -> np.ndarray:
     """``num_frames`` evenly spaced waypoint indices of a trajectory, first and last included (the last
     alone for one frame)."""
     for name, v in (("num_waypoints", num_waypoints), ("num_frames", num_frames)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise ValueError(f"{name} must be a positive int, got {v!r}")
+        check_int(name, v, 1)
     if num_frames > num_waypoints:
         raise ValueError(f"num_frames ({num_frames}) exceeds the trajectory's {num_waypoints} waypoints")
     if num_frames == 1:
