@@ -26,7 +26,7 @@ from raft_gym.robot import URDF_PATH, within_limits
 from raft_gym.robot.hd_model import require_hd_model
 from raft_gym.robot.spheres import self_collision
 from raft_gym.scene.scenes import SCENE_TYPES
-from raft_gym.sim.bullet_world import BulletWorld
+from raft_gym.scene.bullet_world import BulletWorld
 from raft_gym.sim.verifier import DENSE_RESOLUTION, BulletVerifier
 
 CHECKS = ("limits", "spheres", "low-detail", "high-detail")

@@ -4,7 +4,7 @@ MπNets' ``hd_panda.urdf`` ships inside robofin's PyPI wheel (``robofin/urdf/fra
 used here only as an oracle, never bundled. Each trial draws a configuration uniformly within the joint limits
 and one box (sides 1–8 cm) centred near a random point of the robot's surface (offset N(0, 5 cm) per axis,
 so that about half the trials touch), then asks every model for scene
-penetration (spec §6.2 semantics, :class:`raft_gym.sim.bullet_world.BulletWorld`); self contacts are compared on
+penetration (spec §6.2 semantics, :class:`raft_gym.scene.bullet_world.BulletWorld`); self contacts are compared on
 the same configurations. Prints agreement rates and the rule's verdict (LD AND HD) against the same rule with
 the reference HD model.
 
@@ -22,7 +22,7 @@ from raft_gym.robot import JOINT_LIMITS, URDF_PATH
 from raft_gym.robot.hd_model import require_hd_model
 from raft_gym.robot.points import RobotPointSampler
 from raft_gym.scene import Cuboid
-from raft_gym.sim.bullet_world import BulletWorld
+from raft_gym.scene.bullet_world import BulletWorld
 
 
 def trials(n: int, seed: int):

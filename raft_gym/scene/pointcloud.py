@@ -14,7 +14,7 @@ and pool samples are i.i.d. per obstacle, so only the N kept points are sampled.
 
 Observation (spec §5.1): rows robot (label 0, ``RobotPointSampler`` at ``q_start``) → obstacles (1) →
 target gripper (2, with ``target_points``), float32 xyz + label. With ``partial_view`` (a
-:class:`~raft_gym.sim.camera.CameraConfig`) the obstacle rows are the camera's back-projected depth points
+:class:`~raft_gym.scene.camera.CameraConfig`) the obstacle rows are the camera's back-projected depth points
 instead (robot pixels masked), resampled to ``num_obstacle``: without replacement when the camera saw at
 least that many points, with replacement otherwise.
 """
@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from raft_gym.robot.points import RobotPointSampler
+from raft_gym.scene.camera import partial_view_points
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives, quat_to_matrix, quat_to_rotation
 from raft_gym.validate import check_int
 
@@ -234,8 +235,6 @@ def observation_points(obstacles: Sequence[Cuboid | Cylinder], q_start, goal_pos
     if partial_view is None:
         obstacle = sample_obstacle_points(obstacles, num_obstacle, rng)
     else:
-        from raft_gym.sim.camera import partial_view_points
-
         seen = partial_view_points(_as_obstacles(obstacles), q.cpu().numpy(), partial_view, noise=noise, rng=rng,
                                    verifier=verifier)
         if len(seen) == 0:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from raft_gym.scene.scenes import SCENE_TYPES
-from raft_gym.sim.camera import CameraConfig
+from raft_gym.scene.camera import CameraConfig
 from raft_gym.files import atomic_path
 from raft_gym.sim.verdicts import as_configs, target_matrix
 from raft_gym.sim.verifier import BulletVerifier

@@ -5,7 +5,7 @@ and nothing else in the project decides validity. Per configuration q:
 
 * **scene collision** ⇔ the low-detail bullet Franka (pybullet_data ``panda.urdf``, one hull per link) AND the
   high-detail one (:mod:`raft_gym.robot.hd_model`, a convex decomposition) both penetrate an obstacle (only
-  penetration counts; the fixed base never touches static primitives) — :class:`raft_gym.sim.bullet_world.BulletWorld`;
+  penetration counts; the fixed base never touches static primitives) — :class:`raft_gym.scene.bullet_world.BulletWorld`;
 * **self collision** ⇔ high-detail bullet self contacts (the §6.2 link filter) OR the 56-sphere checker of
   §7.2 (:func:`raft_gym.robot.spheres.self_collision`: same or adjacent links skipped, collision iff
   ‖c_i − c_j‖ < r_i + r_j);
@@ -51,7 +51,7 @@ from raft_gym.robot.hd_model import require_hd_model
 from raft_gym.robot.spheres import SELF_SPHERES_PATH
 from raft_gym.robot.spheres import self_collision as sphere_self_collision
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
-from raft_gym.sim.bullet_world import BulletWorld
+from raft_gym.scene.bullet_world import BulletWorld
 from raft_gym.sim.verdicts import ConfigFlags, TrajectoryCheck, as_configs, target_matrix
 from raft_gym.validate import check_positive
 

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from raft_gym.robot import JOINT_LIMITS, NEUTRAL, URDF_PATH, link_poses
 from raft_gym.scene import Cuboid, Cylinder, Primitives
-from raft_gym.sim.bullet_world import BulletWorld, filter_self_pairs
+from raft_gym.scene.bullet_world import BulletWorld, filter_self_pairs
 
 MESH_DIR = URDF_PATH.parent / "meshes" / "collision"
 ARM = [f"panda_link{i}" for i in range(8)] + ["panda_hand"]
@@ -205,7 +205,7 @@ def test_set_scene_reuses_and_resets(world):
 
 
 def test_world_rebuild_bounds_bullet_memory(monkeypatch):
-    import raft_gym.sim.bullet_world as module
+    import raft_gym.scene.bullet_world as module
 
     monkeypatch.setattr(module, "_MAX_CREATED_BODIES", 5)
     v = LowDetail()

@@ -8,7 +8,7 @@ from raft_gym.geometry.sdf import scene_sdf
 from raft_gym.robot import NEUTRAL, RobotPointSampler
 from raft_gym.scene import Cuboid, Primitives
 from raft_gym.sim import BulletVerifier
-from raft_gym.sim.camera import (
+from raft_gym.scene.camera import (
     CameraConfig, NoiseModel, apply_depth_noise, depth_to_points, partial_view_points, render_depth,
 )
 

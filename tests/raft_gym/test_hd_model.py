@@ -13,7 +13,7 @@ from raft_gym.robot import JOINT_LIMITS, URDF_PATH
 from raft_gym.robot.hd_model import HD_MODEL_DIR, PIECE_TARGETS, HighDetailModelError, link_pieces, require_hd_model
 from raft_gym.robot.points import RobotPointSampler
 from raft_gym.scene import Cuboid
-from raft_gym.sim.bullet_world import BulletWorld
+from raft_gym.scene.bullet_world import BulletWorld
 
 MESHES = URDF_PATH.parent / "meshes"
 SOURCES = {"panda_link0": "collision/link0.obj", "panda_link7": "collision/link7.obj",

@@ -10,7 +10,7 @@ from raft_gym.scene.pointcloud import (
     obstacle_point_counts, observation_points, observation_points_batch, sample_obstacle_points,
     sample_obstacle_points_batch, surface_points,
 )
-from raft_gym.sim.camera import CameraConfig
+from raft_gym.scene.camera import CameraConfig
 
 TILTED = [Cuboid([0.5, 0.1, 0.3], [0.1, 0.25, 0.4], [0.8, 0.3, -0.2, 0.5]),
           Cylinder([0.4, -0.3, 0.2], 0.07, 0.3, [0.6, 0.5, 0.3, 0.1])]

@@ -10,7 +10,7 @@ from raft_gym.robot import NEUTRAL, fk
 from raft_gym.scene import Cuboid
 from raft_gym.scene.scenes import SCENE_TYPES, generate_scene
 from raft_gym.sim import BulletVerifier
-from raft_gym.sim.camera import CameraConfig, render_depth
+from raft_gym.scene.camera import CameraConfig, render_depth
 from raft_gym.sim.render import (
     GHOST_ALPHA, OBSTACLE_COLORS, ROBOT_COLOR, TARGET_AXIS_LENGTH, default_camera, render_rgb, render_trajectory,
     save_png,

@@ -34,6 +34,8 @@ from typing import Sequence
 
 import numpy as np
 
+from raft_gym.robot import URDF_PATH
+from raft_gym.scene.bullet_world import BulletWorld
 from raft_gym.scene.primitives import Cuboid, Cylinder, quat_to_rotation
 from raft_gym.validate import check_int
 
@@ -307,29 +309,31 @@ def partial_view_points(obstacles: Sequence[Cuboid | Cylinder], q, camera: Camer
                         verifier=None, mask_robot: bool = True) -> np.ndarray:
     """World-frame points (N, 3) float64 of what the camera sees of the scene with the robot at ``q`` (7,).
 
-    The scene and robot are set in ``verifier``'s pybullet client (a :class:`BulletVerifier`; its scene is
-    replaced and its arm moved) or in a temporary one. The depth image is rendered (from the jittered pose
+    The scene and robot are set in ``verifier``'s pybullet client (a :class:`raft_gym.sim.BulletVerifier`: its
+    scene is replaced and its arm moved) or in a temporary low-detail :class:`BulletWorld` (the world of a
+    verifier's ``client_id``). The depth image is rendered (from the jittered pose
     if the noise model asks), noised, the robot's pixels removed by segmentation (``mask_robot``) and
     back-projected with the nominal camera pose; points outside [near, far] are dropped.
     """
     import pybullet as p
 
-    from raft_gym.sim.verifier import BulletVerifier
-
     q = np.asarray(q.detach().cpu() if hasattr(q, "detach") else q, dtype=np.float64)
     if q.shape != (7,) or not np.isfinite(q).all():
         raise ValueError(f"q must be 7 finite joint angles, got shape {q.shape}")
     rng = np.random.default_rng(rng)
-    own = verifier is None
-    verifier = BulletVerifier() if own else verifier
+    world = BulletWorld(URDF_PATH) if verifier is None else None
     try:
-        verifier.set_scene(obstacles)
-        client, robot = verifier.client_id, verifier.robot_id
+        if world is not None:
+            world.set_scene(obstacles)
+            client, robot = world.client, world.robot
+        else:
+            verifier.set_scene(obstacles)
+            client, robot = verifier.client_id, verifier.robot_id
         p.resetJointStatesMultiDof(robot, list(_ARM_JOINTS), [[x] for x in q.tolist()], physicsClientId=client)
         seen_from = noise.jitter(camera, rng) if noise is not None else camera
         depth, seg = render_depth(client, seen_from)
     finally:
-        if own:
-            verifier.close()
+        if world is not None:
+            world.close()
     depth = apply_depth_noise(depth, noise, rng)
     return depth_to_points(depth, camera, mask=(seg != robot) if mask_robot else None)
