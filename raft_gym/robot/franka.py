@@ -29,6 +29,7 @@ __all__ = [
     "URDF_PATH", "JOINT_NAMES", "LINK_NAMES", "ARM_LINK_NAMES", "JOINT_LIMITS", "PUBLISHED_JOINT_LIMITS",
     "VELOCITY_LIMITS", "ACCELERATION_LIMITS", "JERK_LIMITS", "NEUTRAL", "FINGER_OPENING", "RIGHT_GRIPPER_FROM_LINK8",
     "fk", "link_poses", "jacobian", "normalize_joints", "unnormalize_joints", "within_limits", "check_q",
+    "joint_table",
 ]
 
 
@@ -72,7 +73,7 @@ RIGHT_GRIPPER_FROM_LINK8 = torch.tensor(_trans_z @ _rz(3 * math.pi / 4), dtype=t
 
 
 @lru_cache(maxsize=1)
-def _joint_table():
+def joint_table():
     """(parent index, child name, origin 4×4, kind, axis, joint index) per link, in topological order.
 
     Parsed once from the URDF by pytorch-kinematics. kind ∈ {"fixed", "revolute", "prismatic"};
@@ -142,7 +143,7 @@ def _axis_motion(kind: str, axis: np.ndarray, value: torch.Tensor) -> torch.Tens
 def link_poses(q: torch.Tensor) -> dict[str, torch.Tensor]:
     """Poses of every link in LINK_NAMES in the base frame, each (..., 4, 4); fingers at FINGER_OPENING."""
     check_q(q)
-    table = _joint_table()
+    table = joint_table()
     poses: list[torch.Tensor] = []
     for parent, _, origin, kind, axis, jidx in table:
         origin_t = torch.as_tensor(origin, dtype=q.dtype, device=q.device)
@@ -159,7 +160,7 @@ def link_poses(q: torch.Tensor) -> dict[str, torch.Tensor]:
 
 def _arm_chain(q: torch.Tensor) -> list[torch.Tensor]:
     """Poses of link1..link7 (the frames whose z axes are the joint axes) and link8, fast path for fk."""
-    table = _joint_table()
+    table = joint_table()
     pose = None
     frames = []
     for parent, name, origin, kind, axis, jidx in table[1:9]:  # link1 .. link8

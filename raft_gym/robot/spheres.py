@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from raft_gym.robot.franka import FINGER_OPENING, LINK_NAMES, _joint_table, check_q
+from raft_gym.robot.franka import FINGER_OPENING, LINK_NAMES, check_q, joint_table
 
 __all__ = ["SphereModel", "load_collision_spheres", "load_self_collision_spheres", "self_collision",
            "SPHERES_PATH", "SELF_SPHERES_PATH", "SELF_COLLISION_ORDER"]
@@ -141,7 +141,7 @@ class SphereModel:
 
 def _device_constants(model: SphereModel, dtype: torch.dtype, device: torch.device) -> dict:
     """Per (dtype, device): radii, self pairs and the fused-chain constants of :meth:`SphereModel.centers`."""
-    table = _joint_table()
+    table = joint_table()
     names = [row[1] for row in table]
     frame_of, offset = {}, {}  # link → (revolute frame index or -1 for the base, 4×4 frame→link transform)
     joints = []  # per revolute joint: (parent frame, A = parent offset · origin, axis)
