@@ -55,7 +55,7 @@ import torch
 from raft_gym.geometry.sdf import PreparedScene, prepare_scene, scene_sdf
 from raft_gym.robot import ACCELERATION_LIMITS, FINGER_OPENING, JOINT_LIMITS, RIGHT_GRIPPER_FROM_LINK8, VELOCITY_LIMITS
 from raft_gym.robot import NEUTRAL, check_q
-from raft_gym.robot.franka import _joint_table
+from raft_gym.robot.franka import joint_table
 from raft_gym.robot.spheres import SphereModel, load_self_collision_spheres
 from raft_gym.scene.primitives import Primitives
 
@@ -159,7 +159,7 @@ class FabricController:
         hand and the fingers are rigid on link7): joint origins, sphere frames and local centres, EE offset."""
         key = (dtype, device)
         if key not in self._chain_cache:
-            table = _joint_table()
+            table = joint_table()
             names = [row[1] for row in table]
             origin = {name: np.asarray(row[2], dtype=np.float64) for row, name in zip(table, names)}
             to_link7 = {"panda_link7": np.eye(4)}
