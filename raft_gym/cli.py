@@ -5,6 +5,7 @@
     raft-gym generate expert demonstrations (global / hybrid / both) in resumable HDF5 shards (multi-process)
     raft-gym merge    concatenate the shards of a generate run into one HDF5 file
     raft-gym make-split  build, checksum and register a frozen benchmark split
+    raft-gym export   write a split or problems file in another format (robometrics YAML, mpinets-json, …)
 
 The learning subcommands (demo, pretrain, evaluate, prefs, finetune) are added on top of this parser by
 :mod:`agents.cli`, the console script, since ``raft_gym`` never imports ``agents``.
@@ -179,6 +180,17 @@ def _cmd_make_split(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from raft_gym.engine import resolve_split
+    from raft_gym.formats import read_problem_file, write_problem_file
+
+    out = _output_file("--out", args.out)
+    problems = read_problem_file(resolve_split(args.split), goal_frame=args.goal_frame)
+    write_problem_file(out, problems, args.format, goal_frame=args.written_goal_frame)
+    print(f"wrote {out} ({len(problems)} problems, {args.format}, {out.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="raft-gym", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -266,6 +278,24 @@ def build_parser() -> argparse.ArgumentParser:
     split.add_argument("--root", default=None, help="splits directory (default: the bundled raft_gym/data/splits)")
     split.add_argument("--no-progress", action="store_true")
     split.set_defaults(func=_reporting_file_errors(_cmd_make_split))
+
+    from raft_gym.formats import WRITE_FORMATS
+    from raft_gym.formats.robometrics import GOAL_FRAMES
+
+    export = sub.add_parser("export", help="write a split or problems file in another format",
+                            description="Read a bundled split (by name) or a problems file of any supported format "
+                                        "(detected by content) and write it in --format.")
+    export.add_argument("--split", required=True, help="bundled split name or problems file (any format)")
+    export.add_argument("--format", required=True, choices=WRITE_FORMATS,
+                        help="robometrics: cuRobo / robometrics YAML; robometrics-extras: the same plus our region "
+                             "rule, seeds and info (exact round trip); mpinets-json / mpinets-pickle: MπNets' "
+                             "test-set structure; raft-gym: our JSON (.gz: gzip)")
+    export.add_argument("--out", required=True, help="output file")
+    export.add_argument("--goal-frame", default="auto", choices=GOAL_FRAMES,
+                        help="frame of a robometrics input's goal poses (auto: from its goal_ik)")
+    export.add_argument("--written-goal-frame", default="panda_hand", choices=GOAL_FRAMES[1:],
+                        help="frame of the robometrics output's goal poses (cuRobo plans panda_hand)")
+    export.set_defaults(func=_reporting_file_errors(_cmd_export))
     return parser
 
 

@@ -94,3 +94,30 @@ def test_a_bad_file_prints_no_traceback(tmp_path):
                           str(tmp_path / "m.h5")], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert out.returncode == 2
     assert "Traceback" not in out.stderr and out.stderr.strip().endswith("no such directory"), out.stderr
+
+
+def test_export_writes_every_format_and_reads_any_back(tmp_path, capsys):
+    from raft_gym.engine import resolve_split
+    from raft_gym.formats import WRITE_FORMATS, read_problem_file
+    from raft_gym.problems import load_problems
+
+    mini = load_problems(resolve_split("mini"))
+    for fmt in WRITE_FORMATS:
+        out = tmp_path / f"mini.{fmt}"
+        assert main(["export", "--split", "mini", "--format", fmt, "--out", str(out)]) == 0
+        assert f"wrote {out} (60 problems, {fmt}" in capsys.readouterr().out
+        back = tmp_path / f"back.{fmt}.json.gz"
+        assert main(["export", "--split", str(out), "--format", "raft-gym", "--out", str(back)]) == 0
+        again = read_problem_file(back)
+        assert len(again) == 60
+        if fmt in ("raft-gym", "robometrics-extras"):
+            assert again == mini
+
+
+def test_export_bad_input_is_one_line(tmp_path, capsys):
+    text = tmp_path / "notes.txt"
+    text.write_text("just some notes\n")
+    assert main(["export", "--split", str(text), "--format", "robometrics", "--out", str(tmp_path / "o.yaml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("raft-gym export: error:") and "notes.txt" in err and "\n" not in err
+    assert not (tmp_path / "o.yaml").exists()
