@@ -31,7 +31,7 @@ import torch  # noqa: E402
 
 from agents.baselines import AGENTS, PrivilegedIKAgent  # noqa: E402
 from agents.evaluate import evaluate as evaluate_agents  # noqa: E402
-from raft_gym.envs.common import VERIFY_MODES, resolve_split  # noqa: E402
+from raft_gym.engine import VERIFY_MODES, resolve_split  # noqa: E402
 from raft_gym.metrics import summarize  # noqa: E402
 from raft_gym.problems import sample_problems, save_problems  # noqa: E402
 

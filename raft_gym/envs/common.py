@@ -71,10 +71,10 @@ class EnvConfig:
             raise ValueError(f"target_points must be True or False, got {self.target_points!r}")
         object.__setattr__(self, "target_points", bool(self.target_points))
         if self.noise is not None:
-            from raft_gym.sim.camera import NoiseModel
+            from raft_gym.scene.camera import NoiseModel
 
             if not isinstance(self.noise, NoiseModel):
-                raise ValueError(f"noise must be a raft_gym.sim.camera.NoiseModel or None, got "
+                raise ValueError(f"noise must be a raft_gym.scene.camera.NoiseModel or None, got "
                                  f"{type(self.noise).__name__}")
             if self.observation != "partial":
                 raise ValueError("noise applies to the depth camera: it needs observation='partial'")
@@ -221,7 +221,7 @@ def observe(problems: Sequence[PlanningProblem], rng: np.random.Generator, cfg: 
     device = torch.device(device)
     rows = np.asarray(rows)
     if cfg.observation == "partial":
-        from raft_gym.sim.camera import CameraConfig
+        from raft_gym.scene.camera import CameraConfig
 
         for row, p in zip(rows, problems):
             out[row] = observation_points(p.obstacles, p.q_start, p.goal_pose, num_robot=NUM_ROBOT_POINTS,

@@ -53,7 +53,7 @@ class PlanningEnv(gym.Env):
 
     With `observation="full"` the obstacle points are sampled on the primitives' surfaces (benchmark spec
     §5.2); with `"partial"` they are the back-projected depth image of the MπNets camera of the scene family
-    (:meth:`raft_gym.sim.camera.CameraConfig.mpinets`, robot pixels masked), optionally with a `noise` model.
+    (:meth:`raft_gym.scene.camera.CameraConfig.mpinets`, robot pixels masked), optionally with a `noise` model.
     The scene primitives themselves are privileged: `env.unwrapped.problem` (a
     :class:`raft_gym.problems.PlanningProblem`).
 
@@ -101,7 +101,7 @@ class PlanningEnv(gym.Env):
     * `num_anchors=8`, `num_waypoints=50`: ints ≥ 2.
     * `verify="bullet"`: "bullet" or "spheres".
     * `target_points=False`: add the goal-gripper points (label 2).
-    * `observation="full"`: "full" or "partial"; `noise=None`: a :class:`raft_gym.sim.camera.NoiseModel`
+    * `observation="full"`: "full" or "partial"; `noise=None`: a :class:`raft_gym.scene.camera.NoiseModel`
       (partial only).
     * `render_mode=None`: None or "rgb_array": `render()` gives an (H, W, 3) uint8 image, the overlay of the
       last trajectory with the goal axes, or the start configuration before any step.

@@ -14,7 +14,7 @@ from raft_gym.problems import PlanningProblem, matrix_to_quat, sample_problem
 from raft_gym.robot import JOINT_LIMITS, NEUTRAL, RobotPointSampler, fk
 from raft_gym.scene.primitives import Cuboid
 from raft_gym.sim import BulletVerifier
-from raft_gym.sim.camera import NoiseModel
+from raft_gym.scene.camera import NoiseModel
 from raft_gym.sim.render import default_camera, render_rgb, render_trajectory
 
 # cheap problems covering the four families and three problem types (≈ 1.5 s to sample)
