@@ -67,7 +67,8 @@ from agents.references import DENSE_WAYPOINTS, DenseExpertAgent, DenseHybridAgen
 from raft_gym import engine
 from raft_gym.envs import PlanningVectorEnv
 from raft_gym.files import write_atomic
-from raft_gym.problems import PlanningProblem, load_problems
+from raft_gym.formats import read_problem_file
+from raft_gym.problems import PlanningProblem
 
 __all__ = ["REGIMES", "REFERENCES", "DEFAULT_REFERENCES", "select_problems", "split_problems", "score_candidates",
            "evaluate", "build_parser", "build_agents", "main"]
@@ -97,7 +98,7 @@ def split_problems(split: str | os.PathLike, num_problems: int | None = None, st
     """(problems file, the problems :func:`select_problems` picks from it) of a bundled split name or file; with
     a ``stride`` > 1 item i is NOT the split's problem i (a record's ``problem_index`` is)."""
     path = engine.resolve_split(split)
-    problems = load_problems(path)
+    problems = read_problem_file(path)
     return path, [problems[i] for i in select_problems(len(problems), num_problems, stride)]
 
 
@@ -197,7 +198,7 @@ def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", nu
     if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
         raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
     path = engine.resolve_split(split)
-    problems = load_problems(path)
+    problems = read_problem_file(path)
     selected = select_problems(len(problems), num_problems, stride)
     n, width = len(selected), min(int(num_envs), len(selected))
     verifier = engine.SceneVerifier()
@@ -245,7 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="raft-gym evaluate", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--checkpoint", help="NeurRAFT checkpoint; without it only the references run")
-    parser.add_argument("--split", default="mini", help="bundled split name or problems file")
+    parser.add_argument("--split", "--problems", dest="split", default="mini",
+                        help="bundled split name or problems file in any format of raft_gym.formats (ours, "
+                             "robometrics / cuRobo YAML, mpinets-json, MπNets' test pickles; detected by content)")
     parser.add_argument("--regimes", default=",".join(REGIMES), help="planner regimes (goals x samples)")
     parser.add_argument("--references", default=",".join(DEFAULT_REFERENCES),
                         help=f"reference planners ({', '.join(REFERENCES)}), or 'none'")
@@ -329,7 +332,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     try:
         path = engine.resolve_split(args.split)
-        problems = load_problems(path)  # record["problem_index"] indexes the whole split
+        problems = read_problem_file(path)  # record["problem_index"] indexes the whole split
+        PlanningVectorEnv(1, "cpu", split=path, verify="spheres").close()  # the env's checks of every problem
         for name in OUTPUT_OPTIONS:
             if getattr(args, name):
                 output_file(f"--{name}", getattr(args, name))

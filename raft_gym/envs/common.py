@@ -14,7 +14,8 @@ import torch
 from gymnasium import spaces
 
 from raft_gym.engine import INFO_DTYPES, VERIFY_MODES, SceneVerifier, resolve_split
-from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, load_problems, sample_problem
+from raft_gym.formats import read_problem_file
+from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, sample_problem
 from raft_gym.robot import JOINT_LIMITS, RobotPointSampler
 from raft_gym.scene.pointcloud import LABEL_TARGET, observation_points, observation_points_batch
 from raft_gym.scene.primitives import Cuboid, Primitives
@@ -49,6 +50,7 @@ class EnvConfig:
     scene: str = "mixed"
     problem_type: str = "mixed"
     split: str | os.PathLike | None = None
+    problems: str | os.PathLike | None = None
     problem_order: str = "sequential"
     num_anchors: int = 8
     num_waypoints: int = 50
@@ -78,8 +80,18 @@ class EnvConfig:
                                  f"{type(self.noise).__name__}")
             if self.observation != "partial":
                 raise ValueError("noise applies to the depth camera: it needs observation='partial'")
+        if self.split is not None and self.problems is not None:
+            raise ValueError("give split (a bundled name or a file) or problems (a file), not both")
+        if self.problems is not None:
+            if not isinstance(self.problems, (str, os.PathLike)) or not os.path.isfile(self.problems):
+                raise ValueError(f"problems must be a problems file, got {self.problems!r}")
         if self.split is not None:
             resolve_split(self.split)
+
+    @property
+    def source(self) -> str | os.PathLike | None:
+        """Where the problems come from: the split name / file, the problems file, or None (sampled)."""
+        return self.split if self.split is not None else self.problems
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> "EnvConfig":
@@ -147,15 +159,14 @@ class ProblemSource:
         self.cfg = cfg
         self.problems: list[PlanningProblem] | None = None
         self._next = 0
-        if cfg.split is not None:
-            path = resolve_split(cfg.split)
-            problems = load_problems(path)
+        if cfg.source is not None:
+            problems = read_problem_file(resolve_split(cfg.source))
             kept = [p for p in problems if cfg.scene in ("mixed", p.scene_type)
                     and cfg.problem_type in ("mixed", p.problem_type)]
             if not kept:
-                raise ValueError(f"split {str(cfg.split)!r} ({len(problems)} problems) has none with "
+                raise ValueError(f"split {str(cfg.source)!r} ({len(problems)} problems) has none with "
                                  f"scene={cfg.scene!r} and problem_type={cfg.problem_type!r}")
-            self.problems = [_check_problem(p, f"split {str(cfg.split)!r} problem {i}") for i, p in enumerate(kept)]
+            self.problems = [_check_problem(p, f"split {str(cfg.source)!r} problem {i}") for i, p in enumerate(kept)]
 
     def restart(self) -> None:
         self._next = 0

@@ -95,8 +95,11 @@ class PlanningEnv(gym.Env):
     * `problem_type="mixed"`: "task_oriented", "neutral_start", "neutral_goal" or "mixed".
     * `split=None`: None (procedural sampling), a bundled split name (`"mini"`, the paper's `"global_solvable"`,
       `"hybrid_solvable"`, `"both_solvable"` and their `*_mini`: see
-      :func:`raft_gym.data.splits.available_splits`; the checksum is verified) or a problems file written by
-      :func:`raft_gym.problems.save_problems`; filtered to `scene` / `problem_type` unless "mixed".
+      :func:`raft_gym.data.splits.available_splits`; the checksum is verified) or a problems file in any format
+      of :mod:`raft_gym.formats` (ours, robometrics / cuRobo YAML, mpinets-json, MπNets' test pickles, detected by
+      content); filtered to `scene` / `problem_type` unless "mixed".
+    * `problems=None`: a problems file (any format, as for `split`), the same as passing it as `split`; give one
+      of the two.
     * `problem_order="sequential"`: "sequential" or "random" (split only).
     * `num_anchors=8`, `num_waypoints=50`: ints ≥ 2.
     * `verify="bullet"`: "bullet" or "spheres".

@@ -11,8 +11,9 @@ format             read                                        write
 
 :func:`read_problem_file` looks at the bytes, not the name: gzip or a JSON object with our ``format`` tag →
 ours; a JSON object tagged ``mpinets-json`` → that; a pickle stream (protocol ≥ 2 header) → MπNets' pickle,
-through the restricted unpickler (written opcode by opcode: nothing is ever pickled); anything else is parsed as YAML (safe loader) and must have robometrics'
-layout. Every reader raises one ValueError line naming the file, the problem and the field.
+through the restricted unpickler (written opcode by opcode: nothing is ever pickled); anything else is parsed
+as YAML (safe loader) and must have robometrics' layout, or it is not a problems file. Every reader raises one
+ValueError line naming the file, the problem and the field.
 """
 from __future__ import annotations
 
@@ -21,10 +22,12 @@ import os
 from pathlib import Path
 from typing import Sequence
 
+import yaml
+
 from raft_gym.files import atomic_path
 from raft_gym.formats.mpinets_json import FORMAT_NAME as MPINETS_JSON, read_mpinets_json, write_mpinets_json
 from raft_gym.formats.mpinets_pickle import read_mpinets_pickle, write_mpinets_pickle
-from raft_gym.formats.robometrics import GOAL_FRAMES, read_robometrics, write_robometrics
+from raft_gym.formats.robometrics import GOAL_FRAMES, looks_like_robometrics, read_robometrics, write_robometrics
 from raft_gym.problems import PlanningProblem, load_problems, save_problems
 from raft_gym.validate import check_choice
 
@@ -60,7 +63,18 @@ def detect_format(path: str | os.PathLike) -> str:
         return _json_format(head) or "raft-gym"
     if head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05"):
         return "mpinets-pickle"
-    return _json_format(head) or "robometrics"
+    fmt = _json_format(head)
+    if fmt is not None:
+        return fmt
+    why = "its YAML has another layout"
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, yaml.YAMLError) as e:
+        data, why = None, f"{type(e).__name__}: {' '.join(str(e).split())}"
+    if not looks_like_robometrics(data):
+        raise ValueError(f"{path}: not a readable problems file (not raft-gym JSON, mpinets-json, an MπNets pickle "
+                         f"or robometrics YAML; {why})")
+    return "robometrics"
 
 
 def read_problem_file(path: str | os.PathLike, goal_frame: str = "auto") -> list[PlanningProblem]:

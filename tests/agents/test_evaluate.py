@@ -371,3 +371,24 @@ def test_the_console_script_reports_a_text_checkpoint_in_one_line(tmp_path):
     assert run.stderr.strip().splitlines()[-1] == (f"raft-gym evaluate: error: {notes}: not a checkpoint: not a "
                                                    f"torch.save file (it starts with b'my n'; checkpoints are zip "
                                                    f"archives)")
+
+
+def test_problems_in_other_formats_evaluate_with_every_problem_read(subset, tmp_path, capsys):
+    """`--problems FILE` (= `--split FILE`) reads robometrics YAML by content; every problem is evaluated. A
+    problems file whose problem breaks the env's checks ends in one line, before any evaluation."""
+    from raft_gym.formats import write_problem_file
+
+    path, problems = subset
+    yaml_file = write_problem_file(tmp_path / "problems.txt", problems, "robometrics")
+    out = tmp_path / "e.json"
+    assert main(["--problems", str(yaml_file), "--references", "expert", "--verify", "spheres", "--num-envs", "3",
+                 "--json", str(out), "--quiet"]) == 0
+    records = json.loads(out.read_text())["agents"]["expert"]["records"]
+    assert [r["problem_index"] for r in records] == list(range(len(problems)))
+    bad = problems[0].to_dict()
+    bad["q_start"][0] = 3.5  # outside the joint limits
+    save_problems(tmp_path / "bad.json", [PlanningProblem.from_dict(bad)])
+    with pytest.raises(SystemExit) as e:
+        main(["--problems", str(tmp_path / "bad.json"), "--references", "expert"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "lies outside the joint limits" in err[0]

@@ -92,6 +92,25 @@ def test_split_filter(problems_file, problems):
         make(problems_file, scene="dresser", problem_type="task_oriented")
 
 
+
+@pytest.mark.parametrize("fmt", ["robometrics-extras", "mpinets-pickle"])
+def test_problems_files_of_other_formats(problems_file, problems, tmp_path, fmt):
+    """`problems=` (or `split=`) takes any format of raft_gym.formats, detected by content."""
+    from raft_gym.formats import write_problem_file
+
+    other = write_problem_file(tmp_path / "problems.other", problems, fmt)
+    env = PlanningEnv(problems=other, verify="spheres")
+    assert len(env.split_problems) == len(problems)
+    if fmt == "robometrics-extras":
+        assert env.split_problems == problems and make(other).split_problems == problems
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_allclose(obs["q_start"], problems[0].q_start.astype(np.float32))
+    with pytest.raises(ValueError, match="give split .* or problems .*, not both"):
+        PlanningEnv(split=problems_file, problems=other)
+    with pytest.raises(ValueError, match="problems must be a problems file"):
+        PlanningEnv(problems="mini")
+
+
 # ---------------------------------------------------------------------------------------------- spaces, reset
 def test_spaces_and_observation(problems_file, problems):
     env = make(problems_file)

@@ -37,7 +37,8 @@ def test_mpinets_pickle_is_detected(tmp_path):
     assert len(read_problem_file(copy)) > 0
 
 
-@pytest.mark.parametrize("content, message", [(b"", "not a robometrics problem file"),
+@pytest.mark.parametrize("content, message", [(b"", "not a readable problems file"),
+                                              (b"a: [unclosed", "not a readable problems file .*YAML"),
                                               (b"\x1f\x8bnot really gzip", "cannot be decompressed"),
                                               (b"{\"format\": \"raft_gym.problems\"", "not a readable problems file")])
 def test_bad_files_give_one_line(tmp_path, content, message):
