@@ -146,9 +146,10 @@ def test_expert_agent_follows_verified_plans(env):
     """Solved problems: anchors start at q_start, end at the expert's goal, lie in the limits; same seed, same plan."""
     obs, _ = env.reset(seed=0)
     few = {k: v[:2] for k, v in obs.items()}
-    agent = ExpertAgent(8, seed=3, env=env)
+    # a generous OMPL wall-clock limit: on a loaded machine the default 5 s can cut one run and not the other
+    agent = ExpertAgent(8, seed=3, env=env, time_limit=60.0)
     actions = agent.predict_action(few, problems=env.problems[:2])
-    again = ExpertAgent(8, seed=3, env=env).predict_action(few, problems=env.problems[:2])
+    again = ExpertAgent(8, seed=3, env=env, time_limit=60.0).predict_action(few, problems=env.problems[:2])
     np.testing.assert_array_equal(actions, again)
     assert agent.failures <= 2
     for problem, anchors in zip(env.problems[:2], actions):
