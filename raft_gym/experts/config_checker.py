@@ -18,8 +18,17 @@ from raft_gym.scene.primitives import Primitives
 from raft_gym.sim.verifier import BulletVerifier
 from raft_gym.validate import check_number, check_positive
 
-__all__ = ["ConfigChecker", "SceneAndSelfSpheres", "check_configs", "densify_path", "interpolate_motion",
+__all__ = ["ConfigChecker", "RIGID_SELF_PAIR", "SceneAndSelfSpheres", "check_configs", "densify_path", "interpolate_motion",
            "segments_around"]
+
+
+#: The self-sphere pair of links whose relative pose depends on q7 alone and that bullet never finds in contact:
+#: MπNets' spheres of link6 and the hand are always < 6.2 mm apart (median 1.9 mm; overlapping for 38 % of the q7
+#: range, a rule violation), while pybullet's low-detail hulls stay 27.9–28.2 mm apart over the whole q7 range and
+#: neither model reports a link6–hand contact at 0.5 mrad steps (tests/raft_gym/test_expert_cost.py). So this
+#: pair is decided by the spheres' sign alone, and it is left out of the self band that sends a configuration to
+#: pybullet: before, it put every configuration in the band (bullet ran on ≈ 90 % of the sampled states).
+RIGID_SELF_PAIR = ("panda_link6", "panda_hand")
 
 
 def interpolate_motion(a: np.ndarray, b: np.ndarray, resolution: float, include_start: bool = False) -> np.ndarray:
@@ -78,15 +87,26 @@ class SceneAndSelfSpheres:
         offset = torch.full((self_model.num_spheres,) * 2, -torch.inf, dtype=torch.float64)
         offset[i, j] = self_model.radii[i] + self_model.radii[j]
         self.pair_offset = as_t(offset)  # ‖c_i − c_j‖ − offset: the pair's gap, +inf for unchecked pairs
+        link = [self_model.link_names[k] for k in self_model.link_index.tolist()]
+        rigid = torch.tensor([{link[a], link[b]} == set(RIGID_SELF_PAIR) for a, b in zip(i.tolist(), j.tolist())],
+                             dtype=torch.bool)
+        band = offset.clone()
+        band[i[rigid], j[rigid]] = -torch.inf
+        self.band_offset = as_t(band)  # the same without the RIGID_SELF_PAIR pairs
 
     def clearance_and_self(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(scene clearance (N,), self distance (N,)) at configurations q (N, 7)."""
+        return self.clearance_self_and_band(q)[:2]
+
+    def clearance_self_and_band(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(scene clearance, self distance, self distance without the RIGID_SELF_PAIR pairs), each (N,), at
+        configurations q (N, 7)."""
         c = self.model.centers(q)
         sc = c[:, self.scene_idx]
         clear = (scene_sdf(sc.reshape(1, -1, 3), self.scene).reshape(sc.shape[:2]) - self.scene_radii).amin(1)
         own = c[:, self.self_idx]
-        dist = torch.cdist(own, own, compute_mode="donot_use_mm_for_euclid_dist")
-        return clear, (dist - self.pair_offset).flatten(1).amin(1)
+        dist = torch.cdist(own, own, compute_mode="donot_use_mm_for_euclid_dist").flatten(1)
+        return clear, (dist - self.pair_offset.flatten()).amin(1), (dist - self.band_offset.flatten()).amin(1)
 
 
 class ConfigChecker:
@@ -98,8 +118,9 @@ class ConfigChecker:
       clearance < −``scene_band`` a collision, in between pybullet decides (the spheres over-cover the meshes
       by up to ~3 cm, and the problems' pybullet-free start / goal configurations often sit there);
     * self: MπNets' self-collision spheres (spec §7.2, part of the rule) — distance < −``self_band`` (0: the
-      rule itself) is a collision, ≥ ``self_margin`` free, in between pybullet decides (the rule's bullet
-      self contacts and the generator's low-detail contacts).
+      rule itself) is a collision; the distance without the :data:`RIGID_SELF_PAIR` pairs (which bullet never
+      finds in contact) ≥ ``self_margin`` is free, below it pybullet decides (the rule's bullet self contacts
+      and the generator's low-detail contacts).
 
     Without a ``verifier`` the pybullet band counts as collision — and since some pair of MπNets' spheres is
     always within a few mm (the largest gap over 2,000 uniform configurations is 6 mm), that rejects nearly
@@ -136,12 +157,12 @@ class ConfigChecker:
         t = time.perf_counter()
         self._counts["configs"] += len(q)
         qt = torch.from_numpy(q).to(self.device, self.dtype)
-        clear, gap = self.spheres.clearance_and_self(qt)
+        clear, gap, band = self.spheres.clearance_self_and_band(qt)
         hit = (clear < -self.scene_band) | (gap < -self.self_band)
         if early_exit and bool(hit.any()):
             out = np.ones(len(q), bool), np.zeros(len(q), bool)
         else:
-            out = hit.cpu().numpy(), (~hit & ((clear < margin) | (gap < self.self_margin))).cpu().numpy()
+            out = hit.cpu().numpy(), (~hit & ((clear < margin) | (band < self.self_margin) | (gap < 0))).cpu().numpy()
         self._times["spheres"] += time.perf_counter() - t
         return out
 

@@ -46,30 +46,34 @@ A scene with no valid candidate is redrawn (scene seed from ``default_rng([seed,
 ``max_tries`` scenes; then RuntimeError.
 """
 from __future__ import annotations
-from __future__ import annotations
 
 import os
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from raft_gym.geometry.sdf import scene_sdf
+from raft_gym.geometry.sdf import prepare_scene, scene_sdf
 from raft_gym.problems.poses import POSES_PER_CANDIDATE, drawer_poses, pocket_poses, tabletop_poses
 from raft_gym.problems.problem import PROBLEM_TYPES, TARGET_CUBE, PlanningProblem, matrix_to_quat
-from raft_gym.robot import JOINT_LIMITS, NEUTRAL, RobotPointSampler, fk, solve_ik
+from raft_gym.robot import JOINT_LIMITS, NEUTRAL, URDF_PATH, RobotPointSampler, fk
+from raft_gym.robot.ik import check_limits, ik_candidates, q7_samples
+from raft_gym.robot.spheres import BASE_LINK, SphereModel
 from raft_gym.scene.primitives import Cuboid, Primitives
 from raft_gym.scene.scenes import SCENE_TYPES, Scene, generate_scene
 from raft_gym.sim import BulletVerifier
 from raft_gym.validate import check_choice, check_int, check_seed
 
-__all__ = ["sample_problem", "sample_problems"]
+__all__ = ["sample_problem", "sample_problems", "SceneChecker", "first_candidate"]
 
 IK_CHUNK = 8  # poses per batched IK call (the first pose in order with a solution wins)
 IK_Q7_SAMPLES, IK_RETRY_Q7_SAMPLES = 4, 32  # q7 draws per pose: first pass, then for poses still unsolved
 NEUTRAL_TRIES = 50  # spec §2.3: 50·n draws for n = 1
 NEUTRAL_RANGE = 0.25
+HULL_POINTS, HULL_DEPTH = 32, 0.005  # hull-point screen: vertices per link, depth (m) that is surely a contact
 MAX_SCENES = 100  # scenes tried per problem (dresser neutral problems succeed in ≈ 1 scene of 10)
 
 
@@ -90,28 +94,77 @@ def _verifier() -> BulletVerifier:
     return _VERIFIER[pid]
 
 
-class _Checker:
-    """Collision tests of one obstacle set: the gripper-point screen and the generator rule."""
+@lru_cache(maxsize=1)
+def _hull_points() -> SphereModel:
+    """Points of the convex hulls that pybullet makes of the low-detail collision meshes (panda.urdf, every link
+    but the base) as a :class:`SphereModel` (its fused FK chain poses them; radii unused): per link HULL_POINTS
+    hull vertices (farthest-point order from the first), their midpoints with the hull centroid, and the centroid
+    (all inside the hull: convex combinations of its vertices)."""
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    clouds = {}
+    for link in ET.parse(URDF_PATH).getroot().findall("link"):
+        mesh = link.find("collision/geometry/mesh")
+        if link.get("name") == BASE_LINK or mesh is None:
+            continue
+        hull = trimesh.load(Path(URDF_PATH).parent / mesh.get("filename").replace("package://", ""),
+                            force="mesh").convex_hull
+        v, chosen = np.asarray(hull.vertices), [0]
+        gap = np.linalg.norm(v - v[0], axis=1)
+        while len(chosen) < min(HULL_POINTS, len(v)):
+            chosen.append(int(gap.argmax()))
+            gap = np.minimum(gap, np.linalg.norm(v - v[chosen[-1]], axis=1))
+        centre = np.asarray(hull.centroid)
+        pts = np.concatenate([v[chosen], (v[chosen] + centre) / 2, centre[None]])
+        origin = link.find("collision/origin")
+        if origin is not None:
+            rot = Rotation.from_euler("xyz", [float(x) for x in origin.get("rpy", "0 0 0").split()]).as_matrix()
+            pts = pts @ rot.T + np.array([float(x) for x in origin.get("xyz", "0 0 0").split()])
+        clouds[link.get("name")] = np.concatenate([pts, np.full((len(pts), 1), 1e-3)], 1).tolist()
+    return SphereModel(clouds)
+
+
+class SceneChecker:
+    """Collision tests of one obstacle set: the gripper-point screen, the hull-point screen and the generator
+    rule."""
 
     def __init__(self, obstacles: list):
         self.verifier = _verifier()
         self.verifier.set_scene(obstacles)
         self.prims = Primitives.from_scene(obstacles, dtype=torch.float64)
+        self.prepared = prepare_scene(self.prims, torch.float32)
+
+    def surely_in_collision(self, q: np.ndarray) -> np.ndarray:
+        """(N,) True where a point inside a low-detail hull (:func:`_hull_points`) of the arm at q (N, 7) is more
+        than HULL_DEPTH inside an obstacle: the hull then penetrates it by ≥ HULL_DEPTH, a low-detail bullet
+        contact, which the generator rule rejects (checked against the verifier in tests/raft_gym/
+        test_sampling_lazy.py). The fixed base is left out (bullet never reports it against the scene)."""
+        if len(q) == 0:
+            return np.zeros(0, bool)
+        depth = scene_sdf(_hull_points().centers(torch.as_tensor(q, dtype=torch.float32)), self.prepared)
+        return (depth < -HULL_DEPTH).any(-1).numpy()
 
     def gripper_clear(self, poses: np.ndarray) -> np.ndarray:
         """(N,) False where a hand / finger surface point of the gripper at the pose is inside an obstacle."""
         points = _gripper_points().gripper_points(torch.as_tensor(poses), num_points=None)
         return (scene_sdf(points, self.prims) >= 0).all(-1).numpy()
 
-    def in_collision(self, q: torch.Tensor) -> torch.Tensor:
-        """(N,) True where q violates MπNets' generator rule, for IK's ``collision_fn``."""
-        return torch.as_tensor(~self.verifier.generator_valid(q.detach().cpu().double().numpy()))
+    def in_collision(self, q: torch.Tensor, screened: bool = False) -> torch.Tensor:
+        """(N,) True where q violates MπNets' generator rule, for IK's ``collision_fn``: the verifier decides every
+        configuration that the hull-point screen (:meth:`surely_in_collision`) does not reject (all of them if
+        ``screened``: the caller screened them)."""
+        q = q.detach().cpu().double().numpy()
+        hit = np.zeros(len(q), bool) if screened else self.surely_in_collision(q)
+        if not hit.all():
+            hit[~hit] = ~self.verifier.generator_valid(q[~hit])
+        return torch.as_tensor(hit)
 
     def free(self, q: np.ndarray) -> bool:
         return not bool(self.in_collision(torch.as_tensor(q)[None])[0])
 
 
-def _clear_batches(checker: _Checker, poses: np.ndarray):
+def _clear_batches(checker: SceneChecker, poses: np.ndarray):
     """Indices of the gripper-clear poses, in order, in batches of IK_CHUNK (screened lazily)."""
     pending: list[int] = []
     for start in range(0, len(poses), IK_CHUNK):
@@ -123,15 +176,66 @@ def _clear_batches(checker: _Checker, poses: np.ndarray):
         yield pending
 
 
-def _first_candidate(checker: _Checker, poses: np.ndarray, generator: torch.Generator):
+def _first_free(code: torch.Tensor, cand: torch.Tensor, good: torch.Tensor, width: int, checker: "SceneChecker", rows,
+                stop_at_first: bool) -> dict:
+    """Per row b of ``rows`` (ascending): the index into ``cand`` of its first candidate (by ``code``, a flat
+    index into (B, width)) that is good and collision-free, or −1. The hull-point screen runs on all good
+    candidates at once, the verifier lazily, in rounds of 1, 2, 4, … candidates per unresolved row (one call per
+    round); with ``stop_at_first`` rows after the first row found to have one are left at −1 unevaluated."""
+    good = good.clone()
+    good[good.clone()] = ~torch.as_tensor(checker.surely_in_collision(cand[good].numpy()))
+    row_of = code // width
+    todo = {b: torch.nonzero(good & (row_of == b)).flatten().tolist() for b in rows}
+    found, active, size = {b: -1 for b in rows}, [b for b in rows if todo[b]], 1
+    while active:
+        take = [(b, todo[b][:size]) for b in active]
+        hit = checker.in_collision(cand[[i for _, part in take for i in part]], screened=True).tolist()
+        active, k = [], 0
+        for b, part in take:
+            free = [i for i, h in zip(part, hit[k:k + len(part)]) if not h]
+            k += len(part)
+            todo[b] = todo[b][len(part):]
+            if free:
+                found[b] = free[0]
+            elif todo[b]:
+                active.append(b)
+        solved = [b for b in rows if found[b] >= 0]
+        if stop_at_first and solved:
+            active = [b for b in active if b < solved[0]]
+        size *= 2
+    return found
+
+
+def first_candidate(checker: SceneChecker, poses: np.ndarray, generator: torch.Generator):
     """(pose, q) of the first pose, in order, that passes the gripper screen and has a collision-free IK
-    solution (the first in q7-sample order); None if no pose does."""
+    solution (the first in q7-sample order); None if no pose does.
+
+    The same answer and the same draws from ``generator`` as ``solve_ik(poses of a batch, num_solutions=1,
+    collision_fn=checker.in_collision, num_q7_samples=IK_Q7_SAMPLES, retry_q7_samples=IK_RETRY_Q7_SAMPLES)``
+    then the first valid pose (tests/raft_gym/test_sampling_lazy.py), but the rule is asked only where the
+    answer depends on it: the first collision-free candidate of every pose of the first pass (which poses
+    retry decides the draws), then, in the retry, of the poses before the first one solved (:func:`_first_free`).
+    """
+    lim = check_limits(JOINT_LIMITS)
+    lo7, hi7 = float(lim[6, 0]), float(lim[6, 1])
     for chunk in _clear_batches(checker, poses):
-        res = solve_ik(torch.as_tensor(poses[chunk]), num_solutions=1, collision_fn=checker.in_collision,
-                       num_q7_samples=IK_Q7_SAMPLES, retry_q7_samples=IK_RETRY_Q7_SAMPLES, seed=generator)
-        ok = np.flatnonzero(res.valid[:, 0].numpy())
-        if len(ok):
-            return poses[chunk[ok[0]]], res.q[ok[0], 0].double().numpy()
+        targets = torch.as_tensor(poses[chunk], dtype=torch.float64)
+        code, cand, _, _, good = ik_candidates(targets, q7_samples(len(chunk), IK_Q7_SAMPLES, lo7, hi7, generator),
+                                               lim)
+        found = _first_free(code, cand, good, IK_Q7_SAMPLES * 8, checker, range(len(chunk)), False)
+        best = next((b for b in range(len(chunk)) if found[b] >= 0), None)
+        answer = None if best is None else (best, cand[found[best]])
+        retry = [b for b in range(len(chunk)) if found[b] < 0]
+        if IK_RETRY_Q7_SAMPLES and retry:
+            q7 = q7_samples(len(retry), IK_RETRY_Q7_SAMPLES, lo7, hi7, generator)
+            code, cand, _, _, good = ik_candidates(targets[retry], q7, lim)
+            before = [k for k, b in enumerate(retry) if best is None or b < best]
+            more = _first_free(code, cand, good, IK_RETRY_Q7_SAMPLES * 8, checker, before, True)
+            k = next((k for k in before if more[k] >= 0), None)
+            if k is not None:
+                answer = (retry[k], cand[more[k]])
+        if answer is not None:
+            return poses[chunk[answer[0]]], answer[1].double().numpy()
     return None
 
 
@@ -159,7 +263,7 @@ def _unmerged(scene: Scene) -> list:
 
 
 def _pocket_candidate(checker, rng, gen, scene, pocket: int, volume: Cuboid | None = None):
-    found = _first_candidate(checker, pocket_poses(rng, scene.support_volumes[pocket]), gen)
+    found = first_candidate(checker, pocket_poses(rng, scene.support_volumes[pocket]), gen)
     if found is None:
         return None
     others = [v for i, v in enumerate(scene.support_volumes) if i != pocket]
@@ -170,16 +274,16 @@ def _demo_pair(scene: Scene, rng: np.random.Generator, gen: torch.Generator):
     """(start, target) task candidates of the scene (module docstring), or None."""
     kind, meta = scene.scene_type, scene.metadata
     if kind == "tabletop":
-        checker = _Checker(scene.obstacles)
+        checker = SceneChecker(scene.obstacles)
         pair = []
         for _ in range(2):
-            found = _first_candidate(checker, tabletop_poses(rng, scene), gen)
+            found = first_candidate(checker, tabletop_poses(rng, scene), gen)
             if found is None:
                 return None
             pair.append(_Candidate(found[0], found[1], _cube(found[0]), [], None))
         return tuple(pair)
     if kind == "cubby":
-        checker = _Checker(scene.obstacles)
+        checker = SceneChecker(scene.obstacles)
         order = meta["pocket_order"]
         for i, a in enumerate(order):
             start = _pocket_candidate(checker, rng, gen, scene, a)
@@ -191,7 +295,7 @@ def _demo_pair(scene: Scene, rng: np.random.Generator, gen: torch.Generator):
                     return start, target
         return None
     if kind == "merged_cubby":
-        checker = _Checker(_unmerged(scene))
+        checker = SceneChecker(_unmerged(scene))
         merged = meta["merged_volumes"][meta["merged_volume_index"]]
         pair = []
         for pocket in (meta["start_pocket"], meta["target_pocket"]):
@@ -200,25 +304,30 @@ def _demo_pair(scene: Scene, rng: np.random.Generator, gen: torch.Generator):
                 return None
             pair.append(cand)
         return tuple(pair)
-    checker = _Checker(scene.obstacles)
+    checker = SceneChecker(scene.obstacles)
     chosen = [meta["drawers"][meta["start_drawer"]]["volume_index"],
               meta["drawers"][meta["target_drawer"]]["volume_index"]]
     pair = []
     for k, other in (chosen, chosen[::-1]):
-        found = _first_candidate(checker, drawer_poses(rng, scene.support_volumes[k]), gen)
+        found = first_candidate(checker, drawer_poses(rng, scene.support_volumes[k]), gen)
         if found is None:
             return None
         pair.append(_Candidate(found[0], found[1], scene.support_volumes[k], [scene.support_volumes[other]], k))
     return tuple(pair)
 
 
-def _neutral(checker: _Checker, rng: np.random.Generator) -> np.ndarray | None:
+def _neutral(checker: SceneChecker, rng: np.random.Generator) -> np.ndarray | None:
     """First collision-free NEUTRAL + U[0, 0.25]^7 of NEUTRAL_TRIES draws inside the real limits, else None."""
     draws = NEUTRAL.numpy() + rng.uniform(0.0, NEUTRAL_RANGE, (NEUTRAL_TRIES, 7))
     lim = JOINT_LIMITS.numpy()
-    for q in draws:
-        if ((q >= lim[:, 0]) & (q <= lim[:, 1])).all() and checker.free(q):
-            return q
+    inside = draws[((draws >= lim[:, 0]) & (draws <= lim[:, 1])).all(1)]
+    inside = inside[~checker.surely_in_collision(inside)]
+    start, size = 0, 2  # lazily, in growing batches (one call of the verifier each)
+    while start < len(inside):
+        free = np.flatnonzero(~checker.in_collision(torch.as_tensor(inside[start:start + size]), True).numpy())
+        if len(free):
+            return inside[start + free[0]]
+        start, size = start + size, size * 2
     return None
 
 
@@ -243,7 +352,7 @@ def _problem_in_scene(scene: Scene, problem_type: str, family: int) -> dict | No
     neutral_rng = np.random.default_rng([scene.seed, family, 2])
     q_neutral = None
     if problem_type != "task_oriented":
-        q_neutral = _neutral(_Checker(scene.obstacles), neutral_rng)
+        q_neutral = _neutral(SceneChecker(scene.obstacles), neutral_rng)
         if q_neutral is None:
             return None
     pair = _demo_pair(scene, pair_rng, torch.Generator().manual_seed(int(pair_rng.integers(2**62))))

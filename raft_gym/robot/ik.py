@@ -38,7 +38,8 @@ import torch
 from raft_gym.robot.franka import JOINT_LIMITS, RIGHT_GRIPPER_FROM_LINK8, fk, jacobian
 from raft_gym.validate import check_int, check_number
 
-__all__ = ["IKResult", "solve_ik", "analytic_ik", "refine_ik", "pose_error", "benchmark_ik"]
+__all__ = ["IKResult", "solve_ik", "ik_candidates", "q7_samples", "check_limits", "analytic_ik", "refine_ik",
+           "pose_error", "benchmark_ik"]
 
 D1, D3, D5, A4, A7, D_FLANGE = 0.333, 0.316, 0.384, 0.0825, 0.088, 0.107
 _LL24, _LL46 = A4**2 + D3**2, A4**2 + D5**2
@@ -219,7 +220,7 @@ def _check_target(target: torch.Tensor) -> torch.Tensor:
     return target
 
 
-def _check_limits(limits: torch.Tensor) -> torch.Tensor:
+def check_limits(limits: torch.Tensor) -> torch.Tensor:
     if not isinstance(limits, torch.Tensor) or tuple(limits.shape) != (7, 2):
         raise ValueError(f"limits must be a (7, 2) tensor, got {getattr(limits, 'shape', type(limits).__name__)}")
     lim = limits.double()
@@ -228,7 +229,7 @@ def _check_limits(limits: torch.Tensor) -> torch.Tensor:
     return lim
 
 
-def _q7_samples(batch: int, num: int, lo: float, hi: float, generator: torch.Generator) -> torch.Tensor:
+def q7_samples(batch: int, num: int, lo: float, hi: float, generator: torch.Generator) -> torch.Tensor:
     """(batch, num) q7 values, one uniform draw in each of ``num`` equal bins of [lo, hi], in random order."""
     dev = generator.device
     jitter = torch.rand(batch, num, generator=generator, dtype=torch.float64, device=dev)
@@ -256,6 +257,26 @@ def _greedy_distinct(q: torch.Tensor, ok: torch.Tensor, k: int,
     return torch.stack(picks, 1), torch.stack(found, 1)
 
 
+def ik_candidates(poses: torch.Tensor, q7: torch.Tensor, lim: torch.Tensor, refine_steps: int = 3):
+    """The candidates of :func:`solve_ik` before its collision test, for right_gripper poses (B, 4, 4) and q7
+    (B, S), float64: flat indices ``code`` (M,) into (B, S·8), ascending, joints (M, 7), position / orientation
+    errors (M,) and ``good`` (M,) (inside ``lim`` (7, 2), within 1 mm and 1°)."""
+    offset = RIGHT_GRIPPER_FROM_LINK8.to(poses.device)
+    inv = torch.eye(4, dtype=torch.float64, device=poses.device)        # (link8 → right_gripper)⁻¹, rigid
+    inv[:3, :3] = offset[:3, :3].T
+    inv[:3, 3] = -offset[:3, :3].T @ offset[:3, 3]
+    code, cand = _sparse_analytic_ik(poses @ inv, q7, lim)
+    goal = poses[code // (8 * q7.shape[1])]
+    pos, ang = pose_error(fk(cand), goal)
+    loose = (pos > 1e-5) | (ang > 1e-3)                                 # near singularities
+    if refine_steps and loose.any():
+        cand[loose] = refine_ik(cand[loose], goal[loose], refine_steps)
+        pos[loose], ang[loose] = pose_error(fk(cand[loose]), goal[loose])
+    good = (pos <= POSITION_TOLERANCE) & (ang <= ORIENTATION_TOLERANCE_DEG)
+    good &= ((cand >= lim[:, 0]) & (cand <= lim[:, 1])).all(-1)
+    return code, cand, pos, ang, good
+
+
 def _candidates(poses: torch.Tensor, q7: torch.Tensor, lim: torch.Tensor, refine_steps: int,
                 collision_fn: Callable[[torch.Tensor], torch.Tensor] | None, out_dtype: torch.dtype):
     """Dense (B, N = S·8) candidates for right_gripper poses (B, 4, 4) and q7 (B, S), float64.
@@ -264,19 +285,7 @@ def _candidates(poses: torch.Tensor, q7: torch.Tensor, lim: torch.Tensor, refine
     """
     batch, num = q7.shape
     device = poses.device
-    offset = RIGHT_GRIPPER_FROM_LINK8.to(device)
-    inv = torch.eye(4, dtype=torch.float64, device=device)              # (link8 → right_gripper)⁻¹, rigid
-    inv[:3, :3] = offset[:3, :3].T
-    inv[:3, 3] = -offset[:3, :3].T @ offset[:3, 3]
-    code, cand = _sparse_analytic_ik(poses @ inv, q7, lim)
-    goal = poses[code // (8 * num)]
-    pos, ang = pose_error(fk(cand), goal)
-    loose = (pos > 1e-5) | (ang > 1e-3)                                 # near singularities
-    if refine_steps and loose.any():
-        cand[loose] = refine_ik(cand[loose], goal[loose], refine_steps)
-        pos[loose], ang[loose] = pose_error(fk(cand[loose]), goal[loose])
-    good = (pos <= POSITION_TOLERANCE) & (ang <= ORIENTATION_TOLERANCE_DEG)
-    good &= ((cand >= lim[:, 0]) & (cand <= lim[:, 1])).all(-1)
+    code, cand, pos, ang, good = ik_candidates(poses, q7, lim, refine_steps)
     if collision_fn is not None and good.any():
         hit = collision_fn(cand[good].to(out_dtype))
         if not isinstance(hit, torch.Tensor) or tuple(hit.shape) != (int(good.sum()),):
@@ -332,7 +341,7 @@ def solve_ik(target: torch.Tensor, num_solutions: int = 8, reference: torch.Tens
     if collision_fn is not None and not callable(collision_fn):
         raise ValueError("collision_fn must be callable (N, 7) tensor → (N,) bool tensor")
     device = torch.device(device) if device is not None else target.device
-    lim = _check_limits(limits).to(device)
+    lim = check_limits(limits).to(device)
     out_dtype = target.dtype
     poses = target.to(device=device, dtype=torch.float64).reshape(-1, 4, 4)
     batch = poses.shape[0]
@@ -351,7 +360,7 @@ def solve_ik(target: torch.Tensor, num_solutions: int = 8, reference: torch.Tens
         generator = torch.Generator().manual_seed(0 if seed is None else int(seed))
 
     lo7, hi7 = float(lim[6, 0]), float(lim[6, 1])
-    q7 = _q7_samples(batch, num_q7_samples - (ref is not None), lo7, hi7, generator).to(device)
+    q7 = q7_samples(batch, num_q7_samples - (ref is not None), lo7, hi7, generator).to(device)
     if ref is not None:
         q7 = torch.cat([ref[:, 6:].clamp(lo7, hi7), q7], dim=1)
     cands = _candidates(poses, q7, lim, refine_steps, collision_fn, out_dtype)
@@ -359,7 +368,7 @@ def solve_ik(target: torch.Tensor, num_solutions: int = 8, reference: torch.Tens
 
     retry = (found.sum(1) < num_solutions).nonzero()[:, 0]
     if retry_q7_samples and len(retry):
-        q7 = _q7_samples(len(retry), retry_q7_samples, lo7, hi7, generator).to(device)
+        q7 = q7_samples(len(retry), retry_q7_samples, lo7, hi7, generator).to(device)
         more = _candidates(poses[retry], q7, lim, refine_steps, collision_fn, out_dtype)
         merged = (torch.cat([a[retry], b], dim=1) for a, b in zip(cands, more))
         q[retry], found[retry], pos[retry], ang[retry] = _select(
