@@ -154,6 +154,7 @@ def _worker(argv: list[str]) -> None:
     p = argparse.ArgumentParser()
     p.add_argument("job", choices=("select", "expert", "generate"))
     p.add_argument("--problems")
+    p.add_argument("--current", help="measure this commit (in a second worktree) instead of the working tree")
     p.add_argument("--per-family", type=int, default=6)
     p.add_argument("--num-demos", type=int, default=10)
     p.add_argument("--seed", type=int, default=7)
@@ -207,9 +208,14 @@ def main(argv=None) -> dict:
     subprocess.run(["git", "worktree", "add", "--detach", str(base_tree), args.baseline], cwd=REPO, check=True,
                    capture_output=True)
     trees = {"baseline": base_tree, "current": REPO}
-    report = {"commits": {"baseline": _commit(base_tree), "current": _commit(REPO) + (
-        "+dirty" if subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "raft_gym"], cwd=REPO).returncode
-        else "")}, "args": vars(args)}
+    if args.current:
+        trees["current"] = tmp / "current"
+        subprocess.run(["git", "worktree", "add", "--detach", str(trees["current"]), args.current], cwd=REPO,
+                       check=True, capture_output=True)
+    dirty = not args.current and subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "raft_gym"],
+                                                 cwd=REPO).returncode
+    report = {"commits": {"baseline": _commit(base_tree), "current": _commit(trees["current"]) + (
+        "+dirty" if dirty else "")}, "args": vars(args)}
     try:
         problems = tmp / "problems.json"
         selected = _run(base_tree, ["select", "--per-family", str(args.per_family), *common])
@@ -227,7 +233,8 @@ def main(argv=None) -> dict:
                                                                "--seed", str(args.seed), "--profile", *common]
                                                         )["profile"]
     finally:
-        subprocess.run(["git", "worktree", "remove", "--force", str(base_tree)], cwd=REPO, capture_output=True)
+        for tree in {base_tree, trees["current"]} - {REPO}:
+            subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=REPO, capture_output=True)
         shutil.rmtree(tmp, ignore_errors=True)
     _print(report)
     if args.json:

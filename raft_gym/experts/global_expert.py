@@ -54,6 +54,7 @@ from raft_gym.validate import check_choice, check_int, check_number, check_posit
 __all__ = ["ExpertResult", "GlobalExpert", "PybulletExpert", "BatchedMotionValidator", "BOUNDS_MARGIN", "ik_goal"]
 
 BOUNDS_MARGIN = 1e-3  # rad, spec §3.1
+MERGE_STATE_CHECKS = True
 
 
 @dataclass
@@ -124,13 +125,13 @@ def _motion_validator_class():
     ob = ompl_modules()[0]
 
     class _Validator(ob.MotionValidator):
-        def __init__(self, si, checker: ConfigChecker):
+        def __init__(self, si, checker: ConfigChecker, include_start: bool = False):
             super().__init__(si)
-            self.checker = checker
+            self.checker, self.include_start = checker, include_start
             self.valid_count = self.invalid_count = 0
 
         def checkMotion(self, s1, s2) -> bool:  # noqa: N802  (OMPL's name)
-            ok = self.checker.path_valid(np.stack([_state_to_numpy(s1), _state_to_numpy(s2)]))
+            ok = self.checker.path_valid(np.stack([_state_to_numpy(s1), _state_to_numpy(s2)]), self.include_start)
             if ok:
                 self.valid_count += 1
             else:
@@ -140,11 +141,11 @@ def _motion_validator_class():
     return _Validator
 
 
-def BatchedMotionValidator(si, checker: ConfigChecker):  # noqa: N802  (a class factory)
+def BatchedMotionValidator(si, checker: ConfigChecker, include_start: bool = False):  # noqa: N802  (a factory)
     """An ``ompl.base.MotionValidator`` that checks the segment s1 → s2 (s1 assumed valid, as OMPL's
-    discrete validator does) by one :meth:`ConfigChecker.path_valid` call (one batched sphere pass).
-    It counts ``valid_count`` / ``invalid_count``; keep a Python reference while OMPL uses it."""
-    return _motion_validator_class()(si, checker)
+    discrete validator does, unless ``include_start``) by one :meth:`ConfigChecker.path_valid` call (one batched
+    sphere pass). It counts ``valid_count`` / ``invalid_count``; keep a Python reference while OMPL uses it."""
+    return _motion_validator_class()(si, checker, include_start)
 
 
 class GlobalExpert(PybulletExpert):
@@ -267,8 +268,12 @@ class GlobalExpert(PybulletExpert):
                         np.maximum(JOINT_LIMITS[:, 1].numpy() - BOUNDS_MARGIN, np.maximum(q_start, q_goal)))
             ss = og.SimpleSetup(space)
             si = ss.getSpaceInformation()
-            ss.setStateValidityChecker(lambda state: checker.all_valid(_state_to_numpy(state)[None]))
-            validator = BatchedMotionValidator(si, checker)
+            # RRT-Connect checks a state only right before a motion from it (goal tree: isValid(s) && checkMotion(s,
+            # t)): with the start in the motion's one batched check the verdicts are the same, one call fewer
+            merged = self.planner == "rrtconnect" and MERGE_STATE_CHECKS
+            ss.setStateValidityChecker((lambda state: True) if merged else
+                                       (lambda state: checker.all_valid(_state_to_numpy(state)[None])))
+            validator = BatchedMotionValidator(si, checker, include_start=merged)
             si.setMotionValidator(validator)
             start, goal = si.allocState(), si.allocState()
             for i in range(7):

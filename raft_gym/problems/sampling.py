@@ -179,17 +179,15 @@ def _clear_batches(checker: SceneChecker, poses: np.ndarray):
 def _first_free(code: torch.Tensor, cand: torch.Tensor, good: torch.Tensor, width: int, checker: "SceneChecker", rows,
                 stop_at_first: bool) -> dict:
     """Per row b of ``rows`` (ascending): the index into ``cand`` of its first candidate (by ``code``, a flat
-    index into (B, width)) that is good and collision-free, or −1. The hull-point screen runs on all good
-    candidates at once, the verifier lazily, in rounds of 1, 2, 4, … candidates per unresolved row (one call per
-    round); with ``stop_at_first`` rows after the first row found to have one are left at −1 unevaluated."""
-    good = good.clone()
-    good[good.clone()] = ~torch.as_tensor(checker.surely_in_collision(cand[good].numpy()))
+    index into (B, width)) that is good and collision-free, or −1. Lazy, in rounds of 1, 2, 4, … candidates per
+    unresolved row (one :meth:`SceneChecker.in_collision` call per round); with ``stop_at_first`` rows after the
+    first row found to have one are left at −1 unevaluated."""
     row_of = code // width
     todo = {b: torch.nonzero(good & (row_of == b)).flatten().tolist() for b in rows}
     found, active, size = {b: -1 for b in rows}, [b for b in rows if todo[b]], 1
     while active:
         take = [(b, todo[b][:size]) for b in active]
-        hit = checker.in_collision(cand[[i for _, part in take for i in part]], screened=True).tolist()
+        hit = checker.in_collision(cand[[i for _, part in take for i in part]]).tolist()
         active, k = [], 0
         for b, part in take:
             free = [i for i, h in zip(part, hit[k:k + len(part)]) if not h]
@@ -270,11 +268,11 @@ def _pocket_candidate(checker, rng, gen, scene, pocket: int, volume: Cuboid | No
     return _Candidate(found[0], found[1], volume or scene.support_volumes[pocket], others, pocket)
 
 
-def _demo_pair(scene: Scene, rng: np.random.Generator, gen: torch.Generator):
+def _demo_pair(scene: Scene, rng: np.random.Generator, gen: torch.Generator, checker: SceneChecker | None = None):
     """(start, target) task candidates of the scene (module docstring), or None."""
     kind, meta = scene.scene_type, scene.metadata
     if kind == "tabletop":
-        checker = SceneChecker(scene.obstacles)
+        checker = checker or SceneChecker(scene.obstacles)
         pair = []
         for _ in range(2):
             found = first_candidate(checker, tabletop_poses(rng, scene), gen)
@@ -283,7 +281,7 @@ def _demo_pair(scene: Scene, rng: np.random.Generator, gen: torch.Generator):
             pair.append(_Candidate(found[0], found[1], _cube(found[0]), [], None))
         return tuple(pair)
     if kind == "cubby":
-        checker = SceneChecker(scene.obstacles)
+        checker = checker or SceneChecker(scene.obstacles)
         order = meta["pocket_order"]
         for i, a in enumerate(order):
             start = _pocket_candidate(checker, rng, gen, scene, a)
@@ -304,7 +302,7 @@ def _demo_pair(scene: Scene, rng: np.random.Generator, gen: torch.Generator):
                 return None
             pair.append(cand)
         return tuple(pair)
-    checker = SceneChecker(scene.obstacles)
+    checker = checker or SceneChecker(scene.obstacles)
     chosen = [meta["drawers"][meta["start_drawer"]]["volume_index"],
               meta["drawers"][meta["target_drawer"]]["volume_index"]]
     pair = []
@@ -350,12 +348,13 @@ def _problem_in_scene(scene: Scene, problem_type: str, family: int) -> dict | No
     """
     pair_rng = np.random.default_rng([scene.seed, family, 1])
     neutral_rng = np.random.default_rng([scene.seed, family, 2])
-    q_neutral = None
+    q_neutral = checker = None
     if problem_type != "task_oriented":
-        q_neutral = _neutral(SceneChecker(scene.obstacles), neutral_rng)
+        checker = SceneChecker(scene.obstacles)  # the demo pair reuses it (merged cubby: the unmerged scene)
+        q_neutral = _neutral(checker, neutral_rng)
         if q_neutral is None:
             return None
-    pair = _demo_pair(scene, pair_rng, torch.Generator().manual_seed(int(pair_rng.integers(2**62))))
+    pair = _demo_pair(scene, pair_rng, torch.Generator().manual_seed(int(pair_rng.integers(2**62))), checker)
     if pair is None:
         return None
     start, target = pair
