@@ -154,7 +154,6 @@ def _worker(argv: list[str]) -> None:
     p = argparse.ArgumentParser()
     p.add_argument("job", choices=("select", "expert", "generate"))
     p.add_argument("--problems")
-    p.add_argument("--current", help="measure this commit (in a second worktree) instead of the working tree")
     p.add_argument("--per-family", type=int, default=6)
     p.add_argument("--num-demos", type=int, default=10)
     p.add_argument("--seed", type=int, default=7)
@@ -190,6 +189,7 @@ def main(argv=None) -> dict:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--baseline", default=DEFAULT_BASELINE, help="baseline commit (default: %(default)s)")
+    p.add_argument("--current", help="measure this commit (in a second worktree) instead of the working tree")
     p.add_argument("--per-family", type=int, default=6, help="solved problems per family in the expert set")
     p.add_argument("--num-demos", type=int, default=10, help="demos of the generate run")
     p.add_argument("--profile-demos", type=int, default=4, help="demos of the profiled generate run (0: none)")
