@@ -7,7 +7,8 @@ in one run (issue 16, item 1).
 The baseline is checked out in a temporary ``git worktree``; every measurement runs in its own subprocess with
 ``PYTHONPATH`` set to one of the two trees (so the code versions never mix), one torch / OpenMP thread, CPU
 seconds = ``time.process_time()`` of that process around the measured calls (imports and problem loading
-excluded, and one warm-up problem planned first). Default baseline: 9dc587e, the commit this work started from; ``--baseline c9a7d4e`` works too.
+excluded, and one warm-up problem planned first). Default baseline: 9dc587e, the commit this work started
+from; ``--baseline c9a7d4e`` works too; ``--current REV`` measures a commit instead of the working tree.
 
 (a) expert: ``--per-family`` problems per scene family that the *baseline's* ``GlobalExpert(time_limit)`` solves
     (sampled by the baseline's sampler from seeds 0, 1, … over the three problem types, at most 4 per family

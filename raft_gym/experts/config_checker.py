@@ -18,8 +18,8 @@ from raft_gym.scene.primitives import Primitives
 from raft_gym.sim.verifier import BulletVerifier
 from raft_gym.validate import check_number, check_positive
 
-__all__ = ["ConfigChecker", "RIGID_SELF_PAIR", "SceneAndSelfSpheres", "check_configs", "densify_path", "interpolate_motion",
-           "segments_around"]
+__all__ = ["ConfigChecker", "RIGID_SELF_PAIR", "SceneAndSelfSpheres", "check_configs", "densify_path",
+           "interpolate_motion", "segments_around"]
 
 
 #: The self-sphere pair of links whose relative pose depends on q7 alone and that bullet never finds in contact:
@@ -145,6 +145,7 @@ class ConfigChecker:
         prims = obstacles if isinstance(obstacles, Primitives) else Primitives.from_scene(list(obstacles))
         self.spheres = SceneAndSelfSpheres(prepare_scene(prims.to(self.device, dtype), dtype, self.device), dtype,
                                    self.device)
+        self.spheres.clearance_self_and_band(torch.zeros(1, 7, dtype=dtype, device=self.device))  # normal constants
         self.verifier = verifier
         self.resolution, self.band_resolution = float(resolution), float(band_resolution)
         self.margin, self.scene_band, self.self_margin, self.self_band = margin, scene_band, self_margin, self_band
@@ -156,13 +157,15 @@ class ConfigChecker:
         < self_margin, and not a collision."""
         t = time.perf_counter()
         self._counts["configs"] += len(q)
-        qt = torch.from_numpy(q).to(self.device, self.dtype)
-        clear, gap, band = self.spheres.clearance_self_and_band(qt)
-        hit = (clear < -self.scene_band) | (gap < -self.self_band)
-        if early_exit and bool(hit.any()):
-            out = np.ones(len(q), bool), np.zeros(len(q), bool)
-        else:
-            out = hit.cpu().numpy(), (~hit & ((clear < margin) | (band < self.self_margin) | (gap < 0))).cpu().numpy()
+        with torch.inference_mode():  # ≈ 25 % less per-call overhead (the model's constants exist already)
+            qt = torch.from_numpy(q).to(self.device, self.dtype)
+            clear, gap, band = self.spheres.clearance_self_and_band(qt)
+            hit = (clear < -self.scene_band) | (gap < -self.self_band)
+            if early_exit and bool(hit.any()):
+                out = np.ones(len(q), bool), np.zeros(len(q), bool)
+            else:
+                unsure = ~hit & ((clear < margin) | (band < self.self_margin) | (gap < 0))
+                out = hit.cpu().numpy(), unsure.cpu().numpy()
         self._times["spheres"] += time.perf_counter() - t
         return out
 

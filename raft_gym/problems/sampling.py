@@ -142,8 +142,9 @@ class SceneChecker:
         test_sampling_lazy.py). The fixed base is left out (bullet never reports it against the scene)."""
         if len(q) == 0:
             return np.zeros(0, bool)
-        depth = scene_sdf(_hull_points().centers(torch.as_tensor(q, dtype=torch.float32)), self.prepared)
-        return (depth < -HULL_DEPTH).any(-1).numpy()
+        with torch.inference_mode():  # the hull model is only ever used here
+            depth = scene_sdf(_hull_points().centers(torch.as_tensor(q, dtype=torch.float32)), self.prepared)
+            return (depth < -HULL_DEPTH).any(-1).numpy()
 
     def gripper_clear(self, poses: np.ndarray) -> np.ndarray:
         """(N,) False where a hand / finger surface point of the gripper at the pose is inside an obstacle."""
