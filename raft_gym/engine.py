@@ -13,8 +13,12 @@ sent. :func:`trajectories` does both for a batch.
     d_min(A) = min_{t ∈ {1, …, H}} sd(R(τ_A(t)), E)
 
 with R the robot's conservative collision-sphere model and E the TRUE scene primitives
-(:func:`raft_gym.geometry.clearance.min_clearance`, metres; negative = penetration depth). It is the step's
-reward and ``info["min_clearance"]`` (float32).
+(:func:`raft_gym.geometry.clearance.min_clearance`, metres; negative = penetration depth). It is
+``info["min_clearance"]`` (float32) and, with ``reward="clearance"`` (the default), the step's reward. Signed
+clearance alone does not see the joint limits or self collisions, so a policy tuned on it may trade them for
+clearance; ``reward="rule"`` (:func:`reward`) is d_min − RULE_PENALTY (10 m) for a candidate that violates the
+joint limits or self-collides (``info["joint_limit_violation"]`` / ``info["self_collision"]``), d_min otherwise:
+every such candidate ranks below every candidate of its problem that respects both.
 
 **The validity rule** (MπNets' evaluator, benchmark spec §6.3), ``verify`` one of :data:`VERIFY_MODES`:
 
@@ -59,9 +63,14 @@ from raft_gym.sim.verifier import orientation_error_deg
 
 __all__ = ["VERIFY_MODES", "INFO_DTYPES", "SUCCESS_POSITION", "SUCCESS_ORIENTATION", "SCORE_CHUNK",
            "BUNDLED_SPLITS", "resolve_split", "ProblemBatch", "SceneVerifier", "check_actions", "trajectories",
-           "score", "score_anchors", "feasible", "render_image"]
+           "score", "score_anchors", "feasible", "reward", "REWARD_MODES", "RULE_PENALTY", "render_image"]
 
 VERIFY_MODES = ("bullet", "spheres")
+REWARD_MODES = ("clearance", "rule")
+#: m subtracted from d_min (``reward="rule"``) for a candidate that violates the joint limits or self-collides: d_min
+#: spans far less than 10 m within one scene, so such a candidate ranks below every candidate of its problem that
+#: respects both, and among themselves the violators keep their clearance order
+RULE_PENALTY = 10.0
 SUCCESS_POSITION, SUCCESS_ORIENTATION = 0.01, 15.0  # m, deg (benchmark spec §6.3)
 SCORE_CHUNK = 16  # trajectories per batched clearance / self-collision / FK call (bounds their temporaries)
 
@@ -293,6 +302,19 @@ def score_anchors(problems: Sequence[PlanningProblem], anchors, verify: str = "s
             verifier.close()
     out["start_pin_error"] = pin_error.astype(np.float32)
     return out
+
+
+def reward(scores: dict[str, np.ndarray], mode: str = "clearance") -> np.ndarray:
+    """(M,) float64 reward of :func:`score` / :func:`score_anchors` output (module docstring, "The reward"):
+    ``"clearance"`` d_min; ``"rule"`` d_min − RULE_PENALTY where the candidate violates the joint limits or
+    self-collides under the rule (a reward that sees the whole rule, not only the scene)."""
+    from raft_gym.validate import check_choice
+
+    check_choice("reward", mode, REWARD_MODES)
+    value = scores["min_clearance"].astype(np.float64)
+    if mode == "rule":
+        value = value - RULE_PENALTY * (scores["joint_limit_violation"] | scores["self_collision"])
+    return value
 
 
 def feasible(scores: dict[str, np.ndarray]) -> np.ndarray:

@@ -54,7 +54,7 @@ LOSS_TERMS = {name: method.LOSS_TERMS for name, method in FINETUNE_METHODS.items
 
 PROBLEMS = {"stride": 1, "offset": 0, "limit": None}
 PREFS = {"dir": "runs/prefs/default", "source": "planner", "samples": 5, "num_ik": 8, "margin": 0.01, "chunk": 64}
-ENV = {"verify": "spheres", "num_waypoints": 50}
+ENV = {"verify": "spheres", "num_waypoints": 50, "reward": "clearance"}
 MONITOR = {"every": 50, "problems": 8, "samples": 4}
 BUDGET = {"reward_evals": None, "grad_steps": None}
 
@@ -115,7 +115,7 @@ class FinetuneConfig(DictConfig):
     checkpoint_every: int = 100
 
     def __post_init__(self):
-        from raft_gym.engine import VERIFY_MODES
+        from raft_gym.engine import REWARD_MODES, VERIFY_MODES
 
         check_choice("method", self.method, METHODS)
         self.data = check_paths("data", self.data)
@@ -152,6 +152,7 @@ class FinetuneConfig(DictConfig):
             setattr(self, name, asdict(settings_section(name, getattr(self, name), method.Settings)))
         self.env = check_mapping("env", self.env, ENV)
         check_choice("env.verify", self.env["verify"], VERIFY_MODES)
+        check_choice("env.reward", self.env["reward"], REWARD_MODES)
         check_int("env.num_waypoints", self.env["num_waypoints"], 2)
         self.monitor = check_mapping("monitor", self.monitor, MONITOR)
         for key in MONITOR:

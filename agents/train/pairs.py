@@ -93,6 +93,7 @@ class PrefsConfig:
     seed: int = 0
     verify: str = "spheres"
     num_waypoints: int = 50
+    reward: str = "clearance"
     device: str = "auto"
 
     def __post_init__(self):
@@ -104,6 +105,7 @@ class PrefsConfig:
         check_int("limit", self.limit, 1, none=True)
         self.margin = check_float("prefs.margin", self.margin, 0.0)
         check_choice("verify", self.verify, engine.VERIFY_MODES)
+        check_choice("reward", self.reward, engine.REWARD_MODES)
 
     @classmethod
     def from_finetune(cls, cfg) -> "PrefsConfig":
@@ -112,7 +114,7 @@ class PrefsConfig:
                    offset=cfg.problems["offset"], limit=cfg.problems["limit"], source=p["source"],
                    samples=p["samples"], num_ik=p["num_ik"], num_steps=cfg.num_steps, margin=p["margin"],
                    chunk=p["chunk"], seed=cfg.seed, verify=cfg.env["verify"], num_waypoints=cfg.env["num_waypoints"],
-                   device=cfg.device)
+                   reward=cfg.env["reward"], device=cfg.device)
 
     def settings(self) -> dict:
         """What determines the pairs (everything but where they go and the device)."""
@@ -154,7 +156,7 @@ def _process_chunk(cfg, c, idx, dataset, problems, model, planner, scorer) -> tu
     owner = np.repeat(np.arange(len(idx)), counts)
     if counts.sum():
         info = scorer.score(torch.cat(cands), problems.get(idx[owner]))
-        reward, ok, success = info["min_clearance"].astype(np.float64), engine.feasible(info), info["success"]
+        reward, ok, success = info["reward"], engine.feasible(info), info["success"]
     n = cands[0].shape[1]
     pairs = {"index": [], "winner": [], "loser": [], "winner_reward": [], "loser_reward": []}
     ctx = {"context_index": idx, "num_candidates": counts, "best": [], "worst": [], "num_free": [],
@@ -223,7 +225,7 @@ def build_preferences(cfg: PrefsConfig, progress: bool = False) -> dict:
         planner = NeurRAFTPlanner(model, PlannerConfig(regime="Kx5", num_ik=cfg.num_ik, samples_per_goal=cfg.samples,
                                                        num_steps=cfg.num_steps, num_waypoints=cfg.num_waypoints),
                                   device=device)
-    problems, scorer = DatasetProblems(dataset), RewardScorer(cfg.verify, cfg.num_waypoints, device)
+    problems, scorer = DatasetProblems(dataset), RewardScorer(cfg.verify, cfg.num_waypoints, device, cfg.reward)
     num_chunks = -(-len(contexts) // cfg.chunk)
     totals = {"contexts": 0, "pairs": 0, "reward_evals": 0, "dropped_small_gap": 0,
               "no_ik": 0, "regimes": {"some_free": 0, "none_free": 0, "all_free": 0}, "feasible_candidates": 0,

@@ -88,12 +88,15 @@ class DatasetProblems:
 
 class RewardScorer:
     """The env's reward and info for anchors of given problems: ``score(anchors (M, N, 7), problems (M,))`` →
-    dict of (M,) numpy arrays with the keys of ``raft_gym.engine.INFO_DTYPES`` plus ``start_pin_error``
-    (``min_clearance`` = the reward, float32 as the env computes it; :func:`raft_gym.engine.score_anchors` with
-    one verifier kept open). ``evaluations`` counts the reward evaluations done."""
+    dict of (M,) numpy arrays with the keys of ``raft_gym.engine.INFO_DTYPES`` plus ``start_pin_error`` and
+    ``reward`` (float64, :func:`raft_gym.engine.reward` in mode ``reward``: d_min, or d_min − 10 m on a
+    joint-limit / self-collision violation; :func:`raft_gym.engine.score_anchors` with one verifier kept open).
+    ``evaluations`` counts the reward evaluations done."""
 
-    def __init__(self, verify: str = "spheres", num_waypoints: int = 50, device: torch.device | str = "cpu"):
+    def __init__(self, verify: str = "spheres", num_waypoints: int = 50, device: torch.device | str = "cpu",
+                 reward: str = "clearance"):
         self.verify = check_choice("verify", verify, engine.VERIFY_MODES)
+        self.reward = check_choice("reward", reward, engine.REWARD_MODES)
         self.num_waypoints = check_int("num_waypoints", num_waypoints, 2)
         self.device = torch.device(device)
         self.evaluations = 0
@@ -101,6 +104,7 @@ class RewardScorer:
 
     def score(self, anchors, problems: Sequence[PlanningProblem]) -> dict[str, np.ndarray]:
         out = engine.score_anchors(problems, anchors, self.verify, self.num_waypoints, self._verifier, self.device)
+        out["reward"] = engine.reward(out, self.reward)
         self.evaluations += len(problems)
         return out
 

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from raft_gym.engine import INFO_DTYPES, VERIFY_MODES, SceneVerifier, resolve_split
+from raft_gym.engine import INFO_DTYPES, REWARD_MODES, VERIFY_MODES, SceneVerifier, resolve_split
 from raft_gym.formats import read_problem_file
 from raft_gym.problems import PROBLEM_TYPES, PlanningProblem, sample_problem
 from raft_gym.robot import JOINT_LIMITS, RobotPointSampler
@@ -55,6 +55,7 @@ class EnvConfig:
     num_anchors: int = 8
     num_waypoints: int = 50
     verify: str = "bullet"
+    reward: str = "clearance"
     target_points: bool = False
     observation: str = "full"
     noise: object = None
@@ -65,6 +66,7 @@ class EnvConfig:
         check_choice("problem_type", self.problem_type, PROBLEM_TYPE_CHOICES)
         check_choice("problem_order", self.problem_order, PROBLEM_ORDERS)
         check_choice("verify", self.verify, VERIFY_MODES)
+        check_choice("reward", self.reward, REWARD_MODES)
         check_choice("observation", self.observation, OBSERVATION_MODES)
         check_choice("render_mode", self.render_mode, RENDER_MODES)
         object.__setattr__(self, "num_anchors", check_int("num_anchors", self.num_anchors, 2))

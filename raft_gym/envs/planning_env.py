@@ -61,7 +61,11 @@ class PlanningEnv(gym.Env):
 
     The signed clearance `d_min` (m) of the trajectory: the minimum over waypoints of the signed distance
     between the robot's conservative collision-sphere model and the true scene, negative = penetration depth
-    (:func:`raft_gym.geometry.clearance.min_clearance`).
+    (:func:`raft_gym.geometry.clearance.min_clearance`). Clearance alone does not see the joint limits or self
+    collisions; `reward="rule"` subtracts :data:`raft_gym.engine.RULE_PENALTY` (10 m) from `d_min` for a
+    trajectory that violates the joint limits or self-collides under MπNets' rule, so that every such plan ranks
+    below every plan of the same problem that respects both (:func:`raft_gym.engine.reward`); `info` carries the
+    flags either way.
 
     ## Starting State
 
@@ -76,7 +80,8 @@ class PlanningEnv(gym.Env):
 
     Every step ends the episode: `terminated=True`, `truncated=False`. The returned observation is the same
     problem's observation; it is never bootstrapped from. The step's `info` holds numpy scalars:
-    `min_clearance` (= the reward, m), `success` (MπNets' evaluator rule at the 50 waypoints: position error
+    `min_clearance` (d_min, m: the reward when `reward="clearance"`), `success` (MπNets' evaluator rule at the
+    50 waypoints: position error
     < 1 cm, orientation error < 15°, final gripper inside the target volume and outside the negative volumes,
     no scene collision, self collision or joint-limit violation), `success_dense` (the same rule also on the
     straight joint-space segments between waypoints, every 0.01 rad), `success_robometrics` (position < 1 cm
@@ -103,6 +108,8 @@ class PlanningEnv(gym.Env):
     * `problem_order="sequential"`: "sequential" or "random" (split only).
     * `num_anchors=8`, `num_waypoints=50`: ints ≥ 2.
     * `verify="bullet"`: "bullet" or "spheres".
+    * `reward="clearance"`: "clearance" (d_min) or "rule" (d_min − 10 m on a joint-limit or self-collision
+      violation; see Rewards).
     * `target_points=False`: add the goal-gripper points (label 2).
     * `observation="full"`: "full" or "partial"; `noise=None`: a :class:`raft_gym.scene.camera.NoiseModel`
       (partial only).
@@ -179,7 +186,7 @@ class PlanningEnv(gym.Env):
         scores["start_pin_error"] = pin_error.astype(np.float32)
         info = {k: v[0] for k, v in scores.items()}
         self._trajectory = traj[0].cpu().numpy()
-        return self._observation(), float(info["min_clearance"]), True, False, info
+        return self._observation(), float(engine.reward(scores, self.config.reward)[0]), True, False, info
 
     def render(self):
         if self.render_mode is None:

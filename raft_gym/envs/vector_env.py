@@ -162,7 +162,7 @@ class PlanningVectorEnv(VectorEnv):
             info[k], info[f"_{k}"] = v, np.ones(self.num_envs, bool)
         self._trajectories = traj.cpu().numpy()
         self._stepped[:] = True
-        rewards = scores["min_clearance"].astype(np.float64)
+        rewards = engine.reward(scores, self.config.reward)
         return (self._observation(), rewards, np.ones(self.num_envs, bool), np.zeros(self.num_envs, bool), info)
 
     def render_env(self, index: int) -> np.ndarray:

@@ -286,6 +286,31 @@ def test_out_of_limit_anchors_are_flagged_not_errors():
         assert info["joint_limit_violation"] and not info["success"] and not info["success_robometrics"], verify
 
 
+def test_rule_reward_ranks_a_limit_violation_below_every_valid_plan():
+    """reward="rule": d_min for a plan that keeps the limits and has no self collision, d_min − 10 m otherwise;
+    reward="clearance" (the default) is d_min either way; info is the same in both modes."""
+    from raft_gym.engine import RULE_PENALTY
+
+    problem = free_space_problem(Q_NEAR)
+    bad = straight(problem)
+    bad[3, 0] = 3.2
+    out = {}
+    for mode in ("clearance", "rule"):
+        env = PlanningEnv(verify="spheres", reward=mode)
+        for name, action in (("valid", straight(problem)), ("limits", bad)):
+            env.reset(seed=0, options={"problem": problem})
+            _, reward, *_, info = env.step(action)
+            out[mode, name] = (reward, info)
+    for name in ("valid", "limits"):
+        assert out["clearance", name][0] == pytest.approx(float(out["clearance", name][1]["min_clearance"]))
+    assert out["rule", "valid"][0] == out["clearance", "valid"][0]
+    assert out["rule", "limits"][1]["joint_limit_violation"]
+    assert out["rule", "limits"][0] == pytest.approx(out["clearance", "limits"][0] - RULE_PENALTY)
+    assert out["rule", "limits"][0] < out["rule", "valid"][0]
+    with pytest.raises(ValueError, match=r"reward must be one of \['clearance', 'rule'\]"):
+        PlanningEnv(reward="shaped")
+
+
 def test_sphere_model_is_conservative_against_bullet(problems_file, problems):
     """Straight-line plans on sampled problems and random plans: a pybullet collision implies a sphere-model
     collision; FK-derived scores agree between the two verifiers."""

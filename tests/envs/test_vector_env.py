@@ -184,3 +184,20 @@ def test_cuda_matches_cpu(problems_file, problems):
         out.append(env.step(actions))
     np.testing.assert_allclose(out[0][1], out[1][1], atol=1e-4)
     np.testing.assert_array_equal(out[0][4]["joint_limit_violation"], out[1][4]["joint_limit_violation"])
+
+
+def test_rule_reward_matches_the_engine(problems_file, problems):
+    """reward="rule" in the vector env: engine.reward of its info, d_min − 10 m exactly where a plan leaves the
+    limits or self-collides (some anchors pushed past joint 1's limit)."""
+    from raft_gym.engine import RULE_PENALTY, reward
+
+    n = len(problems)
+    vec = PlanningVectorEnv(n, split=problems_file, verify="spheres", reward="rule")
+    vec.reset(seed=0)
+    actions = straight(problems[:n])
+    actions[::2, 3, 0] = 3.2
+    _, rewards, *_, info = vec.step(actions)
+    bad = info["joint_limit_violation"] | info["self_collision"]
+    assert bad[::2].all()
+    np.testing.assert_allclose(rewards, reward(info, "rule"))
+    np.testing.assert_allclose(rewards, info["min_clearance"].astype(np.float64) - RULE_PENALTY * bad)

@@ -62,7 +62,7 @@ class FineTuning:
         self.dataset = DemoDataset(cfg.data, mc.num_anchors, cfg.expert, mc.num_robot_points, mc.num_obstacle_points,
                                    device=device)
         self.problems = DatasetProblems(self.dataset)
-        self.scorer = RewardScorer(cfg.env["verify"], cfg.env["num_waypoints"], device)
+        self.scorer = RewardScorer(cfg.env["verify"], cfg.env["num_waypoints"], device, cfg.env["reward"])
         self.subset = context_indices(len(self.dataset), cfg.problems["stride"], cfg.problems["offset"],
                                       cfg.problems["limit"])
         if not len(self.subset):
@@ -114,7 +114,7 @@ class FineTuning:
         before = self.scorer.evaluations
         info = self.scorer.score(anchors, self.problems.get(idx.numpy().repeat(m["samples"])))
         self.counters["monitor_reward_evals"] += self.scorer.evaluations - before
-        return {"charts/reward_mean": float(info["min_clearance"].mean()),
+        return {"charts/reward_mean": float(info["reward"].mean()),
                 "charts/success_rate": float(info["success"].mean()),
                 "charts/feasible_fraction": float(engine.feasible(info).mean()),
                 "charts/monitor_reward_evals": float(self.counters["monitor_reward_evals"])}

@@ -86,9 +86,9 @@ class OnlineFineTuning(FineTuning):
         info = self.scorer.score(samples["anchors"], self.problems.get(idx.cpu().numpy().repeat(G)))
         self.counters["env_reward_evals"] += len(points)
         samples["points"] = points
-        samples["reward"] = torch.as_tensor(info["min_clearance"], dtype=torch.float32, device=self.device)
+        samples["reward"] = torch.as_tensor(info["reward"], dtype=torch.float32, device=self.device)
         samples["group"] = torch.arange(len(idx), device=self.device).repeat_interleave(G)
-        stats = {"rollout_reward_mean": float(info["min_clearance"].mean()),
+        stats = {"rollout_reward_mean": float(info["reward"].mean()),
                  "rollout_success_rate": float(info["success"].mean()),
                  "rollout_feasible_fraction": float(engine.feasible(info).mean())}
         return td, samples, {k: torch.tensor(v, dtype=torch.float64) for k, v in stats.items()}
