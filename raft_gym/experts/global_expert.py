@@ -29,6 +29,14 @@ timing 0.008, pybullet verification 0.034; validator calls ≈ 72, 1.7 ms each, 
 pass), 0.41 s per verified demo counting the time spent on the unsolved ones. With 5 s, BIT* verified 32
 and AORRTC 37 of the 40, at 2× and 3.7× RRTConnect's CPU per solved problem.
 
+Cost (issue 16, ``benchmarks/bench_expert_cost.py``, one thread, the shared 2-core box at load ≈ 4): the same
+verdicts and the same trajectories as commit 9dc587e (bit for bit on the problems compared), 2.5× less CPU per
+verified demo on 20 fixed solvable problems (0.88 → 0.35 s), because MπNets' link6–hand sphere pair, always
+within 6 mm, no longer sends every state to pybullet (:data:`raft_gym.experts.config_checker.RIGID_SELF_PAIR`:
+bullet never reports it), RRT-Connect's state check rides in the motion's one batched check, and the sphere
+pass runs under ``torch.inference_mode``. What remains per solved problem: sphere passes ≈ 50 %, the final
+pybullet verification ≈ 25 %, pybullet in the bands ≈ 10 %.
+
 Determinism: ``ompl.util.RNG.setSeed`` is called before any OMPL object of a query is created, so the
 planner's and simplifier's generators (created per query) replay exactly for a given seed. Caveats: OMPL
 logs an error when the seed is changed after its first use (silenced here; it only concerns generators

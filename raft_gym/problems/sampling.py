@@ -23,10 +23,16 @@ valid under MπNets' generator rule (:meth:`raft_gym.sim.BulletVerifier.generato
 bullet contact, no sphere self collision, and valid under the evaluator's rule — so every stored start and
 goal is valid under the rule it is judged by). The floating-gripper test of the spec is exact with respect to
 that check: the arm's hand and fingers at an IK solution are the gripper at the pose, so a pose whose gripper
-touches an obstacle has no accepted solution. The verifier is IK's ``collision_fn`` itself. Poses are first
-screened by the 275 hand + finger surface points of :class:`raft_gym.robot.RobotPointSampler` (every one lies
-inside pybullet's hand / finger hulls): a pose with a point inside an obstacle is dropped before IK, which
-only saves time.
+touches an obstacle has no accepted solution. Poses are first screened by the 275 hand + finger surface
+points of :class:`raft_gym.robot.RobotPointSampler` (every one lies inside pybullet's hand / finger hulls): a
+pose with a point inside an obstacle is dropped before IK, which only saves time.
+
+Cost (issue 16; the same problems, bit for bit, as before — 36 of 36 compared): the acceptance is lazy
+(:func:`first_candidate`: the verifier sees a candidate only where the answer or the generator's later draws
+depend on it, in growing batches) and a candidate with a point of its low-detail hulls ≥ 5 mm inside an
+obstacle is rejected without pybullet (:meth:`SceneChecker.surely_in_collision`, a certain low-detail
+contact; ≈ 70 % of the contacts, none wrong on 1,500 checked configurations). Sampling 3 seeds × 3 types × 4
+families: 24.7 → 7.7 s CPU (dresser 21.0 → 5.7 s), one thread, the shared 2-core box.
 
 Neutral configurations (spec §2.3): NEUTRAL + U[0, 0.25]^7 (one-sided), the first of 50 draws (from
 ``default_rng([scene_seed, family, 2])``) that is valid by the same generator rule in the final scene; no

@@ -120,3 +120,19 @@ def test_kept_demos_pass_the_rule():
             verifier.set_scene(problem.obstacles)
             check = verifier.check_trajectory(result.trajectory, resolution=0.0025)
             assert not check.generator_violation and not check.physical_violation
+
+
+def test_merged_state_checks_give_the_same_plans(monkeypatch):
+    """RRT-Connect's isValid(s) && checkMotion(s, t) as one motion check with its start: the same verdicts, so the
+    same raw path and trajectory as the two separate checks."""
+    import raft_gym.experts.global_expert as global_expert
+
+    problem = sample_problem("cubby", "task_oriented", 0)
+    results = {}
+    for merged in (False, True):
+        monkeypatch.setattr(global_expert, "MERGE_STATE_CHECKS", merged)
+        with GlobalExpert(time_limit=20.0) as expert:
+            results[merged] = expert.solve(problem, seed=3)
+        assert results[merged].success, results[merged].reason
+    np.testing.assert_array_equal(results[False].raw_path, results[True].raw_path)
+    np.testing.assert_array_equal(results[False].trajectory, results[True].trajectory)
