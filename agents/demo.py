@@ -84,7 +84,8 @@ def _tensorboard(records: list[dict], directory: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from agents.cli_files import fail, output_directory
+    from agents.cli_files import fail
+    from raft_gym.validate import check_output_directory
     from agents.eval_report import to_json, to_markdown
     from agents.evaluate import build_agents, evaluate, split_problems
 
@@ -98,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
                          f"{BUNDLED_FINETUNED.name} in {BUNDLED_CHECKPOINT.parent})")
     try:
         path, problems = split_problems(args.split, args.num_problems)
-        out = output_directory("--out", args.out)
+        out = check_output_directory("--out", args.out)
     except ValueError as e:
         fail(parser, e)
     if args.threads:

@@ -61,7 +61,7 @@ import numpy as np
 import torch
 
 from agents.baselines import PrivilegedAgent
-from agents.cli_files import fail, output_file
+from agents.cli_files import fail
 from agents.eval_report import save_h5, to_json, to_markdown
 from agents.references import DENSE_WAYPOINTS, DenseExpertAgent, DenseHybridAgent, PointCloudOMPLAgent
 from raft_gym import engine
@@ -69,6 +69,7 @@ from raft_gym.envs import PlanningVectorEnv
 from raft_gym.files import write_atomic
 from raft_gym.formats import read_problem_file
 from raft_gym.problems import PlanningProblem
+from raft_gym.validate import check_output_file
 
 __all__ = ["REGIMES", "REFERENCES", "DEFAULT_REFERENCES", "select_problems", "split_problems", "score_candidates",
            "evaluate", "build_parser", "build_agents", "main"]
@@ -336,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
         PlanningVectorEnv(1, "cpu", split=path, verify="spheres").close()  # the env's checks of every problem
         for name in OUTPUT_OPTIONS:
             if getattr(args, name):
-                output_file(f"--{name}", getattr(args, name))
+                check_output_file(f"--{name}", getattr(args, name))
     except ValueError as e:
         fail(parser, e)
     if args.threads:

@@ -19,9 +19,9 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
 import sys
-from pathlib import Path
+
+from raft_gym.validate import check_input_directory, check_output_directory, check_output_file
 
 
 def _one_line(error: Exception) -> str:
@@ -46,49 +46,6 @@ def _reporting_file_errors(command):
     return run
 
 
-def _writable_parent(option: str, path: Path) -> None:
-    """ValueError unless the nearest existing ancestor of ``path`` is a directory this process may write in."""
-    ancestor = path.absolute().parent
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise ValueError(f"{option} {path}: {ancestor} is a file, not a directory")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise ValueError(f"{option} {path}: no permission to write in {ancestor}")
-
-
-def _output_file(option: str, path: str) -> Path:
-    """``path`` if a file can be written there; ValueError naming ``option`` and the path otherwise."""
-    path = Path(path)
-    if path.is_dir():
-        raise ValueError(f"{option} {path}: is a directory, not a file")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise ValueError(f"{option} {path}: no permission to overwrite it")
-    _writable_parent(option, path)
-    return path
-
-
-def _output_directory(option: str, path: str) -> Path:
-    """``path`` if it is, or can be made, a writable directory; ValueError naming ``option`` otherwise."""
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"{option} {path}: is a file, not a directory")
-    if path.is_dir() and not os.access(path, os.W_OK | os.X_OK):
-        raise ValueError(f"{option} {path}: no permission to write in it")
-    _writable_parent(option, path)
-    return path
-
-
-def _input_directory(option: str, path: str) -> Path:
-    """``path`` if it is an existing directory; ValueError naming ``option`` otherwise."""
-    path = Path(path)
-    if not path.exists():
-        raise ValueError(f"{option} {path}: no such directory")
-    if not path.is_dir():
-        raise ValueError(f"{option} {path}: is a file, not a directory")
-    return path
-
-
 def _cmd_demo(args: argparse.Namespace) -> int:
     from raft_gym.demo import run_demo
 
@@ -100,7 +57,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from raft_gym.bench import format_results, run_benchmarks
 
     if args.json:
-        _output_file("--json", args.json)
+        check_output_file("--json", args.json)
     results = run_benchmarks(device=args.device, quick=args.quick, seed=args.seed, threads=args.threads,
                              compare_ik=args.compare_ik)
     print(format_results(results))
@@ -114,7 +71,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_generate(args: argparse.Namespace) -> int:
     from raft_gym.data.generate import GenerateConfig, generate
 
-    _output_directory("--out", args.out)
+    check_output_directory("--out", args.out)
     cfg = GenerateConfig(out=args.out, num_demos=args.num_demos, scene=args.scene, problem_type=args.problem_type,
                          workers=args.workers, shard_size=args.shard_size, planner=args.planner,
                          time_limit=args.time_limit, seed=args.seed, backend=args.backend,
@@ -137,8 +94,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 def _cmd_merge(args: argparse.Namespace) -> int:
     from raft_gym.data.generate import merge_run
 
-    _input_directory("dir", args.dir)
-    _output_file("--out", args.out)
+    check_input_directory("dir", args.dir)
+    check_output_file("--out", args.out)
     print(f"wrote {merge_run(args.dir, args.out)}")
     return 0
 
@@ -159,9 +116,9 @@ def _cmd_make_split(args: argparse.Namespace) -> int:
     from raft_gym.data.splits import split_info
 
     if args.work_dir is not None:
-        _output_directory("--work-dir", args.work_dir)
+        check_output_directory("--work-dir", args.work_dir)
     if args.root is not None:
-        _output_directory("--root", args.root)
+        check_output_directory("--root", args.root)
     expert = {**DEFAULT_EXPERT, **({"planner": args.planner} if args.planner else {}),
               **({"time_limit": args.time_limit} if args.time_limit else {})}
     hybrid = {**DEFAULT_HYBRID_EXPERT, **({"planner": args.hybrid_planner} if args.hybrid_planner else {}),
@@ -184,7 +141,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from raft_gym.engine import resolve_split
     from raft_gym.formats import read_problem_file, write_problem_file
 
-    out = _output_file("--out", args.out)
+    out = check_output_file("--out", args.out)
     problems = read_problem_file(resolve_split(args.split), goal_frame=args.goal_frame)
     write_problem_file(out, problems, args.format, goal_frame=args.written_goal_frame)
     print(f"wrote {out} ({len(problems)} problems, {args.format}, {out.stat().st_size / 1e6:.2f} MB)")

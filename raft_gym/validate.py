@@ -7,12 +7,14 @@ normalised (Python int / float), so ``self.n = check_int("n", n, 1)`` both check
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 __all__ = ["check_int", "check_number", "check_positive", "check_fraction", "check_choice", "check_seed",
-           "check_positive_numbers"]
+           "check_positive_numbers", "check_output_file", "check_output_directory", "check_input_directory"]
 
 
 def _is_int(value) -> bool:
@@ -73,3 +75,48 @@ def check_seed(seed, name: str = "seed") -> int:
     if not _is_int(seed) or seed < 0:
         raise ValueError(f"{name} must be a non-negative integer, got {seed!r}")
     return int(seed)
+
+
+def _writable_parent(option: str, path: Path) -> None:
+    """ValueError unless the nearest existing ancestor of ``path`` is a directory this process may write in."""
+    ancestor = path.absolute().parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise ValueError(f"{option} {path}: {ancestor} is a file, not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {path}: no permission to write in {ancestor}")
+
+
+def check_output_file(option: str, path: str | os.PathLike) -> Path:
+    """``path`` as a Path if a file can be written there (missing parents are made at write time); ValueError
+    naming ``option`` if it is a directory or lies below a file or a read-only directory. Command-line tools
+    check every output before they spend minutes on the work."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{option} {path}: is a directory, not a file")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ValueError(f"{option} {path}: no permission to overwrite it")
+    _writable_parent(option, path)
+    return path
+
+
+def check_output_directory(option: str, path: str | os.PathLike) -> Path:
+    """``path`` as a Path if it is, or can be made, a writable directory; ValueError naming ``option`` otherwise."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{option} {path}: is a file, not a directory")
+    if path.is_dir() and not os.access(path, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {path}: no permission to write in it")
+    _writable_parent(option, path)
+    return path
+
+
+def check_input_directory(option: str, path: str | os.PathLike) -> Path:
+    """``path`` as a Path if it is an existing directory; ValueError naming ``option`` otherwise."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{option} {path}: no such directory")
+    if not path.is_dir():
+        raise ValueError(f"{option} {path}: is a file, not a directory")
+    return path

@@ -51,3 +51,19 @@ def test_validators_accept_and_normalise():
 def test_validators_name_the_argument(call, message):
     with pytest.raises(ValueError, match=f"^{message}$"):
         call()
+
+
+def test_path_checks_name_the_option(tmp_path):
+    from raft_gym.validate import check_input_directory, check_output_directory, check_output_file
+
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    assert check_output_file("--out", tmp_path / "new" / "o.json") == tmp_path / "new" / "o.json"
+    assert check_output_directory("--out", tmp_path / "d") == tmp_path / "d"
+    assert check_input_directory("dir", tmp_path) == tmp_path
+    for call, message in ((lambda: check_output_file("--out", tmp_path), "--out .*: is a directory, not a file"),
+                          (lambda: check_output_file("--out", a_file / "o.json"), "is a file, not a directory"),
+                          (lambda: check_output_directory("--root", a_file), "--root .*: is a file, not a directory"),
+                          (lambda: check_input_directory("dir", tmp_path / "absent"), "dir .*: no such directory")):
+        with pytest.raises(ValueError, match=message):
+            call()
