@@ -329,3 +329,26 @@ def test_real_experts_both_solvable_slot(tmp_path):
     assert result is not None
     np.testing.assert_allclose(result.trajectory[-1], p.q_goal, atol=1e-9)
     assert record["hybrid_expert"]["time_limit"] == 5.0 and record["hybrid_expert"]["controller"]["dt"] == 0.005
+
+
+def test_the_committed_class_log_of_a_build_in_progress_still_resumes(tmp_path):
+    """splits_work/*.jsonl.gz (a paper-split build carried between sessions) is named for the default experts'
+    settings and today's rule: a change of either would silently orphan it, so it fails here instead (rebuild or
+    drop the snapshot deliberately). Every line is a classified problem, each key once."""
+    import gzip
+    import json
+    from pathlib import Path
+
+    from raft_gym.data.classify import DEFAULT_EXPERT, DEFAULT_HYBRID_EXPERT, global_settings, hybrid_settings
+    from raft_gym.data.split_work import work_log_path
+
+    snapshots = sorted((Path(__file__).resolve().parents[2] / "splits_work").glob("split-classes-*.jsonl.gz"))
+    if not snapshots:
+        pytest.skip("no split build in progress is committed")
+    expected = work_log_path(tmp_path, "classes", [global_settings(dict(DEFAULT_EXPERT)),
+                                                   hybrid_settings(DEFAULT_HYBRID_EXPERT)]).name
+    for snapshot in snapshots:
+        assert snapshot.name == expected + ".gz"
+        rows = [json.loads(line) for line in gzip.decompress(snapshot.read_bytes()).decode().splitlines() if line]
+        assert rows and all({"key", "class", "seconds", "sha256"} <= set(r) for r in rows)
+        assert len({tuple(r["key"]) for r in rows}) == len(rows)
