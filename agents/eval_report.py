@@ -25,10 +25,10 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from raft_gym.data.hdf5_write import obstacle_columns
 from raft_gym.files import atomic_path
 from raft_gym.metrics import MetricsTable, summarize
 from raft_gym.problems import PlanningProblem
-from raft_gym.scene.primitives import Cuboid, Cylinder
 
 __all__ = ["FORMAT", "VERSION", "H5_FORMAT", "summarize_records", "to_markdown", "to_json", "save_h5"]
 
@@ -110,22 +110,8 @@ def to_json(records: Sequence[Mapping], split: str, split_file: str | os.PathLik
 
 
 def _scene_columns(problems: Sequence[PlanningProblem]) -> dict[str, np.ndarray]:
-    """MπNets primitive columns (R, C|Y, d) float64 of the problems' obstacles, zero-padded."""
-    cubs = [[o for o in p.obstacles if isinstance(o, Cuboid)] for p in problems]
-    cyls = [[o for o in p.obstacles if isinstance(o, Cylinder)] for p in problems]
-    C, Y, R = max(1, *map(len, cubs)), max(1, *map(len, cyls)), len(problems)
-    out = {"cuboid_centers": np.zeros((R, C, 3)), "cuboid_dims": np.zeros((R, C, 3)),
-           "cuboid_quaternions": np.zeros((R, C, 4)), "cylinder_centers": np.zeros((R, Y, 3)),
-           "cylinder_radii": np.zeros((R, Y, 1)), "cylinder_heights": np.zeros((R, Y, 1)),
-           "cylinder_quaternions": np.zeros((R, Y, 4))}
-    for i in range(R):
-        for j, c in enumerate(cubs[i]):
-            out["cuboid_centers"][i, j], out["cuboid_dims"][i, j], out["cuboid_quaternions"][i, j] = \
-                c.center, c.dims, c.quat
-        for j, c in enumerate(cyls[i]):
-            out["cylinder_centers"][i, j], out["cylinder_quaternions"][i, j] = c.center, c.quat
-            out["cylinder_radii"][i, j], out["cylinder_heights"][i, j] = c.radius, c.height
-    return out
+    """MπNets primitive columns (R, C|Y, d) float64 of the problems' obstacles, zero-padded (width ≥ 1)."""
+    return obstacle_columns([p.obstacles for p in problems], min_width=1, dtype=np.float64)
 
 
 def save_h5(path: str | os.PathLike, records: Sequence[Mapping], problems: Sequence[PlanningProblem],

@@ -23,7 +23,25 @@ from raft_gym.problems import PlanningProblem, matrix_to_quat
 from raft_gym.scene.primitives import Cuboid, Cylinder
 from raft_gym.validate import check_choice, check_int, check_seed
 
-__all__ = ["DemoRecord", "records_to_columns", "DatasetWriter", "write_shard", "merge"]
+__all__ = ["DemoRecord", "obstacle_columns", "records_to_columns", "DatasetWriter", "write_shard", "merge"]
+
+
+def obstacle_columns(obstacles: Sequence[Sequence], min_width: int = 0, dtype=np.float32) -> dict[str, np.ndarray]:
+    """MπNets' primitive columns (spec §4.1: ``CUBOID_KEYS`` / ``CYLINDER_KEYS``, (R, C | Y, d)) of R obstacle
+    lists, zero-padded to the widest row (at least ``min_width``), cuboids and cylinders each in list order."""
+    cubs = [[o for o in row if isinstance(o, Cuboid)] for row in obstacles]
+    cyls = [[o for o in row if isinstance(o, Cylinder)] for row in obstacles]
+    R, C, Y = len(obstacles), max(min_width, *map(len, cubs)), max(min_width, *map(len, cyls))
+    out = {k: np.zeros((R, C, d), dtype) for k, d in CUBOID_KEYS.items()}
+    out.update({k: np.zeros((R, Y, d), dtype) for k, d in CYLINDER_KEYS.items()})
+    for i in range(R):
+        for j, c in enumerate(cubs[i]):
+            out["cuboid_centers"][i, j], out["cuboid_dims"][i, j], out["cuboid_quaternions"][i, j] = \
+                c.center, c.dims, c.quat
+        for j, c in enumerate(cyls[i]):
+            out["cylinder_centers"][i, j], out["cylinder_quaternions"][i, j] = c.center, c.quat
+            out["cylinder_radii"][i, j], out["cylinder_heights"][i, j] = c.radius, c.height
+    return out
 
 
 def _specs(T: int, C: int, Y: int) -> dict[str, tuple[tuple, object]]:
@@ -111,22 +129,16 @@ def records_to_columns(records: Sequence[DemoRecord]) -> dict[str, np.ndarray]:
     """Records → columns (labelled columns as name strings), padded to the widest record."""
     n = len(records)
     T = records[0].global_solution.shape[0]
-    cubs = [[o for o in r.obstacles if isinstance(o, Cuboid)] for r in records]
-    cyls = [[o for o in r.obstacles if isinstance(o, Cylinder)] for r in records]
-    C, Y = max(map(len, cubs)), max(map(len, cyls))
+    scene = obstacle_columns([r.obstacles for r in records])
+    C, Y = scene["cuboid_centers"].shape[1], scene["cylinder_centers"].shape[1]
     cols = {k: np.zeros((n, *shape), dtype) for k, (shape, dtype) in _specs(T, C, Y).items()}
+    cols.update(scene)
     for i, r in enumerate(records):
         if r.global_solution.shape[0] != T:
             raise ValueError(f"record {i}: trajectory length {r.global_solution.shape[0]} differs from {T}")
         cols["global_solutions"][i] = r.global_solution
         if r.hybrid_solution is not None:
             cols["hybrid_solutions"][i] = r.hybrid_solution
-        for j, c in enumerate(cubs[i]):
-            cols["cuboid_centers"][i, j], cols["cuboid_dims"][i, j], cols["cuboid_quaternions"][i, j] = \
-                c.center, c.dims, c.quat
-        for j, c in enumerate(cyls[i]):
-            cols["cylinder_centers"][i, j], cols["cylinder_quaternions"][i, j] = c.center, c.quat
-            cols["cylinder_radii"][i, j], cols["cylinder_heights"][i, j] = c.radius, c.height
     e = f"{EXTRAS}/"
     for name in ("q_start", "goal_pose", "seed", "planning_time"):
         cols[e + name] = np.array([getattr(r, name) for r in records], dtype=EXTRA_SPECS[name][1])
