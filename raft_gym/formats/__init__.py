@@ -27,7 +27,7 @@ import yaml
 from raft_gym.files import atomic_path
 from raft_gym.formats.mpinets_json import FORMAT_NAME as MPINETS_JSON, read_mpinets_json, write_mpinets_json
 from raft_gym.formats.mpinets_pickle import read_mpinets_pickle, write_mpinets_pickle
-from raft_gym.formats.robometrics import GOAL_FRAMES, looks_like_robometrics, read_robometrics, write_robometrics
+from raft_gym.formats.robometrics import GOAL_FRAMES, looks_like_robometrics, robometrics_problems, write_robometrics
 from raft_gym.problems import PlanningProblem, load_problems, save_problems
 from raft_gym.validate import check_choice
 
@@ -42,13 +42,12 @@ def _json_format(head: bytes) -> str | None:
     text = head.lstrip()
     if not text.startswith(b"{"):
         return None
-    return MPINETS_JSON if f'"format": "{MPINETS_JSON}"'.encode() in text or f'"format":"{MPINETS_JSON}"'.encode() in text \
-        else "raft-gym"
+    tags = (f'"format": "{MPINETS_JSON}"'.encode(), f'"format":"{MPINETS_JSON}"'.encode())
+    return MPINETS_JSON if any(tag in text for tag in tags) else "raft-gym"
 
 
-def detect_format(path: str | os.PathLike) -> str:
-    """The format of the file at ``path`` (one of :data:`READ_FORMATS`), from its first bytes."""
-    path = Path(path)
+def _head_format(path: Path) -> str | None:
+    """The format the first bytes of ``path`` show (gzip, pickle, JSON), or None: text to parse as YAML."""
     try:
         with open(path, "rb") as f:
             head = f.read(_HEAD)
@@ -63,9 +62,11 @@ def detect_format(path: str | os.PathLike) -> str:
         return _json_format(head) or "raft-gym"
     if head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05"):
         return "mpinets-pickle"
-    fmt = _json_format(head)
-    if fmt is not None:
-        return fmt
+    return _json_format(head)
+
+
+def _robometrics_data(path: Path) -> dict:
+    """The parsed YAML of ``path`` if it has robometrics' layout; else ValueError: not a problems file at all."""
     why = "its YAML has another layout"
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
@@ -74,16 +75,27 @@ def detect_format(path: str | os.PathLike) -> str:
     if not looks_like_robometrics(data):
         raise ValueError(f"{path}: not a readable problems file (not raft-gym JSON, mpinets-json, an MπNets pickle "
                          f"or robometrics YAML; {why})")
-    return "robometrics"
+    return data
+
+
+def detect_format(path: str | os.PathLike) -> str:
+    """The format of the file at ``path`` (one of :data:`READ_FORMATS`), from its first bytes (text: its YAML)."""
+    path = Path(path)
+    fmt = _head_format(path)
+    if fmt is None:
+        _robometrics_data(path)
+        fmt = "robometrics"
+    return fmt
 
 
 def read_problem_file(path: str | os.PathLike, goal_frame: str = "auto") -> list[PlanningProblem]:
-    """Every problem of a problem file of any :data:`READ_FORMATS` (detected by content); ``goal_frame`` is
-    the frame of a robometrics file's goal poses (:data:`raft_gym.formats.robometrics.GOAL_FRAMES`)."""
+    """Every problem of a problem file of any :data:`READ_FORMATS` (detected by content, the file parsed once);
+    ``goal_frame`` is the frame of a robometrics file's goal poses (:data:`.robometrics.GOAL_FRAMES`)."""
     check_choice("goal_frame", goal_frame, GOAL_FRAMES)
-    fmt = detect_format(path)
-    if fmt == "robometrics":
-        return read_robometrics(path, goal_frame)
+    path = Path(path)
+    fmt = _head_format(path)
+    if fmt is None:
+        return robometrics_problems(_robometrics_data(path), path, goal_frame)
     if fmt == MPINETS_JSON:
         return read_mpinets_json(path)
     if fmt == "mpinets-pickle":

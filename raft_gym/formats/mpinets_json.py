@@ -96,14 +96,16 @@ def read_mpinets_json(path: str | os.PathLike) -> list[PlanningProblem]:
     if not isinstance(data, dict) or data.get("format") != FORMAT_NAME or not isinstance(data.get("problems"), dict):
         raise ValueError(f"{path}: not an {FORMAT_NAME} file (no 'format': '{FORMAT_NAME}' with 'problems')")
     if data.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: {FORMAT_NAME} version {data.get('version')!r} is not supported (only {FORMAT_VERSION})")
+        raise ValueError(f"{path}: {FORMAT_NAME} version {data.get('version')!r} is not supported "
+                         f"(only {FORMAT_VERSION})")
     problems = []
     for scene_type, by_type in data["problems"].items():
         if scene_type not in SCENE_TYPES or not isinstance(by_type, dict):
             raise ValueError(f"{path}: scene type {scene_type!r} is not one of {list(SCENE_TYPES)}")
         for problem_type, items in by_type.items():
             if problem_type not in PROBLEM_TYPES or not isinstance(items, list):
-                raise ValueError(f"{path}: {scene_type}: problem type {problem_type!r} is not one of {list(PROBLEM_TYPES)}")
+                raise ValueError(f"{path}: {scene_type}: problem type {problem_type!r} is not one of "
+                                 f"{list(PROBLEM_TYPES)}")
             for i, raw in enumerate(items):
                 try:
                     problems.append(_problem(raw, scene_type, problem_type, i))

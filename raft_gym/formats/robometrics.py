@@ -50,7 +50,8 @@ from raft_gym.scene.primitives import Cuboid, Cylinder, quat_to_rotation
 from raft_gym.scene.scenes import SCENE_TYPES, primitive_to_dict
 from raft_gym.validate import check_choice
 
-__all__ = ["read_robometrics", "write_robometrics", "GOAL_FRAMES", "HAND_TO_RIGHT_GRIPPER", "looks_like_robometrics"]
+__all__ = ["read_robometrics", "robometrics_problems", "write_robometrics", "GOAL_FRAMES", "HAND_TO_RIGHT_GRIPPER",
+           "looks_like_robometrics"]
 
 GOAL_FRAMES = ("auto", "right_gripper", "panda_hand")
 #: right_gripper = panda_hand · HAND_TO_RIGHT_GRIPPER (benchmark spec §2.1: Trans(0, 0, 0.1) · Rz(π))
@@ -147,7 +148,8 @@ def _frame_of(goal: np.ndarray, goal_ik: list[np.ndarray]) -> str:
     for frame in ("right_gripper", "panda_hand"):
         pose = fk(q, frame).numpy()
         cos = np.clip((np.trace(pose[:3, :3].T @ goal[:3, :3]) - 1) / 2, -1, 1)
-        if np.linalg.norm(pose[:3, 3] - goal[:3, 3]) <= FRAME_MATCH[0] and math.degrees(math.acos(cos)) <= FRAME_MATCH[1]:
+        close = np.linalg.norm(pose[:3, 3] - goal[:3, 3]) <= FRAME_MATCH[0]
+        if close and math.degrees(math.acos(cos)) <= FRAME_MATCH[1]:
             return frame
     raise _Bad("goal_pose matches the FK of goal_ik[0] in neither right_gripper nor panda_hand; name goal_frame")
 
@@ -208,6 +210,13 @@ def read_robometrics(path: str | os.PathLike, goal_frame: str = "auto") -> list[
     if not looks_like_robometrics(data):
         raise ValueError(f"{path}: not a robometrics problem file (a mapping of set names to lists of problems "
                          "with start / goal_pose / obstacles)")
+    return robometrics_problems(data, path, goal_frame)
+
+
+def robometrics_problems(data: dict, path: str | os.PathLike, goal_frame: str = "auto") -> list[PlanningProblem]:
+    """The problems of YAML ``data`` already parsed from ``path`` (:func:`looks_like_robometrics` holds); the
+    checks and errors of :func:`read_robometrics`, which names ``path`` in them."""
+    check_choice("goal_frame", goal_frame, GOAL_FRAMES)
     problems = []
     for name, items in data.items():
         try:
@@ -231,7 +240,8 @@ def _entry(p: PlanningProblem, goal_frame: str, extras: bool) -> dict:
     obstacles: dict = {"cuboid": {}, "cylinder": {}}
     for i, o in enumerate(p.obstacles):
         if isinstance(o, Cuboid):
-            obstacles["cuboid"][f"obstacle_{i:03d}"] = {"dims": [float(v) for v in o.dims], "pose": _pose7(o.center, o.quat)}
+            obstacles["cuboid"][f"obstacle_{i:03d}"] = {"dims": [float(v) for v in o.dims],
+                                                        "pose": _pose7(o.center, o.quat)}
         else:
             obstacles["cylinder"][f"obstacle_{i:03d}"] = {"radius": float(o.radius), "height": float(o.height),
                                                           "pose": _pose7(o.center, o.quat)}
