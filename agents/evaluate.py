@@ -65,7 +65,7 @@ from agents.cli_files import fail
 from agents.eval_report import save_h5, to_json, to_markdown
 from agents.references import DENSE_WAYPOINTS, DenseExpertAgent, DenseHybridAgent, PointCloudOMPLAgent
 from raft_gym import engine
-from raft_gym.envs import PlanningVectorEnv
+from raft_gym.envs import PlanningVectorEnv, check_problem
 from raft_gym.files import write_atomic
 from raft_gym.formats import read_problem_file
 from raft_gym.problems import PlanningProblem
@@ -334,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         path = engine.resolve_split(args.split)
         problems = read_problem_file(path)  # record["problem_index"] indexes the whole split
-        PlanningVectorEnv(1, "cpu", split=path, verify="spheres").close()  # the env's checks of every problem
+        for i, problem in enumerate(problems):  # the env's checks, before any work
+            check_problem(problem, f"split {str(args.split)!r} problem {i}")
         for name in OUTPUT_OPTIONS:
             if getattr(args, name):
                 check_output_file(f"--{name}", getattr(args, name))

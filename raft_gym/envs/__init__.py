@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import gymnasium
 
-__all__ = ["ENV_ID", "PlanningEnv", "PlanningVectorEnv"]
+__all__ = ["ENV_ID", "PlanningEnv", "PlanningVectorEnv", "check_problem"]
 
 ENV_ID = "RaftGym/FrankaPlanning-v0"
 
@@ -26,4 +26,8 @@ def __getattr__(name: str):
         from raft_gym.envs.vector_env import PlanningVectorEnv
 
         return PlanningVectorEnv
+    if name == "check_problem":  # whether the env can pose a problem (inside its observation space)
+        from raft_gym.envs.common import check_problem
+
+        return check_problem
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -24,7 +24,8 @@ from raft_gym.validate import check_choice, check_int
 
 __all__ = ["SCENES", "PROBLEM_TYPE_CHOICES", "PROBLEM_ORDERS", "OBSERVATION_MODES", "RENDER_MODES",
            "NUM_ROBOT_POINTS", "NUM_OBSTACLE_POINTS", "NUM_TARGET_POINTS", "POINT_BOUND", "UnknownKwargError",
-           "EnvConfig", "observation_space", "action_space", "ProblemSource", "observe", "torchrl_info_reader"]
+           "EnvConfig", "observation_space", "action_space", "check_problem", "ProblemSource", "observe",
+           "torchrl_info_reader"]
 
 SCENES = (*SCENE_TYPES, "mixed")
 PROBLEM_TYPE_CHOICES = (*PROBLEM_TYPES, "mixed")
@@ -133,7 +134,9 @@ def action_space(cfg: EnvConfig) -> spaces.Box:
 
 
 # ---------------------------------------------------------------------------------------------- problems
-def _check_problem(problem, where: str) -> PlanningProblem:
+def check_problem(problem, where: str) -> PlanningProblem:
+    """``problem`` if the env can pose it (its q_start, goal and obstacles inside the observation space);
+    ValueError starting with ``where`` otherwise."""
     if not isinstance(problem, PlanningProblem):
         raise ValueError(f"{where} must be a PlanningProblem, got {type(problem).__name__}")
     q = problem.q_start.astype(np.float32)
@@ -168,7 +171,7 @@ class ProblemSource:
             if not kept:
                 raise ValueError(f"split {str(cfg.source)!r} ({len(problems)} problems) has none with "
                                  f"scene={cfg.scene!r} and problem_type={cfg.problem_type!r}")
-            self.problems = [_check_problem(p, f"split {str(cfg.source)!r} problem {i}") for i, p in enumerate(kept)]
+            self.problems = [check_problem(p, f"split {str(cfg.source)!r} problem {i}") for i, p in enumerate(kept)]
 
     def restart(self) -> None:
         self._next = 0
@@ -195,12 +198,12 @@ class ProblemSource:
         if len(given) > 1:
             raise ValueError(f"options may name one of 'problem', 'problems', 'problem_index', got {given}")
         if "problem" in options:
-            return [(_check_problem(options["problem"], "options['problem']"), -1)] * count
+            return [(check_problem(options["problem"], "options['problem']"), -1)] * count
         if "problems" in options:
             items = list(options["problems"])
             if len(items) != count:
                 raise ValueError(f"options['problems'] has {len(items)} problems for {count} envs being reset")
-            return [(_check_problem(p, f"options['problems'][{i}]"), -1) for i, p in enumerate(items)]
+            return [(check_problem(p, f"options['problems'][{i}]"), -1) for i, p in enumerate(items)]
         if "problem_index" in options:
             idx = options["problem_index"]
             idx = np.asarray(idx).tolist() if isinstance(idx, np.ndarray) else idx
