@@ -1,5 +1,6 @@
 """raft_gym.formats: every format detected by content (not by name) and written back; bad files one line."""
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -7,7 +8,7 @@ from raft_gym.engine import resolve_split
 from raft_gym.formats import READ_FORMATS, detect_format, read_problem_file, write_problem_file
 from raft_gym.problems import load_problems
 
-PICKLE = __import__("pathlib").Path(__file__).with_name("data") / "mpinets_problems.pkl"
+PICKLE = Path(__file__).with_name("data") / "mpinets_problems.pkl"
 
 
 @pytest.fixture(scope="module")
