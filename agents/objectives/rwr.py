@@ -52,8 +52,9 @@ class RWRLoss(LossModule):
     ``points`` (B, P, 4) observation cloud, ``anchors`` (B, N, 7) the policy's samples in radians (N ≥ 3),
     ``reward`` (B,) float, ``group`` (B,) integer problem id (samples of one problem share it; a minibatch must
     hold whole groups, since the baseline and the normalisation use the members present).
-    Returns (batch_size []): ``loss_rwr`` and the detached diagnostics ``fm`` (unweighted mean ℓ_θ),
-    ``weight_max``, ``weight_ess`` ((Σw)² / (B Σw²) ∈ (0, 1]), ``clip_fraction`` (share of weights at w_max),
+    Returns (batch_size []): ``loss_rwr`` and the detached diagnostics ``sample_fm`` (unweighted mean ℓ_θ of the
+    samples), ``weight_max``, ``weight_ess`` ((Σw)² / (B Σw²) ∈ (0, 1]), ``weight_clip_fraction`` (share of weights
+    at w_max),
     ``reward_mean``. (t, x_0) come from the loss's own ``torch.Generator`` (``seed`` / ``generator``).
     """
 
@@ -67,7 +68,7 @@ class RWRLoss(LossModule):
         group: NestedKey = "group"
 
     default_keys = _AcceptedKeys
-    out_keys = ["loss_rwr", "fm", "weight_max", "weight_ess", "clip_fraction", "reward_mean"]
+    out_keys = ["loss_rwr", "sample_fm", "weight_max", "weight_ess", "weight_clip_fraction", "reward_mean"]
 
     def __init__(self, model: torch.nn.Module, beta: float = 1.0, weight_clip: float = 100.0, std_eps: float = 1e-2,
                  normalize_weights: bool = True, num_mc: int = 1, eps: float = 0.05,
@@ -107,9 +108,9 @@ class RWRLoss(LossModule):
         losses = surrogate_nll(self.policy, self.policy.encode(points), x1, x0, t, self.eps)
         return TensorDict({
             "loss_rwr": (w * losses).mean(),
-            "fm": losses.detach().mean(),
+            "sample_fm": losses.detach().mean(),
             "weight_max": w.max(),
             "weight_ess": w.sum().square() / (batch * w.square().sum()),
-            "clip_fraction": (torch.exp(self.beta * z) >= self.weight_clip).to(x1.dtype).mean(),
+            "weight_clip_fraction": (torch.exp(self.beta * z) >= self.weight_clip).to(x1.dtype).mean(),
             "reward_mean": reward.detach().mean().to(x1.dtype),
         }, batch_size=[])

@@ -4,9 +4,10 @@ logging, counters and checkpoints.
 
 Methods: the config's ``method`` key names one of :data:`agents.train.methods.FINETUNE_METHODS` (a registry
 lookup): :class:`~agents.train.methods.dpo.DPO` (pairs of ``raft-gym prefs``), :class:`~agents.train.methods.online.RWR`
-and :class:`~agents.train.methods.online.PPO` (online rollouts); each reads its own config section (``dpo``,
-``rwr``, ``ppo``: a small settings dataclass of the method) and checks its own length keys. All start from the
-``base`` checkpoint, whose frozen copy is the reference where one is used.
+and :class:`~agents.train.methods.online.PPO` (online rollouts), or a method of the user's own, registered by a
+module the ``plugins`` key names (:mod:`agents.train.methods.registry`, docs/custom_method.md); each reads its own
+config section (the top-level key of its name: a small settings dataclass of the method) and checks its own length
+keys. All start from the ``base`` checkpoint, whose frozen copy is the reference where one is used.
 
 Length. Without ``budget``: dpo runs ``epochs`` × ⌊pairs / batch_size⌋ or ``max_steps`` steps; rwr / ppo run
 ``iterations`` iterations of ``updates_per_iteration`` steps. **Equal-budget mode** ``budget: {reward_evals: R,
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import sys
 from dataclasses import asdict, dataclass, field
 from typing import Sequence
@@ -41,16 +43,17 @@ import torch
 from agents.train.common import add_run_arguments, resolve_device
 from agents.train.config import (DictConfig, apply_overrides, check_bool, check_choice, check_device_name, check_float,
                                  check_int, check_mapping, check_optimization, check_paths, fail, read_yaml)
-from agents.train.methods import FINETUNE_METHODS
+from agents.train.methods import BUILTIN_METHODS, FINETUNE_METHODS, load_plugins
 from agents.train.methods.finetuning import TAGS, settings_section
 from agents.train.pairs import SOURCES
 from agents.train.trainer import CHECKPOINT_NAME, Trainer
 
 __all__ = ["METHODS", "TAGS", "LOSS_TERMS", "FinetuneConfig", "load_config", "finetune", "main", "CHECKPOINT_NAME"]
 
-METHODS = tuple(FINETUNE_METHODS)
-#: the summed loss terms of each method (fm / kin: the expert flow-matching anchor, with ``expert_fm``)
-LOSS_TERMS = {name: method.LOSS_TERMS for name, method in FINETUNE_METHODS.items()}
+#: the built-in methods (a plugin's are in FINETUNE_METHODS once its module is imported)
+METHODS = BUILTIN_METHODS
+#: the summed loss terms of each built-in method (fm / kin: the expert flow-matching anchor, with ``expert_fm``)
+LOSS_TERMS = {name: FINETUNE_METHODS[name].LOSS_TERMS for name in METHODS}
 
 PROBLEMS = {"stride": 1, "offset": 0, "limit": None}
 PREFS = {"dir": "runs/prefs/default", "source": "planner", "samples": 5, "num_ik": 8, "margin": 0.01, "chunk": 64}
@@ -69,13 +72,18 @@ def _settings_default(name: str):
 
 @dataclass
 class FinetuneConfig(DictConfig):
-    """Fine-tuning settings (module docstring; configs/README.md lists them); validated on construction."""
+    """Fine-tuning settings (module docstring; configs/README.md lists them); validated on construction.
+
+    ``plugins``: modules (dotted names or ``.py`` paths) imported first, registering methods of their own;
+    ``sections``: the settings sections of such methods by name — in a YAML file (:meth:`from_dict`,
+    :meth:`to_dict`) they are top-level keys like ``dpo:``; the selected method's is filled with its defaults."""
 
     KIND = "fine-tuning"
     #: keys that may differ between a checkpoint's run and its resumption (they do not change the trajectory)
     RUNTIME_KEYS = ("device", "num_threads", "log_every", "checkpoint_every")
 
     method: str = "dpo"
+    plugins: list = field(default_factory=list)
     base: str = "runs/pretrain/paper/last.pt"
     data: list = field(default_factory=lambda: ["data/demos"])
     expert: str = "global"
@@ -106,6 +114,7 @@ class FinetuneConfig(DictConfig):
     dpo: dict = _settings_default("dpo")
     rwr: dict = _settings_default("rwr")
     ppo: dict = _settings_default("ppo")
+    sections: dict = field(default_factory=dict)
     env: dict = _default(ENV)
     monitor: dict = _default(MONITOR)
     seed: int = 0
@@ -117,7 +126,12 @@ class FinetuneConfig(DictConfig):
     def __post_init__(self):
         from raft_gym.engine import REWARD_MODES, VERIFY_MODES
 
-        check_choice("method", self.method, METHODS)
+        if not isinstance(self.plugins, list) or not all(isinstance(p, str) and p for p in self.plugins):
+            fail("plugins", f"must be a list of module names or .py paths, got {self.plugins!r}")
+        load_plugins(self.plugins)
+        if self.method not in FINETUNE_METHODS:
+            fail("method", f"must be one of {sorted(FINETUNE_METHODS)}, got {self.method!r} (a method of your own: "
+                           "name the module that registers it in plugins, docs/custom_method.md)")
         self.data = check_paths("data", self.data)
         for key in ("base", "run_dir"):
             if not isinstance(getattr(self, key), str) or not getattr(self, key):
@@ -148,8 +162,9 @@ class FinetuneConfig(DictConfig):
         FINETUNE_METHODS[self.method].check_config(self)
         check_optimization(self)
         check_bool("expert_fm", self.expert_fm)
-        for name, method in FINETUNE_METHODS.items():  # every section, so a typo fails whatever the method
-            setattr(self, name, asdict(settings_section(name, getattr(self, name), method.Settings)))
+        for name in METHODS:  # every built-in section, so a typo fails whatever the method
+            setattr(self, name, asdict(settings_section(name, getattr(self, name), FINETUNE_METHODS[name].Settings)))
+        self._check_sections()
         self.env = check_mapping("env", self.env, ENV)
         check_choice("env.verify", self.env["verify"], VERIFY_MODES)
         check_choice("env.reward", self.env["reward"], REWARD_MODES)
@@ -158,6 +173,45 @@ class FinetuneConfig(DictConfig):
         for key in MONITOR:
             check_int(f"monitor.{key}", self.monitor[key], 1)
         check_device_name("device", self.device)
+
+
+    def _check_sections(self) -> None:
+        """Each plugin section validated by its method's Settings (the selected method's always present)."""
+        if not isinstance(self.sections, dict):
+            fail("sections", f"must be a mapping of method name to settings, got {self.sections!r}")
+        unknown = sorted(k for k in self.sections if k not in FINETUNE_METHODS or k in METHODS)
+        if unknown:
+            fail(unknown[0], "is neither a config key nor the name of a method registered by a plugin")
+        if self.method not in METHODS and self.method in {f.name for f in dataclasses.fields(self)}:
+            fail("method", f"the method's name {self.method!r} is a config key: register it under another name")
+        names = set(self.sections) | ({self.method} - set(METHODS))
+        self.sections = {name: asdict(settings_section(name, self.sections.get(name), FINETUNE_METHODS[name].Settings))
+                         for name in sorted(names)}
+
+    def section(self, name: str):
+        """The settings section of method ``name`` (a mapping, or None for a plugin's defaults)."""
+        return getattr(self, name) if name in METHODS else self.sections.get(name)
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        """As :meth:`DictConfig.from_dict`, with the ``plugins`` imported first and the top-level sections of their
+        methods moved into ``sections``."""
+        if isinstance(d, dict) and isinstance(d.get("plugins"), list):
+            load_plugins([p for p in d["plugins"] if isinstance(p, str)])
+            fields = {f.name for f in dataclasses.fields(cls)}
+            moved = {k: v for k, v in d.items() if k not in fields and k in FINETUNE_METHODS}
+            if moved:
+                d = {**{k: v for k, v in d.items() if k not in moved}, "sections": {**d.get("sections", {}), **moved}}
+        return super().from_dict(d)
+
+    def to_dict(self) -> dict:
+        """The config as a YAML mapping: the plugin sections as top-level keys (what :meth:`from_dict` reads); no
+        ``plugins`` key when there is none, so runs from before plugins existed still resume."""
+        d = super().to_dict()
+        sections = d.pop("sections")
+        if not d["plugins"]:
+            del d["plugins"]
+        return {**d, **sections}
 
 
 def load_config(path, overrides: Sequence[str] = ()) -> FinetuneConfig:
@@ -183,8 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="raft-gym finetune", description=(
         "Fine-tune a pretrained checkpoint with the privileged clearance reward: dpo (on `raft-gym prefs` pairs), "
         "rwr or ppo (online), from a YAML config (configs/finetune/). Resumes from RUN_DIR/last.pt by default."))
-    p.add_argument("--method", choices=METHODS, default=None,
-                   help="objective (overrides the config's method; default config configs/finetune/<method>.yaml)")
+    p.add_argument("--method", default=None, help=f"objective: {', '.join(METHODS)} or a plugin's (overrides the "
+                   "config's method; default config configs/finetune/<method>.yaml)")
     p.add_argument("--config", default=None, help="YAML config (may 'extends:' another)")
     add_run_arguments(p, "dpo.beta=20", steps="gradient steps")
     return p

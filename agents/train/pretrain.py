@@ -24,9 +24,9 @@ ranks (the ``rng`` entry of the checkpoint records the scheme and the seed).
 Files in ``run_dir``: ``last.pt`` (every ``checkpoint_every`` steps and at the end, atomic), ``step_XXXXXXX.pt``
 every ``keep_every`` steps (0: none), ``config.yaml`` (the resolved config) and the TensorBoard event files,
 with fixed tags: ``losses/total``, ``losses/fm``, ``losses/kin`` (λ·L_KIN), ``losses/anchor_error/<i>``,
-``charts/learning_rate``, ``charts/samples_per_s``, ``charts/epoch``, ``charts/grad_norm``, ``charts/t_mean``,
-``charts/data_time_fraction`` (share of the step spent making the batch), each the mean over the last
-``log_every`` steps (all ranks), at global step s + 1 = number of updates done. A resumed run opens its
+``charts/learning_rate``, ``charts/grad_steps``, ``charts/samples_per_s``, ``charts/epoch``, ``charts/grad_norm``,
+``charts/t_mean``, ``charts/data_time_fraction`` (share of the step spent making the batch), each the mean over the
+last ``log_every`` steps (all ranks), at global step s + 1 = number of updates done. A resumed run opens its
 writer with ``purge_step`` = the checkpoint's step + 1, so TensorBoard drops what the killed run logged after it.
 
 DDP: ``torchrun --standalone --nproc_per_node=K -m agents.train.pretrain --config CONFIG`` (or ``raft-gym

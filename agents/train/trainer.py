@@ -20,8 +20,9 @@ piece. The :class:`Trainer` asks it for nothing but the interface of :class:`Tra
 Step s: learning rate :func:`agents.train.common.learning_rate` (a pure function of s: nothing to checkpoint),
 loss = Σ ``loss_*`` of ``compute_loss``, backward, gradient-norm clip at ``grad_clip`` (None: off), AdamW step.
 Every ``log_every`` steps (and at the run's last step) the means of the step scalars, ``charts/learning_rate``
-(the last step's) and the method's log scalars are written at global step s + 1 (non-finite values raise
-FloatingPointError); evaluations at step 0 of a fresh run, every ``eval_every`` steps and at S. ``run_dir/last.pt``
+(the last step's), ``charts/grad_steps`` (s + 1) and the method's log scalars are written at global step s + 1
+(non-finite values raise FloatingPointError, a tag outside :data:`TAG_PREFIXES` ValueError; every method writes
+:data:`SHARED_TAGS`, so runs of different methods overlay in one TensorBoard view); evaluations at step 0 of a fresh run, every ``eval_every`` steps and at S. ``run_dir/last.pt``
 (through :func:`agents.checkpoint.save_checkpoint`, atomic) is written at the first round end past every
 ``checkpoint_every`` steps and at the end, ``step_XXXXXXX.pt`` every ``keep_every`` steps. A run resumes from
 ``last.pt`` when the config (apart from its class's ``RUNTIME_KEYS``) and the method's checks agree; its
@@ -41,9 +42,13 @@ from agents.checkpoint import load_checkpoint, save_checkpoint
 from agents.train.common import learning_rate, param_groups
 from raft_gym.files import write_atomic
 
-__all__ = ["CHECKPOINT_NAME", "TrainingMethod", "Window", "Trainer"]
+__all__ = ["CHECKPOINT_NAME", "TAG_PREFIXES", "SHARED_TAGS", "TrainingMethod", "Window", "Trainer"]
 
 CHECKPOINT_NAME = "last.pt"
+#: the one TensorBoard namespace: every tag starts with one of these
+TAG_PREFIXES = ("charts/", "losses/")
+#: the tags of every method's run (the trainer writes the last two; a method's step scalars the first two)
+SHARED_TAGS = ("losses/total", "charts/grad_norm", "charts/learning_rate", "charts/grad_steps")
 
 
 class TrainingMethod(Protocol):
@@ -158,6 +163,8 @@ class Trainer:
 
     def _write(self, scalars: dict[str, float], step: int) -> None:
         for tag, v in scalars.items():
+            if not tag.startswith(TAG_PREFIXES):
+                raise ValueError(f"tag {tag!r} at step {step} is outside the namespace {', '.join(TAG_PREFIXES)}")
             if not math.isfinite(v):
                 raise FloatingPointError(f"non-finite {tag} = {v} at step {step}")
             if self.writer is not None:
@@ -201,7 +208,8 @@ class Trainer:
                     bar.update(1)
                     if done % cfg.log_every == 0 or done == stop:
                         self._write({**window.means(self.world), "charts/learning_rate":
-                                     self.optimizer.param_groups[0]["lr"], **method.log_scalars(done, window)}, done)
+                                     self.optimizer.param_groups[0]["lr"], "charts/grad_steps": float(done),
+                                     **method.log_scalars(done, window)}, done)
                         bar.set_postfix(loss=f"{self.metrics['losses/total']:.4g}")
                         window = Window()
                     if method.eval_every is not None and (done % method.eval_every == 0 or done == total):

@@ -11,7 +11,10 @@ import yaml
 from agents.checkpoint import load_checkpoint, load_model
 from agents.train.common import file_sha256
 from agents.train.finetune import LOSS_TERMS, METHODS, TAGS, FinetuneConfig, finetune, load_config, main
+from agents.train.methods.online import ROLLOUT_TAGS
+from agents.train.methods.pretrain import TAGS as PRETRAIN_TAGS
 from agents.train.pairs import PrefsConfig, build_preferences
+from agents.train.trainer import SHARED_TAGS
 from helpers import REPO, same_state, scalars, sigkill_mid_run, write_base
 from raft_gym.data import DemoRecord, write_shard
 from raft_gym.engine import resolve_split
@@ -75,6 +78,24 @@ def test_equal_budget_counts_and_fixed_tags(world, runs):
     assert len(monitor0) == 1                    # every method's step-0 monitor sees the same base model and inputs
     online = {m: scalars(runs[m]["run_dir"])["charts/env_reward_evals"] for m in ("rwr", "ppo")}
     assert online["rwr"] == online["ppo"] and [v for _, v in online["rwr"]] == [0, 6, 6, 12, 12]
+
+
+def test_one_tag_namespace_across_methods(runs):
+    """Every tag is under charts/ or losses/; the charts of every method are the same tags (the online ones add
+    their rollout's), its losses/ are the total and its own terms, and every run (pretraining's too) has the
+    shared tags, so runs of different methods overlay in one TensorBoard view."""
+    charts = {t for t in TAGS if t.startswith("charts/")}
+    assert set(SHARED_TAGS) <= set(TAGS) and set(SHARED_TAGS) <= set(PRETRAIN_TAGS)
+    for method, summary in runs.items():
+        tags = set(scalars(summary["run_dir"]))
+        assert all(t.startswith(("charts/", "losses/")) for t in tags), method
+        online = set(ROLLOUT_TAGS) if method != "dpo" else set()
+        assert {t for t in tags if t.startswith("charts/")} == charts | online, method
+        assert {t for t in tags if t.startswith("losses/") and not t.startswith("losses/diag/")} == \
+            {"losses/total"} | {f"losses/{t}" for t in LOSS_TERMS[method]}, method
+        diag = {t.removeprefix("losses/diag/") for t in tags if t.startswith("losses/diag/")}
+        assert not diag & {*LOSS_TERMS[method], "grad_norm"}, method   # nothing logged twice
+    assert [v for _, v in scalars(runs["dpo"]["run_dir"])["charts/action_drift"]][0] == 0.0
 
 
 @pytest.mark.parametrize("method", METHODS)

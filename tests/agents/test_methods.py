@@ -4,18 +4,19 @@ schedule spreads a budget over whole iterations."""
 import pytest
 
 from agents.train.finetune import LOSS_TERMS, METHODS, FinetuneConfig
-from agents.train.methods import FINETUNE_METHODS, DPOSettings, PPOSettings, RWRSettings
+from agents.train.methods import BUILTIN_METHODS, FINETUNE_METHODS, DPOSettings, PPOSettings, RWRSettings
 from agents.train.methods.finetuning import settings_section
 from agents.train.methods.online import online_schedule
 
 
 def test_registry_is_the_config_choice():
-    assert METHODS == ("dpo", "rwr", "ppo") == tuple(FINETUNE_METHODS)
+    assert METHODS == ("dpo", "rwr", "ppo") == BUILTIN_METHODS == tuple(FINETUNE_METHODS)[:3]
     assert LOSS_TERMS == {"dpo": ("dpo", "fm", "kin"), "rwr": ("rwr", "fm", "kin"), "ppo": ("objective", "kl", "fm", "kin")}
     defaults = FinetuneConfig()
-    for name, method in FINETUNE_METHODS.items():
+    for name in METHODS:
+        method = FINETUNE_METHODS[name]
         assert getattr(defaults, name) == settings_section(name, None, method.Settings).__dict__, name
-    with pytest.raises(ValueError, match="'method'"):
+    with pytest.raises(ValueError, match="config key 'method': must be one of .* got 'grpo' .*plugins"):
         FinetuneConfig(method="grpo")
 
 

@@ -85,7 +85,7 @@ def test_loss_is_the_weighted_hand_loss():
     losses = hand_losses(loss.policy, td, seed=4, num_mc=2)
     w = rwr_weights(td["reward"], td["group"], beta=2.0)
     torch.testing.assert_close(out["loss_rwr"], (w * losses).mean(), rtol=1e-10, atol=1e-12)
-    torch.testing.assert_close(out["fm"], losses.mean().detach(), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(out["sample_fm"], losses.mean().detach(), rtol=1e-10, atol=1e-12)
     assert out["weight_max"].item() == pytest.approx(w.max().item())
     assert out["weight_ess"].item() == pytest.approx((w.sum() ** 2 / (8 * (w ** 2).sum())).item())
     assert out.batch_size == torch.Size([]) and sorted(out.keys()) == sorted(loss.out_keys)

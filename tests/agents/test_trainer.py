@@ -1,7 +1,7 @@
 """agents.train.trainer.Trainer with a toy method (a linear regression fed in rounds of several steps): the loop's
 schedule, clipping and AdamW step against a hand loop, checkpoints only between rounds (and kept files), resume =
 the uninterrupted run, a round that crosses max_steps is finished, the evaluation hook's steps, tags only under
-charts/ and losses/, and the refusals (changed config, other kind, non-finite values, DDP for a one-process
+charts/ and losses/ (anything else refused), and the refusals (changed config, other kind, non-finite values, DDP for a one-process
 method)."""
 from dataclasses import dataclass, field
 
@@ -152,6 +152,7 @@ def test_tags_and_evaluation_hook(tmp_path):
     assert method.evaluated_at == [0, 1, 3, 3]                              # rounds finished at those steps
     assert [s for s, _ in logs["losses/total"]] == [5, 10, 12]              # every log_every steps and the last
     assert [s for s, _ in logs["charts/rounds"]] == [0, 5, 10, 12]          # the record before the first step too
+    assert logs["charts/grad_steps"] == [(5, 5.0), (10, 10.0), (12, 12.0)]   # written by the trainer
     lrs = [v for _, v in logs["charts/learning_rate"]]
     assert lrs == pytest.approx([learning_rate(ToyConfig(), s, 12) for s in (4, 9, 11)])  # the last step's
     assert summary["metrics"]["charts/weight_norm"] == logs["charts/weight_norm"][-1][1]
@@ -169,6 +170,10 @@ def test_refusals(tmp_path):
         Trainer(cfg, method).run()
     with pytest.raises(FloatingPointError, match="non-finite"):
         run(tmp_path, "nan", scale=float("inf"))
+    method = ToyMethod(ToyConfig(run_dir=str(tmp_path / "tag")))
+    method.evaluate = lambda: {"weight_norm": 0.0}
+    with pytest.raises(ValueError, match="tag 'weight_norm' at step 0 is outside the namespace charts/, losses/"):
+        Trainer(method.cfg, method).run()
     with pytest.raises(ValueError, match="one process"):
         Trainer(cfg, ToyMethod(cfg), world=2)
     with pytest.raises(ValueError, match="max_steps"):

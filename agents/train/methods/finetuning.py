@@ -5,14 +5,18 @@ The policy is the ``base`` checkpoint, kept in eval mode (dropout off) for every
 cancellation and PPO's ratio both need a deterministic network (TRL's DPO default). The problems are the
 ``problems`` subset (stride / offset / limit) of the ``data`` demos.
 
-Tags, at global step = gradient steps done, the same for every method: ``losses/total``, ``losses/<term>`` for
-each summed term, ``losses/diag/<name>`` the objective's detached diagnostics and ``losses/diag/grad_norm``
-(window means), ``charts/env_reward_evals`` (cumulative reward evaluations that fed the learner),
-``charts/grad_steps``, ``charts/learning_rate``, and from the **monitor** — the same fixed ``monitor.problems``
-training contexts × ``monitor.samples`` demo-goal samples (fixed clouds and noise), drawn with the deterministic
-sampler before training and every ``monitor.every`` steps — ``charts/reward_mean`` (mean d_min, m),
-``charts/success_rate`` (env info ``success``), ``charts/feasible_fraction`` (no scene / self collision, within
-limits) and ``charts/monitor_reward_evals`` (monitoring evaluations, outside the budget).
+Tags, at global step = gradient steps done, one namespace for every method (:data:`TAGS`, so runs overlay in one
+TensorBoard view): ``losses/total``, ``losses/<term>`` for each summed term, ``losses/diag/<name>`` the
+objective's detached diagnostics (a diagnostic that repeats a summed term is not logged twice), ``charts/grad_norm``
+(window means), ``charts/env_reward_evals`` (the budget: cumulative reward evaluations = environment steps that fed
+the learner), ``charts/grad_steps``, ``charts/learning_rate``, and from the **monitor** — the same fixed
+``monitor.problems`` training contexts × ``monitor.samples`` demo-goal samples (fixed clouds and noise), drawn with
+the deterministic sampler before training and every ``monitor.every`` steps — ``charts/reward_mean`` (mean env
+reward), ``charts/success_rate`` (env info ``success``), ``charts/feasible_fraction`` (no scene / self collision,
+within limits), ``charts/action_drift`` (rad: RMS over the samples' interior anchors and joints of the policy's
+samples minus the base policy's, same inputs and noise; 0 before training) and ``charts/monitor_reward_evals``
+(monitoring evaluations, outside the budget). A method's ``compute_loss`` may return full ``charts/<name>`` tags
+too (the online methods' rollout statistics).
 """
 from __future__ import annotations
 
@@ -31,8 +35,9 @@ from raft_gym import engine
 __all__ = ["TAGS", "settings_section", "FineTuning"]
 
 #: tags every fine-tuning method writes (plus losses/<term> of its LOSS_TERMS and losses/diag/<name>)
-TAGS = ("losses/total", "charts/reward_mean", "charts/success_rate", "charts/feasible_fraction",
-        "charts/env_reward_evals", "charts/grad_steps", "charts/learning_rate", "charts/monitor_reward_evals")
+TAGS = ("losses/total", "charts/grad_norm", "charts/learning_rate", "charts/grad_steps", "charts/env_reward_evals",
+        "charts/reward_mean", "charts/success_rate", "charts/feasible_fraction", "charts/action_drift",
+        "charts/monitor_reward_evals")
 
 
 def settings_section(key: str, value, settings_cls):
@@ -67,13 +72,14 @@ class FineTuning:
                                       cfg.problems["limit"])
         if not len(self.subset):
             fail("problems", f"selects no demo of the {len(self.dataset)} in {cfg.data}")
-        self.settings = settings_section(self.name, getattr(cfg, self.name), self.Settings)
+        self.settings = settings_section(self.name, cfg.section(self.name), self.Settings)
         self.counters = {"iteration": 0, "env_reward_evals": 0, "monitor_reward_evals": 0}
         self.data_info = {"num_items": len(self.dataset), "files": [str(p) for p in self.dataset.paths],
                           "file_rows": self.dataset.file_rows}
         self.eval_every = cfg.monitor["every"]
         self.iterations = None
-        self._monitor_inputs = None
+        self._monitor_inputs = self._monitor_batch()
+        self._base_samples = self._monitor_samples()  # before any resume: the base policy's
 
     @property
     def beta(self) -> float | None:
@@ -90,33 +96,44 @@ class FineTuning:
         scalars = {"losses/total": total.double(),
                    **{f"losses/{k[len('loss_'):]}": v.detach().double() for k, v in out.items()
                       if k.startswith("loss_")},
-                   "losses/diag/grad_norm": grad_norm.double()}
-        scalars.update({f"losses/diag/{k}": torch.as_tensor(v).detach().double().reshape(()) for k, v in out.items()
-                        if not k.startswith("loss_") and torch.as_tensor(v).numel() == 1})
+                   "charts/grad_norm": grad_norm.double()}
+        for k, v in out.items():
+            v = torch.as_tensor(v).detach()
+            if k.startswith("charts/"):
+                scalars[k] = v.double().reshape(())
+            elif not k.startswith("loss_") and f"loss_{k}" not in out and v.numel() == 1:
+                scalars[f"losses/diag/{k}"] = v.double().reshape(())
         return scalars
 
     def log_scalars(self, step: int, window) -> dict[str, float]:
-        return {"charts/env_reward_evals": float(self.counters["env_reward_evals"]), "charts/grad_steps": float(step)}
+        return {"charts/env_reward_evals": float(self.counters["env_reward_evals"])}
+
+    def _monitor_batch(self):
+        """The monitor's fixed contexts: their dataset indices and a batch with fixed clouds."""
+        idx = torch.as_tensor(self.subset[:self.cfg.monitor["problems"]])
+        return idx, self.dataset.batch(idx, torch.Generator(device=self.device).manual_seed(
+            derive_seed(self.cfg.seed, 0x4D4F4E, 1)))
 
     @torch.no_grad()
+    def _monitor_samples(self) -> torch.Tensor:
+        """The policy's demo-goal samples of the monitor's contexts, from fixed noise."""
+        cfg, (_, td) = self.cfg, self._monitor_inputs
+        gen = torch.Generator().manual_seed(derive_seed(cfg.seed, 0x4D4F4E, 2))
+        return demo_goal_samples(self.policy, td["points"], td["q_start"], td["anchors"][:, -1],
+                                 cfg.monitor["samples"], cfg.num_steps, gen, cfg.eps)
+
     def evaluate(self) -> dict[str, float]:
         """The monitor (module docstring)."""
-        cfg, m = self.cfg, self.cfg.monitor
-        if self._monitor_inputs is None:
-            idx = torch.as_tensor(self.subset[:m["problems"]])
-            td = self.dataset.batch(idx, torch.Generator(device=self.device).manual_seed(
-                derive_seed(cfg.seed, 0x4D4F4E, 1)))
-            self._monitor_inputs = (idx, td)
-        idx, td = self._monitor_inputs
-        gen = torch.Generator().manual_seed(derive_seed(cfg.seed, 0x4D4F4E, 2))
-        anchors = demo_goal_samples(self.policy, td["points"], td["q_start"], td["anchors"][:, -1], m["samples"],
-                                    cfg.num_steps, gen, cfg.eps)
+        idx = self._monitor_inputs[0]
+        anchors = self._monitor_samples()
         before = self.scorer.evaluations
-        info = self.scorer.score(anchors, self.problems.get(idx.numpy().repeat(m["samples"])))
+        info = self.scorer.score(anchors, self.problems.get(idx.numpy().repeat(self.cfg.monitor["samples"])))
         self.counters["monitor_reward_evals"] += self.scorer.evaluations - before
+        drift = (anchors - self._base_samples)[:, 1:-1].square().mean().sqrt()
         return {"charts/reward_mean": float(info["reward"].mean()),
                 "charts/success_rate": float(info["success"].mean()),
                 "charts/feasible_fraction": float(engine.feasible(info).mean()),
+                "charts/action_drift": float(drift),
                 "charts/monitor_reward_evals": float(self.counters["monitor_reward_evals"])}
 
     # -------------------------------------------------------------------------------------- checkpoints

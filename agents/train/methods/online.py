@@ -10,7 +10,8 @@ Iteration i (one round of the trainer: checkpoints fall between iterations, so a
 :meth:`~agents.objectives.FlowPPOLoss.sample`), scores them with the env's reward and takes its gradient steps
 on minibatches of ``minibatch_problems`` whole groups in the order of ``derive_seed(seed, i, 0, 4)``. Step s
 reseeds the objective's generator (RWR) ``derive_seed(seed, s, 0, 2)`` and the expert term's
-``derive_seed(seed, s, 0, 3)``.
+``derive_seed(seed, s, 0, 3)``. The rollout's statistics are tagged :data:`ROLLOUT_TAGS` (mean env reward,
+success rate, feasible fraction of the iteration's samples; window means).
 
 Length (:func:`online_schedule`). Without ``budget``: ``iterations`` iterations of ``updates_per_iteration``
 steps. With ``budget: {reward_evals: R, grad_steps: S}``: I = R / (batch_size · G) iterations (R must be a
@@ -29,7 +30,10 @@ from agents.train.methods.finetuning import FineTuning
 from agents.train.rewards import demo_goal_samples
 from raft_gym import engine
 
-__all__ = ["online_schedule", "RWRSettings", "PPOSettings", "OnlineFineTuning", "RWR", "PPO"]
+__all__ = ["ROLLOUT_TAGS", "online_schedule", "RWRSettings", "PPOSettings", "OnlineFineTuning", "RWR", "PPO"]
+
+#: tags every online method adds to agents.train.methods.finetuning.TAGS
+ROLLOUT_TAGS = ("charts/rollout_reward_mean", "charts/rollout_success_rate", "charts/rollout_feasible_fraction")
 
 
 def online_schedule(cfg) -> tuple[int, int]:
@@ -48,8 +52,9 @@ def _steps_after(iteration: int, iterations: int, steps: int) -> int:
 
 
 class OnlineFineTuning(FineTuning):
-    """Rollout, scoring and minibatching of the online methods (module docstring); subclasses build ``loss`` and
-    implement ``sample`` (and ``seed_objective`` when their objective draws noise)."""
+    """Rollout, scoring and minibatching of the online methods (module docstring); subclasses implement
+    ``build_loss`` (and ``seed_objective`` when their objective draws noise) and may override ``sample`` (by
+    default the deterministic Euler sampler toward the demo's goal)."""
 
     @staticmethod
     def check_config(cfg) -> None:
@@ -88,10 +93,8 @@ class OnlineFineTuning(FineTuning):
         samples["points"] = points
         samples["reward"] = torch.as_tensor(info["reward"], dtype=torch.float32, device=self.device)
         samples["group"] = torch.arange(len(idx), device=self.device).repeat_interleave(G)
-        stats = {"rollout_reward_mean": float(info["reward"].mean()),
-                 "rollout_success_rate": float(info["success"].mean()),
-                 "rollout_feasible_fraction": float(engine.feasible(info).mean())}
-        return td, samples, {k: torch.tensor(v, dtype=torch.float64) for k, v in stats.items()}
+        stats = (info["reward"].mean(), info["success"].mean(), engine.feasible(info).mean())
+        return td, samples, {k: torch.tensor(float(v), dtype=torch.float64) for k, v in zip(ROLLOUT_TAGS, stats)}
 
     def _batches(self, iteration: int):
         """The gradient-step batches of ``iteration``: (samples of whole groups, their expert demos, stats)."""
@@ -108,6 +111,15 @@ class OnlineFineTuning(FineTuning):
             batch["group"] = torch.arange(mb, device=self.device).repeat_interleave(G)
             yield batch, td[probs].select("points", "anchors"), stats
         self.counters["iteration"] = iteration + 1
+
+    def sample(self, td, points: torch.Tensor, generator: torch.Generator) -> TensorDict:
+        """The G samples of each problem of ``td`` (rows b·G … b·G + G − 1 of problem b; ``points`` its clouds
+        repeated G times): a TensorDict with at least ``anchors`` (radians), here of
+        :func:`agents.train.rewards.demo_goal_samples`."""
+        cfg = self.cfg
+        anchors = demo_goal_samples(self.policy, td["points"], td["q_start"], td["anchors"][:, -1], cfg.group_size,
+                                    cfg.num_steps, generator, cfg.eps)
+        return TensorDict({"anchors": anchors}, batch_size=[len(points)])
 
     def seed_objective(self, step: int) -> None:
         """Reseed the objective's own draws for ``step`` (none by default)."""
@@ -154,12 +166,6 @@ class RWR(OnlineFineTuning):
         s = self.settings
         return RWRLoss(self.policy, s.beta, s.weight_clip, s.std_eps, s.normalize_weights, s.num_mc,
                        seed=self.cfg.seed, **self.fm_kwargs())
-
-    def sample(self, td, points: torch.Tensor, generator: torch.Generator) -> TensorDict:
-        cfg = self.cfg
-        anchors = demo_goal_samples(self.policy, td["points"], td["q_start"], td["anchors"][:, -1], cfg.group_size,
-                                    cfg.num_steps, generator, cfg.eps)
-        return TensorDict({"anchors": anchors}, batch_size=[len(points)])
 
     def seed_objective(self, step: int) -> None:
         self.loss.generator.manual_seed(derive_seed(self.cfg.seed, step, 0, 2))

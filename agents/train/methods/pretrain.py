@@ -11,8 +11,8 @@ on every rank). Under DDP the loss module is wrapped in DistributedDataParallel.
 
 Tags (:data:`TAGS`): ``losses/total``, ``losses/fm``, ``losses/kin`` (λ·L_KIN), ``losses/anchor_error/<i>``,
 ``charts/grad_norm``, ``charts/t_mean`` (window means over all ranks), ``charts/learning_rate``,
-``charts/samples_per_s``, ``charts/epoch`` and ``charts/data_time_fraction`` (share of the window spent making
-batches).
+``charts/grad_steps``, ``charts/samples_per_s``, ``charts/epoch`` and ``charts/data_time_fraction`` (share of the
+window spent making batches).
 """
 from __future__ import annotations
 
@@ -24,8 +24,8 @@ from agents.data import BatchSchedule, DemoDataset, derive_seed
 
 __all__ = ["TAGS", "FlowPretraining"]
 
-TAGS = ("losses/total", "losses/fm", "losses/kin", "charts/learning_rate", "charts/samples_per_s", "charts/epoch",
-        "charts/grad_norm", "charts/t_mean", "charts/data_time_fraction")
+TAGS = ("losses/total", "losses/fm", "losses/kin", "charts/learning_rate", "charts/grad_steps", "charts/samples_per_s",
+        "charts/epoch", "charts/grad_norm", "charts/t_mean", "charts/data_time_fraction")
 
 
 class FlowPretraining:
