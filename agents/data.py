@@ -1,7 +1,10 @@
 """Pretraining data: demonstration shards → in-memory anchors + scenes, point clouds sampled on the fly in torch.
 
-:class:`DemoDataset` reads every row of the given HDF5 files (``raft-gym generate`` shards or MπNets files,
-through :class:`raft_gym.data.hdf5.DatasetReader`) once, in blocks, and keeps per row, as tensors on ``device``:
+:class:`DemoDataset` reads every row of the given files once — ``raft-gym generate``'s compact shards
+(:class:`raft_gym.data.compact.CompactShard`; a directory with a ``manifest.json`` is a demo set whose shards are
+checked against their sha256 first, :func:`raft_gym.data.demo_set.verified_shards`) or HDF5 files in MπNets'
+layout (users' MπNets files, older HDF5 shards; :class:`raft_gym.data.hdf5.DatasetReader`, in blocks) — and
+keeps per row, as tensors on ``device``:
 
 - ``anchors`` (N, 7) float32: :func:`raft_gym.geometry.spline.subsample_arc_length` of the expert trajectory to
   N = ``num_anchors`` configurations at uniform joint-space arc length (computed in float64, then cast), so
@@ -35,7 +38,10 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from raft_gym.data.compact import CompactShard, is_compact_shard
+from raft_gym.data.demo_set import MANIFEST_NAME, verified_shards
 from raft_gym.data.hdf5 import EXPERT_KEYS, PRIMITIVE_FIELDS, DatasetReader
+from raft_gym.problems import PlanningProblem
 from raft_gym.geometry.spline import subsample_arc_length
 from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.robot import fk
@@ -47,7 +53,7 @@ from raft_gym.validate import check_choice, check_int
 
 __all__ = ["DemoDataset", "BatchSchedule", "resolve_paths", "derive_seed", "epoch_permutation"]
 
-SHARD_GLOB = "shard_*.h5"
+SHARD_GLOBS = ("shard_*.npz", "shard_*.h5")
 
 
 def derive_seed(*keys: int) -> int:
@@ -88,16 +94,18 @@ class BatchSchedule:
 
 
 def resolve_paths(paths: Sequence[str | os.PathLike] | str | os.PathLike) -> list[Path]:
-    """Files as given, directories expanded to their sorted ``shard_*.h5``; ValueError naming a missing path or
-    a directory without shards."""
+    """Files as given, directories expanded: a generate directory (``manifest.json``) to its finished shards,
+    sha256 checked; any other to its sorted ``shard_*.npz`` then ``shard_*.h5``. ValueError naming a missing
+    path, a directory without shards or a shard that fails its checksum."""
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            shards = sorted(p.glob(SHARD_GLOB))
+            shards = verified_shards(p) if (p / MANIFEST_NAME).is_file() else \
+                [f for pattern in SHARD_GLOBS for f in sorted(p.glob(pattern))]
             if not shards:
-                raise ValueError(f"{p}: directory holds no {SHARD_GLOB} files")
+                raise ValueError(f"{p}: directory holds no {' or '.join(SHARD_GLOBS)} files")
             out += shards
         elif p.is_file():
             out.append(p)
@@ -128,8 +136,9 @@ def _pad(x: torch.Tensor, width: int, fill: float | bool) -> torch.Tensor:
 
 
 class DemoDataset:
-    """All demonstrations of ``paths`` (files or directories of ``shard_*.h5``) with ``expert``'s trajectories,
-    as in-memory tensors on ``device`` (module docstring). ``batch(indices, generator)`` → TensorDict."""
+    """All demonstrations of ``paths`` (files or directories of shards) with ``expert``'s trajectories, as
+    in-memory tensors on ``device`` (module docstring). ``batch(indices, generator)`` → TensorDict;
+    ``problem(index)`` the row's stored problem."""
 
     def __init__(self, paths, num_anchors: int = 8, expert: str = "global", num_robot_points: int = 2048,
                  num_obstacle_points: int = 4096, target_points: bool = False, num_target_points: int = 128,
@@ -144,10 +153,19 @@ class DemoDataset:
         self.num_robot_points, self.num_obstacle_points = int(num_robot_points), int(num_obstacle_points)
         self.target_points, self.num_target_points = bool(target_points), int(num_target_points)
         self.device = torch.device(device)
-        parts, self.file_rows = [], []
+        parts, self.file_rows, self._rows = [], [], []
         for path in self.paths:
+            if is_compact_shard(path):
+                shard = CompactShard(path)
+                rows, trajectories = shard.paths(expert)
+                self._rows.append(rows)
+                self.file_rows.append(len(rows))
+                if len(rows):
+                    parts.append(self._load_compact(shard, rows, trajectories))
+                continue
             with DatasetReader(path, expert=expert, block_rows=block_rows) as reader:
                 self.file_rows.append(len(reader))
+                self._rows.append(np.arange(len(reader)))
                 for lo in range(0, len(reader), block_rows):
                     parts.append(self._load_block(reader, np.arange(lo, min(lo + block_rows, len(reader)))))
         if not parts:
@@ -160,20 +178,47 @@ class DemoDataset:
             vals = [_pad(p[key], widths[key.split("_")[0]], fill) if key in PRIMITIVE_FIELDS else p[key] for p in parts]
             data[key] = torch.cat(vals).to(self.device)
         self._data = data
+        self._offsets = np.cumsum([0, *self.file_rows])
+        self._open: tuple[int, CompactShard | None] = (-1, None)
         self.sampler = RobotPointSampler(self.device)
+
+    def _anchors(self, trajectories: torch.Tensor) -> dict[str, torch.Tensor]:
+        anchors = subsample_arc_length(trajectories, self.num_anchors)
+        return {"anchors": anchors.float(), "q_start": anchors[:, 0].float(), "goal_pose": fk(anchors[:, -1]).float()}
 
     def _load_block(self, reader: DatasetReader, idx: np.ndarray) -> dict[str, torch.Tensor]:
         b = reader.get_batch(idx, dtype=torch.float64)
-        anchors = subsample_arc_length(b["trajectory"], self.num_anchors)
-        out = {"anchors": anchors.float(), "q_start": anchors[:, 0].float(), "goal_pose": fk(anchors[:, -1]).float(),
-               "scene_type": _codes(b, reader, "scene_type", SCENE_TYPES, len(idx)),
+        out = {**self._anchors(b["trajectory"]), "scene_type": _codes(b, reader, "scene_type", SCENE_TYPES, len(idx)),
                "problem_type": _codes(b, reader, "problem_type", PROBLEM_TYPES, len(idx))}
         for key in PRIMITIVE_FIELDS:
             out[key] = b[key] if key.endswith("mask") else b[key].float()
         return out
 
+    def _load_compact(self, shard: CompactShard, rows: np.ndarray, trajectories: np.ndarray) -> dict[str, torch.Tensor]:
+        out = self._anchors(torch.from_numpy(trajectories).double())
+        out.update({k: torch.from_numpy(shard.columns[k][rows].astype(np.int64)) for k in ("scene_type", "problem_type")})
+        scene = shard.scene_columns(rows)
+        for key in PRIMITIVE_FIELDS:
+            out[key] = torch.from_numpy(scene[key]) if key.endswith("mask") else torch.from_numpy(scene[key]).float()
+        return out
+
     def __len__(self) -> int:
         return self._data["anchors"].shape[0]
+
+    def problem(self, index: int) -> PlanningProblem | None:
+        """Row ``index``'s stored problem (compact shards: its geometry, start, goal and volumes as sampled; HDF5
+        files: their ``problem_json``), None for files that store none (MπNets' own)."""
+        index = int(index)
+        if not 0 <= index < len(self):
+            raise IndexError(f"dataset index {index} out of range [0, {len(self)})")
+        k = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        item = index - int(self._offsets[k])  # the file's item (HDF5: rows with this expert's path)
+        if is_compact_shard(self.paths[k]):
+            if self._open[0] != k:  # the last shard read stays open: consecutive indices read it once
+                self._open = (k, CompactShard(self.paths[k]))
+            return self._open[1].problem(int(self._rows[k][item]))
+        with DatasetReader(self.paths[k], expert=self.expert) as reader:
+            return reader.problem(item) if reader.layout.has_extras and reader[item]["problem_json"] else None
 
     @property
     def num_points(self) -> int:

@@ -2,8 +2,8 @@
 
     raft-gym world-demo  FK, multi-solution IK, spline and clearance of a sample problem, as a table
     raft-gym bench    speed of the geometry kernels (FK, Jacobian, signed distance, pybullet, IK)
-    raft-gym generate expert demonstrations (global / hybrid / both) in resumable HDF5 shards (multi-process)
-    raft-gym merge    concatenate the shards of a generate run into one HDF5 file
+    raft-gym generate expert demonstrations (global / hybrid / both) in resumable compact shards (multi-process)
+    raft-gym merge    export the shards of a generate run as one HDF5 file in MπNets' layout
     raft-gym make-split  build, checksum and register a frozen benchmark split
     raft-gym export   write a split or problems file in another format (robometrics YAML, mpinets-json, …)
 
@@ -92,7 +92,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
 
 def _cmd_merge(args: argparse.Namespace) -> int:
-    from raft_gym.data.generate import merge_run
+    from raft_gym.data.demo_set import merge_run
 
     check_input_directory("dir", args.dir)
     check_output_file("--out", args.out)
@@ -172,11 +172,12 @@ def build_parser() -> argparse.ArgumentParser:
     from raft_gym.scene.scenes import SCENE_TYPES
     from raft_gym.experts.ompl_tools import PLANNERS
 
-    gen = sub.add_parser("generate", help="expert demos in resumable HDF5 shards (rerun to resume)",
+    gen = sub.add_parser("generate", help="expert demos in resumable compact shards (rerun to resume)",
                          description="Sample problems, solve them with the global (or hybrid) expert and write "
-                                     "verified demos "
-                                     "as shard_KKKKK.h5 files plus manifest.json under --out. Killed and run again "
-                                     "with the same arguments, it redoes only the unfinished shards.")
+                                     "verified demos as compact shard_KKKKK.npz files (seeds, scene geometry, "
+                                     "float32 paths; raft_gym/data/compact.py) plus manifest.json (checksums, "
+                                     "counts, command, commit) under --out. Killed and run again with the same "
+                                     "arguments, it redoes only the unfinished shards.")
     gen.add_argument("--out", required=True, help="output directory (shards + manifest.json)")
     gen.add_argument("--num-demos", type=int, required=True)
     gen.add_argument("--scene", default="mixed", choices=(*SCENE_TYPES, "mixed"))
@@ -194,9 +195,13 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(func=_reporting_file_errors(_cmd_generate))
 
-    merge = sub.add_parser("merge", help="concatenate the shards of a generate run into one HDF5 file")
+    merge = sub.add_parser("merge", help="export the shards of a generate run as one HDF5 file (MπNets' layout)",
+                           description="Check the shards of a finished raft-gym generate directory against its "
+                                       "manifest and write all rows as one HDF5 file in MπNets' layout "
+                                       "(global_solutions, hybrid_solutions, cuboid_* / cylinder_*) plus "
+                                       "raft_gym's extras.")
     merge.add_argument("dir", help="a raft-gym generate --out directory")
-    merge.add_argument("--out", required=True, help="merged .h5 file")
+    merge.add_argument("--out", required=True, help="the .h5 file to write")
     merge.set_defaults(func=_reporting_file_errors(_cmd_merge))
 
     from raft_gym.data.split_build import HYBRID_BATCH

@@ -1,35 +1,37 @@
 """Sharded, multi-process, resumable demonstration generation (``raft-gym generate``).
 
 Work plan. ``num_demos`` demos are cut into ``ceil(num_demos / shard_size)`` shards of ``shard_size`` slots (the
-last one smaller). Slot j of shard k draws everything from ``numpy.random.default_rng([seed, k, j])``: its
-(scene type, problem type) from the mix, then up to ``max_attempts`` problem seeds (``integers(2**62)``). An
-attempt samples ``sample_problem(scene type, problem type, problem seed)`` and asks the global expert
-(``GlobalExpert.plan(problem, seed=problem seed)``, which returns only pybullet-verified trajectories); the
-first verified plan fills the slot, a slot whose attempts all fail stays empty (counted in the stats). Shard k's
-rows are therefore a function of (seed, k, the settings) alone — except that a plan which runs into
-``time_limit`` depends on the machine's speed.
+last one smaller). Slot j of shard k draws everything from its own generator (seeds and their disjointness from
+the benchmark splits: :mod:`raft_gym.data.shards`): its (scene type, problem type) from the mix, then up to
+``max_attempts`` problem seeds. An attempt samples ``sample_problem(scene type, problem type, problem seed)``
+and asks the global expert (``GlobalExpert.plan(problem, seed=problem seed)``, which returns only
+pybullet-verified trajectories); the first verified plan fills the slot, a slot whose attempts all fail stays
+empty (counted in the stats). Shard k's rows are therefore a function of (seed, k, the settings, the generator
+version) alone, whatever the number of workers — except that a plan which runs into ``time_limit`` depends on
+the machine's speed.
 
 Experts (``expert``): "global" as above; "hybrid" fills a slot with the first attempt that the hybrid expert
 (:class:`raft_gym.experts.HybridExpert`, an open re-implementation of upstream's task-space plan + geometric
-fabrics tracking) solves, its demo in ``hybrid_solutions`` and zeros in ``global_solutions``; "both" with the
-first attempt the global expert solves (upstream's rule) plus the hybrid expert's demo of that problem when it
-passes (zeros otherwise). Hybrid attempts of a shard run in rounds, batched through the controller
-(:func:`_run_hybrid_shard`). The default leaves ``expert`` out of the stored settings, so shards written before
-the option existed are resumed as they are.
+fabrics tracking) solves, its path the row's hybrid path; "both" with the first attempt the global expert
+solves (upstream's rule) plus the hybrid expert's path of that problem when it passes. Hybrid attempts of a
+shard run in rounds, batched through the controller.
 
 Mix ("mixed", the final set of upstream, benchmark spec §3.3): scene types tabletop 1/3, cubby 1/6, merged
 cubby 1/6, dresser 1/3; problem types task-oriented 1/2, neutral start 1/4, neutral goal 1/4 (neutral pairs are
 planned both ways upstream, so start / goal are equally frequent).
 
-Files in ``out``. Shard k is written once its slots are done, as ``shard_{k:05d}.h5``
-(:func:`raft_gym.data.hdf5_write.write_shard`: a temporary file then a rename, so a killed worker leaves no
-partial file), with its settings and per-family attempt statistics as the JSON file attribute
-``raft_gym_shard``. Run again with the same settings (``workers`` / ``backend`` may differ), a run skips every
-shard file that opens and carries the same settings, removes the temporaries killed workers left and redoes
-the others: no corrupt, duplicated or missing rows after any number of kills.
-``manifest.json`` (written atomically after every shard) holds the settings, the seed derivation, the shard
-list, the counts and the timings; ``demos_per_s_per_core`` per family is demos / (sampling + planning seconds)
-of that family, each worker running on one core (one torch thread).
+Files in ``out``. Shard k is written once its slots are done, as the compact shard ``shard_{k:05d}.npz``
+(:mod:`raft_gym.data.compact`: seeds, problem geometry and float32 paths, ≈ 2–4 kB a demo; written to a
+temporary file then renamed, so a killed worker leaves no partial file), its settings and per-family attempt
+statistics in its ``meta.json``. Run again with the same settings (``workers`` / ``backend`` may differ), a run
+skips every shard that opens and carries the same settings, removes the temporaries killed workers left and
+redoes the others: no corrupt, duplicated or missing rows after any number of kills. Directories of generator
+version 1 (HDF5 shards) are not resumed (one line says so); their shard files stay readable demo files.
+``manifest.json`` (written atomically after every shard) makes the directory a versioned demo set
+(:mod:`raft_gym.data.demo_set`: checksums, export, regeneration): the settings, the generator version, the
+equivalent command, the source commit, the seed derivation, per shard its file, sha256, bytes, demos and
+commit, the counts per family / type / expert, bytes per demo and the timings; ``demos_per_s_per_core`` per
+family is demos / (sampling + planning seconds) of that family, each worker running on one core.
 
 Workers: ``backend="mp"`` a spawn-context ``multiprocessing.Pool`` (``workers`` = 1 runs in this process)
 whose initialiser sets one torch thread; ``backend="ray"`` the same shard function as a ray task
@@ -50,8 +52,8 @@ from pathlib import Path
 import torch
 
 from raft_gym import __version__
-from raft_gym.data.hdf5_write import merge
-from raft_gym.data.shards import (ShardTask, empty_stats, init_worker, read_shard_summary, run_shard, same_settings,
+from raft_gym.data.demo_set import MANIFEST_NAME, sha256_file, source_commit
+from raft_gym.data.shards import (GENERATOR_VERSION, ShardTask, empty_stats, init_worker, read_shard_summary, run_shard,
                                   shard_path)
 from raft_gym.data.workers import worker_pool
 from raft_gym.experts.ompl_tools import PLANNERS
@@ -60,11 +62,10 @@ from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.scene.scenes import SCENE_TYPES
 from raft_gym.validate import check_choice, check_int, check_positive
 
-__all__ = ["BACKENDS", "EXPERTS", "MANIFEST_NAME", "GenerateConfig", "shard_tasks", "generate", "merge_run"]
+__all__ = ["BACKENDS", "EXPERTS", "GenerateConfig", "shard_tasks", "generate_command", "generate"]
 
 BACKENDS = ("mp", "ray")
 EXPERTS = ("global", "hybrid", "both")
-MANIFEST_NAME = "manifest.json"
 RAY_MISSING = "backend 'ray' needs the optional ray extra, which is not installed: pip install 'raft-gym[ray]'"
 SHORT = {"tabletop": "tab", "cubby": "cub", "merged_cubby": "mcub", "dresser": "dre"}
 
@@ -101,17 +102,26 @@ class GenerateConfig:
         object.__setattr__(self, "time_limit", check_positive("time_limit", self.time_limit))
 
     def fingerprint(self) -> dict:
-        """The settings that decide the rows (everything but ``out``, ``workers``, ``backend``, ``progress``).
-        ``expert`` appears only when it is not "global", so shards written before the option existed (without
-        the key) keep matching a default run."""
-        skip = {"out", "workers", "backend", "progress"} | ({"expert"} if self.expert == "global" else set())
-        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
+        """The settings that decide the rows: everything but ``out``, ``workers``, ``backend``, ``progress``,
+        plus the generator version."""
+        skip = {"out", "workers", "backend", "progress"}
+        return {**{f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip},
+                "generator": GENERATOR_VERSION}
 
 
-def shard_tasks(cfg: GenerateConfig) -> list[ShardTask]:
+def shard_tasks(cfg: GenerateConfig, commit: dict | None = None) -> list[ShardTask]:
     n = math.ceil(cfg.num_demos / cfg.shard_size)
     return [ShardTask(k, min(cfg.shard_size, cfg.num_demos - k * cfg.shard_size), shard_path(cfg.out, k),
-                      cfg.fingerprint()) for k in range(n)]
+                      cfg.fingerprint(), commit) for k in range(n)]
+
+
+def generate_command(settings: dict, out: str) -> str:
+    """The ``raft-gym generate`` command line that makes the rows of ``settings`` under ``out`` (any
+    ``--workers``)."""
+    options = [f"--{k.replace('_', '-')} {settings[k]}" for k in
+               ("num_demos", "scene", "problem_type", "shard_size", "planner", "time_limit", "seed", "max_attempts",
+                "expert")]
+    return f"raft-gym generate --out {out} " + " ".join(options)
 
 
 def _ray_shard(task: ShardTask) -> dict:
@@ -138,7 +148,7 @@ class _Progress:
 
     def _postfix(self) -> None:
         rate = f"{100 * self.ok / self.attempts:.0f}%" if self.attempts else "-"
-        self.bar.set_postfix_str(" ".join(f"{SHORT[f]}={n}" for f, n in self.demos.items()) + f" solved={rate}",
+        self.bar.set_postfix_str(" ".join(f"{SHORT[f]}={n}" for f, n in self.demos.items()) + f" accepted={rate}",
                                  refresh=False)
 
     def event(self, scene: str, ok: bool) -> None:
@@ -178,10 +188,8 @@ def _totals(summaries: list[dict]) -> dict:
         for scene, kinds in summary["stats"].items():
             for kind, v in kinds.items():
                 acc = by_family.setdefault(scene, {}).setdefault(kind, empty_stats())
-                for key in ("attempts", "demos", "sample_s", "plan_s"):
+                for key in ("attempts", "demos", "global_paths", "hybrid_paths", "sample_s", "plan_s"):
                     acc[key] += v[key]
-                if "hybrid_demos" in v:  # expert "hybrid" / "both"
-                    acc["hybrid_demos"] = acc.get("hybrid_demos", 0) + v["hybrid_demos"]
                 for reason, n in v["failures"].items():
                     acc["failures"][reason] = acc["failures"].get(reason, 0) + n
     per_core, solved = {}, {}
@@ -193,21 +201,34 @@ def _totals(summaries: list[dict]) -> dict:
         solved[scene] = demos / attempts if attempts else None
     attempts = sum(v["attempts"] for k in by_family.values() for v in k.values())
     demos = sum(s["demos"] for s in summaries)
-    return {"demos": demos, "attempts": attempts, "solved_fraction": demos / attempts if attempts else None,
+    paths = {e: sum(v[f"{e}_paths"] for k in by_family.values() for v in k.values()) for e in ("global", "hybrid")}
+    return {"demos": demos, "paths": paths, "attempts": attempts, "solved_fraction": demos / attempts if attempts else None,
             "empty_slots": sum(len(s["empty_slots"]) for s in summaries), "solved_fraction_by_family": solved,
             "demos_per_s_per_core": per_core, "by_family": by_family}
 
 
-def _manifest(cfg, tasks, summaries: dict, runs: list, status: str) -> dict:
-    shards = [{"index": t.index, "file": os.path.basename(t.path), "slots": t.num_slots,
-               "status": "done" if t.index in summaries else "pending",
-               **({"demos": summaries[t.index]["demos"], "wall_s": summaries[t.index]["wall_s"]}
-                  if t.index in summaries else {})} for t in tasks]
-    return {"format": "raft_gym.generate_manifest", "version": 1, "creator": f"raft_gym {__version__}",
-            "status": status, "args": asdict(cfg), "settings": cfg.fingerprint(),
-            "seeds": {"seed": cfg.seed, "derivation": "slot j of shard k draws from numpy default_rng([seed, k, j]): "
-                      "scene type, problem type, then one integers(2**62) problem seed per attempt"},
-            "shards": shards, "counts": _totals([summaries[k] for k in sorted(summaries)]), "runs": runs}
+def _manifest(cfg, tasks, summaries: dict, files: dict, runs: list, status: str) -> dict:
+    """The run's manifest (module docstring); ``files``: shard index → (sha256, bytes) of the finished ones."""
+    shards = []
+    for t in tasks:
+        entry = {"index": t.index, "file": os.path.basename(t.path), "slots": t.num_slots,
+                 "status": "done" if t.index in summaries else "pending"}
+        if t.index in summaries:
+            summary = summaries[t.index]
+            entry.update(demos=summary["demos"], sha256=files[t.index][0], bytes=files[t.index][1],
+                         commit=summary.get("commit"), wall_s=summary["wall_s"])
+        shards.append(entry)
+    counts = _totals([summaries[k] for k in sorted(summaries)])
+    size = sum(b for _, b in files.values())
+    settings = cfg.fingerprint()
+    return {"format": "raft_gym.generate_manifest", "version": 2, "generator": GENERATOR_VERSION,
+            "creator": f"raft_gym {__version__}", "status": status, "command": generate_command(settings, cfg.out),
+            "commit": runs[-1]["commit"], "args": asdict(cfg), "settings": settings,
+            "seeds": {"seed": cfg.seed, "derivation": "slot j of shard k draws from numpy default_rng([TRAINING_DOMAIN "
+                      "= 0x7261667467656E31, seed, k, j]): scene type, problem type, then one problem seed "
+                      "2**62 + integers(2**62) per attempt (raft_gym/data/shards.py)"},
+            "shards": shards, "counts": counts, "bytes": size,
+            "bytes_per_demo": size / counts["demos"] if counts["demos"] else None, "runs": runs}
 
 
 def _load_runs(path: str, settings: dict) -> list:
@@ -220,8 +241,13 @@ def _load_runs(path: str, settings: dict) -> list:
         return []
     if not isinstance(old, dict):  # not a manifest (or a corrupt one): rewritten by this run
         return []
-    if not same_settings(old.get("settings"), settings):
-        raise ValueError(f"{path} belongs to a run with settings {old.get('settings')}, this run has {settings}; "
+    stored = old.get("settings")
+    if isinstance(stored, dict) and stored.get("generator", 1) != settings["generator"]:
+        raise ValueError(f"{path} belongs to a run of generator version {stored.get('generator', 1)}, this raft-gym "
+                         f"writes version {settings['generator']} (raft_gym/data/shards.py); use another --out "
+                         f"directory (the old shard files stay readable as demo files)")
+    if stored != settings:
+        raise ValueError(f"{path} belongs to a run with settings {stored}, this run has {settings}; "
                          f"use another --out directory")
     return list(old.get("runs", []))
 
@@ -292,55 +318,40 @@ def generate(cfg: GenerateConfig) -> dict:
     os.makedirs(cfg.out, exist_ok=True)
     manifest_path = os.path.join(cfg.out, MANIFEST_NAME)
     runs = _load_runs(manifest_path, cfg.fingerprint())
-    tasks = shard_tasks(cfg)
-    summaries = {}
+    commit = source_commit()
+    tasks = shard_tasks(cfg, commit)
+    summaries, files = {}, {}
+
+    def finished(index: int, path: str, summary: dict) -> None:
+        summaries[index], files[index] = summary, (sha256_file(path), os.path.getsize(path))
+
     for t in tasks:
         found = read_shard_summary(t.path, t.settings)
         if found is not None:
-            summaries[t.index] = found
+            finished(t.index, t.path, found)
     todo = [t for t in tasks if t.index not in summaries]
     _remove_stale_temporaries([manifest_path, *(t.path for t in todo)])
     run = {"started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "workers": cfg.workers, "backend": cfg.backend, "shards_skipped": len(summaries), "shards_done": 0,
-           "demos": 0, "wall_s": 0.0}
+           "commit": commit, "workers": cfg.workers, "backend": cfg.backend, "shards_skipped": len(summaries),
+           "shards_done": 0, "demos": 0, "wall_s": 0.0}
     runs.append(run)
     t0 = time.perf_counter()
 
     def on_done(summary: dict) -> None:
-        summaries[summary["index"]] = summary
+        finished(summary["index"], tasks[summary["index"]].path, summary)
         run["shards_done"] += 1
         run["demos"] += summary["demos"]
         run["wall_s"] = time.perf_counter() - t0
         run["demos_per_s"] = run["demos"] / run["wall_s"] if run["wall_s"] > 0 else None
-        write_json_atomic(manifest_path, _manifest(cfg, tasks, summaries, runs, "running"))
+        write_json_atomic(manifest_path, _manifest(cfg, tasks, summaries, files, runs, "running"))
 
-    write_json_atomic(manifest_path, _manifest(cfg, tasks, summaries, runs, "running"))
+    write_json_atomic(manifest_path, _manifest(cfg, tasks, summaries, files, runs, "running"))
     progress = _Progress(cfg, list(summaries.values()))
     try:
         _run_tasks(cfg, todo, progress, on_done)
     finally:
         progress.finish(list(summaries.values()))
     run["wall_s"] = time.perf_counter() - t0
-    manifest = _manifest(cfg, tasks, summaries, runs, "complete")
+    manifest = _manifest(cfg, tasks, summaries, files, runs, "complete")
     write_json_atomic(manifest_path, manifest)
     return manifest
-
-
-def merge_run(run_dir: str | os.PathLike, out_path: str | os.PathLike) -> str:
-    """Concatenate the shards of a finished run (in shard order) into ``out_path`` (atomic); ValueError if the
-    directory has no manifest or shards are missing."""
-    manifest_path = Path(run_dir) / MANIFEST_NAME
-    try:
-        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{run_dir}: no readable {MANIFEST_NAME} ({e}); is it a raft-gym generate directory?"
-                         ) from None
-    try:
-        paths, settings = [Path(run_dir) / s["file"] for s in manifest["shards"]], manifest["settings"]
-    except (KeyError, TypeError) as e:
-        raise ValueError(f"{manifest_path}: not a raft-gym generate manifest (no {e})") from None
-    missing = [p.name for p in paths if not p.exists()]
-    if missing:
-        raise ValueError(f"{run_dir}: {len(missing)} shard(s) not finished ({', '.join(missing[:5])}"
-                         f"{', …' if len(missing) > 5 else ''}); run the same raft-gym generate command again first")
-    return merge(paths, out_path, attrs={"generate_settings": json.dumps(settings)})

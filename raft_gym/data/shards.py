@@ -1,10 +1,18 @@
-"""The shards of a ``raft-gym generate`` run (:mod:`raft_gym.data.generate` has the work plan, the seeds and
-the file layout): a shard's task, its slots filled by the global and / or the hybrid expert in a worker
-process, and the summary of a finished shard file.
+"""The shards of a ``raft-gym generate`` run (:mod:`raft_gym.data.generate` has the work plan and the file
+layout): the seeds of a slot, a shard's task, its slots filled by the global and / or the hybrid expert in a
+worker process, written as a compact shard (:mod:`raft_gym.data.compact`), and the summary of a finished one.
+
+Seeds (generator version GENERATOR_VERSION). Slot j of shard k of a run seeded ``seed`` draws from
+``numpy.random.default_rng([TRAINING_DOMAIN, seed, k, j])`` (:func:`slot_rng`): its (scene type, problem type)
+from the mix, then one problem seed per attempt, ``TRAINING_SEED_OFFSET + integers(2**62)`` ∈ [2**62, 2**63).
+The benchmark splits (:mod:`raft_gym.data.split_global`, :mod:`raft_gym.data.split_classified`) draw their
+problem seeds as ``integers(2**62)`` ∈ [0, 2**62) from streams that start with the split's seed, so no training
+problem seed is a split's problem seed: training and test problems are disjoint by construction (the scenes and
+starts / goals they sample are checked by :func:`raft_gym.data.leakage.check_disjoint`). ``TRAINING_DOMAIN``
+(≥ 2**32, two seed words) keeps the training streams apart from the split streams as well.
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass
@@ -12,25 +20,20 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from raft_gym.data.hdf5 import SEQUENCE_LENGTH, DatasetReader
-from raft_gym.data.hdf5_write import DemoRecord, write_shard
+from raft_gym.data.compact import CompactShard, DemoRow, write_compact_shard
 from raft_gym.problems import sample_problem
 
-__all__ = ["SCENE_MIX", "PROBLEM_MIX", "SHARD_ATTR", "ShardTask", "shard_path", "init_worker", "run_shard",
-           "read_shard_summary", "same_settings", "empty_stats"]
+__all__ = ["GENERATOR_VERSION", "TRAINING_DOMAIN", "TRAINING_SEED_OFFSET", "SCENE_MIX", "PROBLEM_MIX", "ShardTask",
+           "shard_path", "slot_rng", "draw_problem_seed", "init_worker", "run_shard", "read_shard_summary",
+           "empty_stats"]
 
+#: 1: HDF5 shards, slot streams default_rng([seed, k, j]), problem seeds integers(2**62); 2: compact shards and
+#: the training seed domain (module docstring)
+GENERATOR_VERSION = 2
+TRAINING_DOMAIN = 0x72616674_67656E31  # "raftgen1"
+TRAINING_SEED_OFFSET = 2**62
 SCENE_MIX = {"tabletop": 1 / 3, "cubby": 1 / 6, "merged_cubby": 1 / 6, "dresser": 1 / 3}
 PROBLEM_MIX = {"task_oriented": 1 / 2, "neutral_start": 1 / 4, "neutral_goal": 1 / 4}
-SHARD_ATTR = "raft_gym_shard"
-
-
-def same_settings(stored, settings: dict) -> bool:
-    """Stored shard / manifest settings equal ``settings``, a missing ``expert`` key counting as "global"."""
-    if not isinstance(stored, dict):
-        return False
-    norm = lambda s: {k: v for k, v in s.items() if not (k == "expert" and v == "global")}  # noqa: E731
-    return norm(stored) == norm(settings)
-
 
 
 @dataclass(frozen=True)
@@ -41,17 +44,26 @@ class ShardTask:
     num_slots: int
     path: str
     settings: dict  # GenerateConfig.fingerprint()
+    commit: dict | None = None  # the source commit that writes it (demo_set.source_commit), kept in its summary
 
 
 def shard_path(out: str | os.PathLike, index: int) -> str:
-    return os.path.join(os.fspath(out), f"shard_{index:05d}.h5")
+    return os.path.join(os.fspath(out), f"shard_{index:05d}.npz")
 
+
+def slot_rng(seed: int, shard: int, slot: int) -> np.random.Generator:
+    """The generator of slot ``slot`` of shard ``shard`` of a run seeded ``seed`` (module docstring)."""
+    return np.random.default_rng([TRAINING_DOMAIN, seed, shard, slot])
+
+
+def draw_problem_seed(rng: np.random.Generator) -> int:
+    """The next attempt's problem seed, in the training range [2**62, 2**63)."""
+    return TRAINING_SEED_OFFSET + int(rng.integers(2**62))
 
 
 def _draw(rng: np.random.Generator, choice: str, mix: dict) -> str:
     names = list(mix)
     return names[int(rng.choice(len(names), p=list(mix.values())))] if choice == "mixed" else choice
-
 
 
 _WORKER: dict = {"events": None, "experts": {}}
@@ -78,93 +90,109 @@ def _expert(planner: str, time_limit: float, kind: str = "global"):
 
 
 def empty_stats() -> dict:
-    return {"attempts": 0, "demos": 0, "sample_s": 0.0, "plan_s": 0.0, "failures": {}}
+    return {"attempts": 0, "demos": 0, "global_paths": 0, "hybrid_paths": 0, "sample_s": 0.0, "plan_s": 0.0,
+            "failures": {}}
+
+
+def _count(st: dict, key: str, reason: str) -> None:
+    st[key][reason] = st[key].get(reason, 0) + 1
+
+
+def _event(scene: str, kind: str, ok: bool) -> None:
+    if _WORKER["events"] is not None:
+        _WORKER["events"].put((scene, kind, ok))
+
+
+def _sample(scene: str, kind: str, seed: int, st: dict):
+    """The attempt's problem, None (counted) when the sampler finds none."""
+    t = time.perf_counter()
+    try:
+        return sample_problem(scene, kind, seed)
+    except RuntimeError:
+        _count(st, "failures", "sampling: no valid problem in the scenes tried")
+        return None
+    finally:
+        st["sample_s"] += time.perf_counter() - t
+        st["attempts"] += 1
+
+
+def _finish(task: ShardTask, rows: dict, stats: dict, t0: float) -> dict:
+    """Write the shard of ``rows`` (slot → DemoRow) and return its summary."""
+    ordered = [rows[j] for j in sorted(rows)]
+    for r in ordered:
+        st = stats[r.problem.scene_type][r.problem.problem_type]
+        st["demos"] += 1
+        st["global_paths"] += r.global_path is not None
+        st["hybrid_paths"] += r.hybrid_path is not None
+    summary = {"index": task.index, "settings": task.settings, "slots": task.num_slots, "demos": len(ordered),
+               "empty_slots": [j for j in range(task.num_slots) if j not in rows], "stats": stats,
+               "commit": task.commit, "wall_s": time.perf_counter() - t0}
+    write_compact_shard(task.path, ordered, summary)
+    return summary
+
+
+def _slots(task: ShardTask) -> list[tuple[str, str, np.random.Generator]]:
+    s = task.settings
+    out = []
+    for j in range(task.num_slots):
+        rng = slot_rng(s["seed"], task.index, j)
+        out.append((_draw(rng, s["scene"], SCENE_MIX), _draw(rng, s["problem_type"], PROBLEM_MIX), rng))
+    return out
 
 
 def run_shard(task: ShardTask) -> dict:
     """Fill the slots of ``task`` (module docstring), write the shard atomically and return its summary
-    (the ``raft_gym_shard`` attribute: index, settings, slots, demos, empty slots, per-family stats, wall_s)."""
+    (also in the shard's meta.json: index, settings, slots, demos, empty slots, per-family stats, wall_s)."""
     s = task.settings
-    if s.get("expert", "global") != "global":
+    if s["expert"] != "global":
         return _run_hybrid_shard(task)
     expert = _expert(s["planner"], s["time_limit"])
     t0 = time.perf_counter()
     stats: dict = {}
-    records, empty = [], []
-    for j in range(task.num_slots):
-        rng = np.random.default_rng([s["seed"], task.index, j])
-        scene, kind = _draw(rng, s["scene"], SCENE_MIX), _draw(rng, s["problem_type"], PROBLEM_MIX)
+    rows = {}
+    for j, (scene, kind, rng) in enumerate(_slots(task)):
         st = stats.setdefault(scene, {}).setdefault(kind, empty_stats())
-        for _ in range(s["max_attempts"]):
-            seed = int(rng.integers(2**62))
-            st["attempts"] += 1
-            t = time.perf_counter()
-            try:
-                problem = sample_problem(scene, kind, seed)
-            except RuntimeError:
-                problem, reason = None, "sampling: no valid problem in the scenes tried"
-            st["sample_s"] += time.perf_counter() - t
+        for attempt in range(s["max_attempts"]):
+            seed = draw_problem_seed(rng)
+            problem = _sample(scene, kind, seed, st)
             result = None
             if problem is not None:
                 t = time.perf_counter()
                 result = expert.plan(problem, seed=seed)
                 st["plan_s"] += time.perf_counter() - t
-                reason = None if result is not None else (expert.last_result.reason or "expert failed")
-            if _WORKER["events"] is not None:
-                _WORKER["events"].put((scene, kind, result is not None))
+                if result is None:
+                    _count(st, "failures", expert.last_result.reason or "expert failed")
+            _event(scene, kind, result is not None)
             if result is not None:
-                st["demos"] += 1
-                records.append(DemoRecord.from_problem(problem, result.trajectory, expert="global",
-                                                       planning_time=float(result.planning_time)))
+                rows[j] = DemoRow(j, attempt, problem, result.trajectory, None, float(result.planning_time))
                 break
-            st["failures"][reason] = st["failures"].get(reason, 0) + 1
-        else:
-            empty.append(j)
-    summary = {"index": task.index, "settings": s, "slots": task.num_slots, "demos": len(records),
-               "empty_slots": empty, "stats": stats, "wall_s": time.perf_counter() - t0}
-    write_shard(task.path, records, attrs={SHARD_ATTR: json.dumps(summary)})
-    return summary
+    return _finish(task, rows, stats, t0)
 
 
 def _run_hybrid_shard(task: ShardTask) -> dict:
     """:func:`run_shard` for ``expert`` "hybrid" / "both", in rounds: round r gives every slot still empty its
     r-th attempt (the same problem seeds as the global run), plans the attempts' task-space paths, and tracks
     them in one batched controller run. "hybrid": the first attempt the hybrid expert solves fills the slot
-    (global_solutions zeros). "both": the first attempt the global expert solves fills it, as upstream (a pair
-    whose global plan fails is dropped) and the hybrid expert's demo of it is stored when it passes
-    (hybrid_solutions zeros otherwise). Rows keep the sampled problem; the hybrid demo's target is FK of its
-    last configuration (hindsight goal revision, spec §4.2)."""
+    (no global path). "both": the first attempt the global expert solves fills it, as upstream (a pair whose
+    global plan fails is dropped) and the hybrid expert's demo of it is stored when it passes. Rows keep the
+    sampled problem; the hybrid demo's target is FK of its last configuration (hindsight goal revision, spec
+    §4.2)."""
     s = task.settings
-    mode = s["expert"]
     hybrid = _expert(s["planner"], s["time_limit"], "hybrid")
-    glob = _expert(s["planner"], s["time_limit"]) if mode == "both" else None
+    glob = _expert(s["planner"], s["time_limit"]) if s["expert"] == "both" else None
     t0 = time.perf_counter()
     stats: dict = {}
-    rngs, families = [], []
-    for j in range(task.num_slots):
-        rng = np.random.default_rng([s["seed"], task.index, j])
-        families.append((_draw(rng, s["scene"], SCENE_MIX), _draw(rng, s["problem_type"], PROBLEM_MIX)))
-        rngs.append(rng)
-    filled: dict = {}
-    for _ in range(s["max_attempts"]):
-        open_slots = [j for j in range(task.num_slots) if j not in filled]
-        if not open_slots:
-            break
+    slots = _slots(task)
+    rows: dict = {}
+    for attempt in range(s["max_attempts"]):
         batch = []  # (slot, problem, seed, global result or None)
-        for j in open_slots:
-            scene, kind = families[j]
-            st = stats.setdefault(scene, {}).setdefault(kind, {**empty_stats(), "hybrid_demos": 0})
-            seed = int(rngs[j].integers(2**62))
-            st["attempts"] += 1
-            t = time.perf_counter()
-            try:
-                problem = sample_problem(scene, kind, seed)
-            except RuntimeError:
-                problem = None
-            st["sample_s"] += time.perf_counter() - t
+        for j, (scene, kind, rng) in enumerate(slots):
+            if j in rows:
+                continue
+            st = stats.setdefault(scene, {}).setdefault(kind, empty_stats())
+            seed = draw_problem_seed(rng)
+            problem = _sample(scene, kind, seed, st)
             if problem is None:
-                reason = "sampling: no valid problem in the scenes tried"
-                st["failures"][reason] = st["failures"].get(reason, 0) + 1
                 continue
             g = None
             if glob is not None:
@@ -172,10 +200,8 @@ def _run_hybrid_shard(task: ShardTask) -> dict:
                 g = glob.plan(problem, seed=seed)
                 st["plan_s"] += time.perf_counter() - t
                 if g is None:
-                    reason = glob.last_result.reason or "expert failed"
-                    st["failures"][reason] = st["failures"].get(reason, 0) + 1
-                    if _WORKER["events"] is not None:
-                        _WORKER["events"].put((scene, kind, False))
+                    _count(st, "failures", glob.last_result.reason or "expert failed")
+                    _event(scene, kind, False)
                     continue
             batch.append((j, problem, seed, g))
         if not batch:
@@ -184,30 +210,18 @@ def _run_hybrid_shard(task: ShardTask) -> dict:
         results = hybrid.solve_batch([b[1] for b in batch], [b[2] for b in batch])
         share = (time.perf_counter() - t) / len(batch)
         for (j, problem, seed, g), h in zip(batch, results):
-            scene, kind = families[j]
+            scene, kind, _ = slots[j]
             st = stats[scene][kind]
             st["plan_s"] += share
-            ok = h.success or g is not None
             if not h.success:
-                reason = f"hybrid: {h.reason or 'failed'}"
-                st["failures"][reason] = st["failures"].get(reason, 0) + 1
-            if _WORKER["events"] is not None:
-                _WORKER["events"].put((scene, kind, ok))
-            if not ok:
-                continue
-            st["demos"] += 1
-            st["hybrid_demos"] += int(h.success)
-            global_traj = g.trajectory if g is not None else np.zeros((SEQUENCE_LENGTH, 7))
-            filled[j] = DemoRecord.from_problem(
-                problem, global_traj, h.trajectory if h.success else None, expert=mode,
-                planning_time=float((g.planning_time if g is not None else 0.0) + h.planning_time))
-    empty = [j for j in range(task.num_slots) if j not in filled]
-    records = [filled[j] for j in sorted(filled)]
-    summary = {"index": task.index, "settings": s, "slots": task.num_slots, "demos": len(records),
-               "empty_slots": empty, "stats": stats, "wall_s": time.perf_counter() - t0}
-    write_shard(task.path, records, attrs={SHARD_ATTR: json.dumps(summary)})
-    return summary
-
+                _count(st, "failures", f"hybrid: {h.reason or 'failed'}")
+            ok = h.success or g is not None
+            _event(scene, kind, ok)
+            if ok:
+                rows[j] = DemoRow(j, attempt, problem, None if g is None else g.trajectory,
+                                  h.trajectory if h.success else None,
+                                  float((g.planning_time if g is not None else 0.0) + h.planning_time))
+    return _finish(task, rows, stats, t0)
 
 
 def read_shard_summary(path: str, settings: dict) -> dict | None:
@@ -217,17 +231,14 @@ def read_shard_summary(path: str, settings: dict) -> dict | None:
     if not os.path.exists(path):
         return None
     try:
-        summary = json.loads(DatasetReader(path).attrs[SHARD_ATTR])
-        reader = DatasetReader(path, expert="hybrid" if summary.get("settings", {}).get("expert") == "hybrid"
-                               else "global")
-        demos = summary["demos"]
-    except (ValueError, KeyError, TypeError, AttributeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path} is not a finished raft-gym generate shard ({type(e).__name__}: {e}); remove it "
-                         f"or use another --out directory") from None
-    if not same_settings(summary.get("settings"), settings):
+        shard = CompactShard(path)
+    except ValueError as e:
+        raise ValueError(f"{path} is not a finished raft-gym generate shard ({e}); remove it or use another --out "
+                         f"directory") from None
+    summary = shard.summary
+    if not isinstance(summary, dict) or summary.get("settings") != settings:
         raise ValueError(f"{path} was written with settings {summary.get('settings')}, this run has {settings}; "
                          f"use another --out directory")
-    if len(reader) != demos:
-        raise ValueError(f"{path} holds {len(reader)} demos, its summary says {demos}")
+    if len(shard) != summary.get("demos"):
+        raise ValueError(f"{path} holds {len(shard)} demos, its summary says {summary.get('demos')}")
     return summary
-

@@ -72,16 +72,21 @@ def test_corrupt_inputs_are_named(tmp_path, capsys):
     (run / "manifest.json").write_text("{}")
     _fails_in_one_line(capsys, ["merge", str(run), "--out", str(tmp_path / "m.h5")], "manifest.json",
                        "not a raft-gym generate manifest")
-    (run / "manifest.json").write_text(json.dumps({"shards": [{"file": "shard_00000.h5"}], "settings": {}}))
-    (run / "shard_00000.h5").write_bytes(b"not hdf5")
-    _fails_in_one_line(capsys, ["merge", str(run), "--out", str(tmp_path / "m.h5")], "shard_00000.h5",
-                       "not a readable HDF5 file")
+    (run / "manifest.json").write_text(json.dumps({"shards": [{"index": 0, "file": "shard_00000.npz", "slots": 1}],
+                                                   "settings": {}}))
+    _fails_in_one_line(capsys, ["merge", str(run), "--out", str(tmp_path / "m.h5")], "1 shard(s) not finished",
+                       "shard_00000.npz")
+    (run / "manifest.json").write_text(json.dumps({"shards": [{"index": 0, "file": "shard_00000.npz", "slots": 1,
+                                                               "status": "done"}], "settings": {}}))
+    (run / "shard_00000.npz").write_bytes(b"not a zip")
+    _fails_in_one_line(capsys, ["merge", str(run), "--out", str(tmp_path / "m.h5")], "shard_00000.npz",
+                       "not a readable raft_gym.compact_demos shard")
     _fails_in_one_line(capsys, ["merge", str(run), "--out", str(run)], "--out", run, "is a directory")
     out = tmp_path / "gen"
     out.mkdir()
-    (out / "shard_00000.h5").write_bytes(b"\x89HDF\r\n\x1a\n truncated")
+    (out / "shard_00000.npz").write_bytes(b"PK\x03\x04 truncated")
     _fails_in_one_line(capsys, ["generate", "--out", str(out), "--num-demos", "1", "--no-progress"],
-                       "shard_00000.h5", "not a finished raft-gym generate shard")
+                       "shard_00000.npz", "not a finished raft-gym generate shard")
     root = tmp_path / "root"
     root.mkdir()
     (root / "index.json").write_text("{not json")

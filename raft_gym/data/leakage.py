@@ -1,0 +1,79 @@
+"""No test problem in the training data: :func:`check_disjoint` compares generated shards with the benchmark
+splits.
+
+Training problem seeds and split problem seeds are disjoint by construction (:mod:`raft_gym.data.shards`);
+this checks what they sample. A shard row leaks when it shares with any problem of the splits
+- its problem seed and scene type (the same sampled problem),
+- its scene: the obstacles (kind, centre, size, quaternion) rounded to ``ROUND`` m, in order, or
+- its start / goal: q_start and the goal pose (top three rows) rounded to ``ROUND``.
+Split problems of the hybrid / both definitions carry revised goals; their scenes and starts are the sampled
+ones, so a training copy of the sampled problem is caught by its scene.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from raft_gym.data.compact import CompactShard
+from raft_gym.data.splits import available_splits, load_split
+from raft_gym.problems import PlanningProblem
+from raft_gym.scene.primitives import Cuboid
+
+__all__ = ["ROUND", "problem_keys", "check_disjoint"]
+
+ROUND = 6  # decimals: µm / µrad
+
+
+def _digest(*arrays) -> str:
+    parts = [np.round(np.asarray(a, dtype=np.float64), ROUND) + 0.0 for a in arrays]  # + 0.0: no -0.0
+    return hashlib.sha256(b"".join(p.tobytes() for p in parts)).hexdigest()
+
+
+def problem_keys(problem: PlanningProblem) -> dict[str, tuple]:
+    """The keys a leak is detected by (module docstring): ``seed``, ``scene``, ``start_goal``."""
+    obstacles = [np.r_[float(isinstance(o, Cuboid)), o.center,
+                       o.dims if isinstance(o, Cuboid) else [o.radius, o.height, 0.0], o.quat] for o in problem.obstacles]
+    return {"seed": (problem.scene_type, problem.seed),
+            "scene": (problem.scene_type, _digest(np.reshape(obstacles, (-1, 11)))),
+            "start_goal": (_digest(problem.q_start, problem.goal_pose[:3]),)}
+
+
+def _shard_paths(shards) -> list[Path]:
+    if isinstance(shards, (str, os.PathLike)):
+        shards = [shards]
+    out = []
+    for p in map(Path, shards):
+        out += sorted(p.glob("shard_*.npz")) if p.is_dir() else [p]
+    if not out:
+        raise ValueError(f"no compact shards in {[str(p) for p in shards]}")
+    return out
+
+
+def check_disjoint(shards, splits: Sequence[str] | None = None, root: str | os.PathLike | None = None) -> dict:
+    """ValueError, one line naming the shard row, the split problem and the shared key, if any row of
+    ``shards`` (compact shard files or directories of them) leaks a problem of ``splits`` (names in ``root``;
+    default every available split); else {"rows": checked rows, "split_problems": their problems, "splits"}."""
+    names = available_splits(root) if splits is None else list(splits)
+    seen: dict[str, dict] = {"seed": {}, "scene": {}, "start_goal": {}}
+    split_problems = 0
+    for name in names:
+        problems = load_split(name, root)
+        split_problems += len(problems)
+        for j, problem in enumerate(problems):
+            for kind, key in problem_keys(problem).items():
+                seen[kind].setdefault(key, (name, j))
+    rows = 0
+    for path in _shard_paths(shards):
+        shard = CompactShard(path)
+        for i in range(len(shard)):
+            for kind, key in problem_keys(shard.problem(i)).items():
+                if key in seen[kind]:
+                    name, j = seen[kind][key]
+                    raise ValueError(f"{path}: row {i} shares its {kind.replace('_', '/')} with problem {j} of split "
+                                     f"{name!r}: training data leaks a test problem")
+        rows += len(shard)
+    return {"rows": rows, "split_problems": split_problems, "splits": names}

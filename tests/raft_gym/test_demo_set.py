@@ -1,0 +1,165 @@
+"""Compact shards (exact round trip, fixed bytes, the scene columns, corrupt members, bytes per demo), a demo set's
+manifest (regenerating a shard from its entry), the rule on loaded paths, and no leakage of the splits."""
+import io
+import json
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+from raft_gym.data.compact import CompactShard, DemoRow, shard_bytes, rows_to_columns, write_compact_shard
+from raft_gym.data.demo_set import regenerate_shard
+from raft_gym.data.generate import GenerateConfig, generate
+from raft_gym.data.leakage import check_disjoint
+from raft_gym.data.shards import SCENE_MIX, TRAINING_SEED_OFFSET, shard_path
+from raft_gym.data.splits import available_splits, load_split
+from raft_gym.scene.primitives import Primitives
+from raft_gym.sim.verifier import BulletVerifier
+
+from demo_data import demo_problem, smooth_path  # tests/ is on the path (its conftest.py lives there)
+
+
+def _rows(scenes, rng, hybrid_every=2) -> list[DemoRow]:
+    rows = []
+    for j, (scene, seed) in enumerate(scenes):
+        p = demo_problem(scene, seed, rng)
+        rows.append(DemoRow(j, j % 3, p, smooth_path(p.q_start, p.q_goal, rng),
+                            smooth_path(p.q_start, p.q_goal, rng) if j % hybrid_every == 0 else None, 0.25 * j))
+    return rows
+
+
+def test_round_trip_is_exact(tmp_path):
+    rng = np.random.default_rng(0)
+    rows = _rows([("tabletop", 1), ("dresser", 2), ("cubby", 3)], rng)
+    rows[1] = DemoRow(1, 0, rows[1].problem, None, rows[1].hybrid_path, 0.0)  # a hybrid-only row
+    write_compact_shard(tmp_path / "s.npz", rows, {"note": "x"})
+    shard = CompactShard(tmp_path / "s.npz")
+    assert len(shard) == 3 and shard.summary == {"note": "x"}
+    for expert, attr in (("global", "global_path"), ("hybrid", "hybrid_path")):
+        written = [(i, getattr(r, attr)) for i, r in enumerate(rows) if getattr(r, attr) is not None]
+        got_rows, got = shard.paths(expert)
+        assert got_rows.tolist() == [i for i, _ in written]
+        assert got.dtype == np.float32 and np.array_equal(got, np.stack([p.astype(np.float32) for _, p in written]))
+    for i, r in enumerate(rows):
+        assert shard.problem(i) == r.problem  # obstacles, start, goal, volumes, q_goal, seed: bit for bit
+    assert shard.columns["attempt"].tolist() == [0, 0, 2] and shard.columns["planning_time"][2] == np.float32(0.5)
+    with np.load(tmp_path / "s.npz", allow_pickle=False) as plain:  # a plain npz too
+        assert np.array_equal(plain["problem_seed"], shard.columns["problem_seed"])
+
+
+def test_the_same_rows_give_the_same_bytes(tmp_path):
+    rows = _rows([("cubby", 5), ("merged_cubby", 6)], np.random.default_rng(1))
+    assert shard_bytes(rows_to_columns(rows), {"a": 1}) == shard_bytes(rows_to_columns(rows), {"a": 1})
+    assert write_compact_shard(tmp_path / "a.npz", rows, {}) == (tmp_path / "a.npz").read_bytes()
+
+
+def test_scene_columns_are_the_primitives_of_each_row(tmp_path):
+    rows = _rows([("tabletop", 7), ("dresser", 8), ("merged_cubby", 9)], np.random.default_rng(2))
+    write_compact_shard(tmp_path / "s.npz", rows, {})
+    shard = CompactShard(tmp_path / "s.npz")
+    cols = shard.scene_columns()
+    for i, r in enumerate(rows):
+        expected = Primitives.from_scene(r.problem.obstacles, dtype=torch.float64)
+        for key in ("cuboid", "cylinder"):
+            mask = cols[f"{key}_mask"][i]
+            assert mask.sum() == expected.__getattribute__(f"{key}_mask").sum()
+            for field in ("centers", "quats"):
+                got = cols[f"{key}_{field}"][i][mask]
+                want = getattr(expected, f"{key}_{field}")[getattr(expected, f"{key}_mask")].numpy()
+                assert np.array_equal(got, want), (key, field)
+    assert not cols["cuboid_mask"][:, -1].all()  # the zero-volume board is masked out
+    picked = shard.scene_columns([2, 0])
+    assert np.array_equal(picked["cylinder_radii"][1], cols["cylinder_radii"][0][:picked["cylinder_radii"].shape[1]])
+
+
+def test_a_corrupt_member_is_one_line(tmp_path):
+    rows = _rows([("cubby", 1)], np.random.default_rng(3))
+    data = shard_bytes(rows_to_columns(rows), {})
+    out = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(data)) as src, zipfile.ZipFile(out, "w") as dst:
+        for name in src.namelist():
+            content = src.read(name)
+            if name == "q_start.npy":
+                buf = io.BytesIO()
+                np.save(buf, np.zeros((1, 7), np.float32))
+                content = buf.getvalue()
+            dst.writestr(name, content)
+    (tmp_path / "bad.npz").write_bytes(out.getvalue())
+    with pytest.raises(ValueError, match=r"bad.npz: member 'q_start' has shape \(1, 7\) dtype float32") as e:
+        CompactShard(tmp_path / "bad.npz")
+    assert "\n" not in str(e.value)
+    (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04junk")
+    with pytest.raises(ValueError, match="junk.npz: not a readable raft_gym.compact_demos shard"):
+        CompactShard(tmp_path / "junk.npz")
+
+
+def test_bytes_per_demo_stay_within_budget(tmp_path):
+    """100 rows in the families' proportions, every row with both experts' paths (the largest rows "both" writes),
+    plus the cylinder, board and volumes demo_problem adds: ≤ 5,000 bytes a demo, file size ÷ rows."""
+    rng = np.random.default_rng(4)
+    families = [f for f, share in SCENE_MIX.items() for _ in range(round(share * 96))] + ["dresser"] * 4
+    path = tmp_path / "s.npz"
+    write_compact_shard(path, _rows([(f, 100 + i) for i, f in enumerate(families)], rng, hybrid_every=1),
+                        {"stats": {"x": 1}})
+    assert path.stat().st_size / len(families) <= 5000, path.stat().st_size / len(families)
+
+
+# ---------------------------------------------------------------------------------------------- a real run
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A tiny generate run: one shard of two tabletop demos, one worker."""
+    out = tmp_path_factory.mktemp("run")
+    generate(GenerateConfig(out=str(out), num_demos=2, shard_size=2, scene="tabletop", time_limit=20.0, seed=11,
+                            progress=False))
+    return out
+
+
+def test_a_shard_regenerates_from_its_manifest_entry(run, tmp_path):
+    again = regenerate_shard(run, 0, tmp_path)
+    assert again == tmp_path / "shard_00000.npz"
+    original, regenerated = CompactShard(shard_path(run, 0)), CompactShard(again)
+    a, b = original.identity(), regenerated.identity()
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+    assert regenerated.summary["settings"] == original.summary["settings"]
+    with pytest.raises(ValueError, match="no shard 5"):
+        regenerate_shard(run, 5, tmp_path)
+
+
+def test_loaded_paths_pass_the_rule_on_the_loaded_problems(run):
+    shard = CompactShard(shard_path(run, 0))
+    rows, paths = shard.paths("global")
+    for row, path in zip(rows, paths):
+        problem = shard.problem(row)
+        with BulletVerifier(problem.obstacles) as verifier:
+            q = path.astype(np.float64)
+            result = verifier.evaluate(q, problem.goal_pose, problem.target_volume, problem.negative_volumes)
+            assert result["success"] and verifier.dense_valid(q, resolution=0.005), row
+
+
+def test_no_split_problem_is_in_the_training_shards(run, tmp_path):
+    report = check_disjoint(run)
+    assert report["rows"] == 2 and report["splits"] == available_splits() and report["split_problems"] > 0
+    # by construction: training problem seeds lie in [2**62, 2**63), every bundled split's below 2**62
+    assert (CompactShard(shard_path(run, 0)).columns["problem_seed"] >= TRAINING_SEED_OFFSET).all()
+    assert all(p.seed < TRAINING_SEED_OFFSET for name in available_splits() for p in load_split(name))
+
+
+def test_a_leaked_scene_or_start_goal_is_named(tmp_path):
+    rng = np.random.default_rng(5)
+    test_problem = load_split("mini")[3]
+    path = rng.uniform(-1, 1, (50, 7))
+    write_compact_shard(tmp_path / "shard_00000.npz", [DemoRow(0, 0, test_problem, path, None, 0.0)], {})
+    with pytest.raises(ValueError, match=r"shard_00000.npz: row 0 shares its seed with problem 3 of split 'mini'"):
+        check_disjoint(tmp_path, ["mini"])
+    other = demo_problem(test_problem.scene_type, 1, rng)
+    for field, kind in (("obstacles", "scene"), ("q_start", "start/goal")):
+        d = other.to_dict()
+        d[field] = test_problem.to_dict()[field]
+        if field == "q_start":
+            d["goal_pose"] = test_problem.to_dict()["goal_pose"]
+        leaked = type(test_problem).from_dict(d)
+        write_compact_shard(tmp_path / "shard_00000.npz", [DemoRow(0, 0, leaked, path, None, 0.0)], {})
+        with pytest.raises(ValueError, match=f"shares its {kind} with problem 3 of split 'mini'"):
+            check_disjoint(tmp_path / "shard_00000.npz", ["mini"])
+    assert json.loads(json.dumps(check_disjoint(tmp_path, [])))["rows"] == 1
