@@ -21,7 +21,7 @@ cubby 1/6, dresser 1/3; problem types task-oriented 1/2, neutral start 1/4, neut
 planned both ways upstream, so start / goal are equally frequent).
 
 Files in ``out``. Shard k is written once its slots are done, as the compact shard ``shard_{k:05d}.npz``
-(:mod:`raft_gym.data.compact`: seeds, problem geometry and float32 paths, ≈ 2–4 kB a demo; written to a
+(:mod:`raft_gym.data.compact`: seeds, problem geometry and float32 paths, ≈ 2.1 kB a demo; written to a
 temporary file then renamed, so a killed worker leaves no partial file), its settings and per-family attempt
 statistics in its ``meta.json``. Run again with the same settings (``workers`` / ``backend`` may differ), a run
 skips every shard that opens and carries the same settings, removes the temporaries killed workers left and
