@@ -1,22 +1,29 @@
-"""CPU cost per verified demo of the global expert and of ``raft-gym generate``: this checkout vs a baseline commit,
-in one run (issue 16, item 1).
+"""CPU cost per verified demo of the global expert and of ``raft-gym generate``'s work: this checkout vs
+baseline commits, in one run (issue 16, item 1).
 
-    .venv/bin/python benchmarks/bench_expert_cost.py [--baseline 9dc587e] [--per-family 6] [--num-demos 10]
-                                                     [--seed 7] [--time-limit 3] [--profile-top 25] [--json out.json]
+    .venv/bin/python benchmarks/bench_expert_cost.py [--baselines c9a7d4e a3f48b4] [--current REV] [--per-family 6]
+                                                     [--slots 10] [--seed 7] [--time-limit 3] [--repeats 1]
+                                                     [--profile-top 25] [--json out.json]
 
-The baseline is checked out in a temporary ``git worktree``; every measurement runs in its own subprocess with
-``PYTHONPATH`` set to one of the two trees (so the code versions never mix), one torch / OpenMP thread, CPU
-seconds = ``time.process_time()`` of that process around the measured calls (imports and problem loading
-excluded, and one warm-up problem planned first). Default baseline: 9dc587e, the commit this work started
-from; ``--baseline c9a7d4e`` works too; ``--current REV`` measures a commit instead of the working tree.
+Every tree (each baseline in a temporary ``git worktree``, the current one the working tree or ``--current``)
+is measured in its own subprocesses with ``PYTHONPATH`` set to it (code versions never mix), one torch /
+OpenMP thread, CPU seconds = ``time.process_time()`` around the measured calls (imports, problem loading and
+one warm-up problem excluded). With ``--repeats`` R the trees take turns R times (the load of a shared machine
+falls on all of them alike) and the CPU and demos are summed.
 
-(a) expert: ``--per-family`` problems per scene family that the *baseline's* ``GlobalExpert(time_limit)`` solves
-    (sampled by the baseline's sampler from seeds 0, 1, … over the three problem types, at most 4 per family
-    and type), stored as plain data (obstacles, q_start, q_goal) and planned on both sides as the same
-    ``(obstacles, q_start, q_goal)`` queries with ``seed=i``; CPU s per verified demo = CPU / demos.
-(b) generate: ``GenerateConfig(num_demos, workers=1, time_limit, seed)`` (mixed families, unsolvable and
-    rejected problems included), CPU s per demo = CPU of ``generate`` / demos written.
-Then a cProfile pass of each (expert set and generate with ``--profile-demos``) per side: top cumulative entries.
+(a) expert: ``--per-family`` problems per scene family that the ``--select`` tree's ``GlobalExpert(time_limit)``
+    solves (its sampler, seeds 0, 1, … over the three problem types, at most 4 per family and type), stored as
+    plain data (obstacles, q_start, q_goal) and planned by every tree as the same queries with ``seed=i``;
+    CPU s per verified demo = CPU / demos; the trajectories are compared bit for bit (sha256) with every
+    baseline's.
+(b) generate: ``--slots`` slots of ``generate``'s work on the mixed stream, replayed identically in every tree:
+    slot j draws (scene type, problem type) from ``default_rng([seed, j])`` with generate's mix, then up to 10
+    problem seeds; an attempt is the tree's ``sample_problem(scene type, problem type, seed)`` and
+    ``GlobalExpert(time_limit=…).plan(problem, seed=seed)`` (what a shard does per attempt, without the file
+    writing), the first verified plan fills the slot; unsolvable and rejected problems count. CPU s per demo
+    = CPU / demos. ``--extra-time-limits`` adds the current tree's (b) at other OMPL limits (generate's own
+    ``--time-limit``: it changes which problems are solved).
+Then a cProfile pass (process-time clock) of (a) and (b) per tree: top cumulative entries.
 """
 from __future__ import annotations
 
@@ -30,9 +37,13 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_BASELINE = "9dc587e"  # the commit this speed-up started from
+#: c9a7d4e: before MπNets' exact validity rule (issue 14); a3f48b4: the commit before the compiled screens
+DEFAULT_BASELINES = ("c9a7d4e", "a3f48b4")
 FAMILIES = ("tabletop", "cubby", "merged_cubby", "dresser")
 PROBLEM_TYPES = ("task_oriented", "neutral_start", "neutral_goal")
+SCENE_MIX = {"tabletop": 1 / 3, "cubby": 1 / 6, "merged_cubby": 1 / 6, "dresser": 1 / 3}  # generate's mix
+PROBLEM_MIX = {"task_oriented": 1 / 2, "neutral_start": 1 / 4, "neutral_goal": 1 / 4}
+MAX_ATTEMPTS = 10  # generate's default
 
 
 # ------------------------------------------------------------------------------------------ in a worker process
@@ -75,7 +86,7 @@ def _warm_up(time_limit: float) -> None:
 
 
 def _select(args) -> dict:
-    """Problems of each family that this tree's expert solves (the baseline side runs it)."""
+    """Problems of each family that this tree's expert solves (the ``--select`` tree runs it)."""
     from raft_gym.experts import GlobalExpert
     from raft_gym.problems import sample_problem
 
@@ -99,53 +110,73 @@ def _select(args) -> dict:
     return {"problems": chosen}
 
 
-def _expert(args) -> dict:
+def _measured(args, work):
+    """(work's value, CPU s of it, profile lines or None)."""
     import cProfile
     import time
+
+    profiler = cProfile.Profile(time.process_time) if args.profile else None
+    t = time.process_time()
+    if profiler:
+        profiler.enable()
+    value = work()
+    if profiler:
+        profiler.disable()
+    cpu = time.process_time() - t
+    return value, cpu, _profile_summary(profiler, args.profile_top) if profiler else None
+
+
+def _expert(args) -> dict:
+    import hashlib
 
     from raft_gym.experts import GlobalExpert
 
     problems = json.loads(Path(args.problems).read_text())["problems"]
     queries = [_query(p) for p in problems]
     _warm_up(args.time_limit)
-    profiler = cProfile.Profile() if args.profile else None
     with GlobalExpert(time_limit=args.time_limit) as expert:
-        t = time.process_time()
-        if profiler:
-            profiler.enable()
-        solved = [expert.plan(q, seed=i) is not None for i, q in enumerate(queries)]
-        if profiler:
-            profiler.disable()
-        cpu = time.process_time() - t
-    by_family = {f: sum(s for s, p in zip(solved, problems) if p["family"] == f) for f in FAMILIES}
-    return {"problems": len(problems), "demos": sum(solved), "cpu_s": cpu, "demos_by_family": by_family,
-            "profile": _profile_summary(profiler, args.profile_top) if profiler else None}
+        results, cpu, profile = _measured(args, lambda: [expert.plan(q, seed=i) for i, q in enumerate(queries)])
+    digests = [None if r is None else hashlib.sha256(r.trajectory.tobytes()).hexdigest()[:16] for r in results]
+    by_family = {f: sum(d is not None for d, p in zip(digests, problems) if p["family"] == f) for f in FAMILIES}
+    return {"problems": len(problems), "demos": sum(d is not None for d in digests), "cpu_s": cpu,
+            "demos_by_family": by_family, "digests": digests, "profile": profile}
 
 
-def _generate(args) -> dict:
-    import cProfile
-    import time
+def _stream(args) -> dict:
+    import numpy as np
 
-    from raft_gym.data.generate import GenerateConfig, generate
+    from raft_gym.experts import GlobalExpert
+    from raft_gym.problems import sample_problem
+
+    def draw(rng, mix):
+        return list(mix)[int(rng.choice(len(mix), p=list(mix.values())))]
+
+    def run(expert):  # generate's / the split builder's attempt loop, spelled out: old trees must run it too
+        demos, attempts, failures = 0, 0, {}
+        for j in range(args.slots):
+            rng = np.random.default_rng([args.seed, j])
+            scene, kind = draw(rng, SCENE_MIX), draw(rng, PROBLEM_MIX)
+            for _ in range(MAX_ATTEMPTS):
+                seed = int(rng.integers(2**62))
+                attempts += 1
+                try:
+                    problem = sample_problem(scene, kind, seed)
+                except RuntimeError:
+                    failures["sampling"] = failures.get("sampling", 0) + 1
+                    continue
+                if expert.plan(problem, seed=seed) is not None:
+                    demos += 1
+                    break
+                last = getattr(expert, "last_result", None)
+                reason = f"{scene}: {(getattr(last, 'reason', None) or 'failed').split(' (')[0]}"
+                failures[reason] = failures.get(reason, 0) + 1
+        return demos, attempts, failures
 
     _warm_up(args.time_limit)
-    out = tempfile.mkdtemp(prefix="bench_expert_cost_")
-    try:
-        cfg = GenerateConfig(out=out, num_demos=args.num_demos, workers=1, time_limit=args.time_limit,
-                             seed=args.seed, progress=False)
-        profiler = cProfile.Profile() if args.profile else None
-        t = time.process_time()
-        if profiler:
-            profiler.enable()
-        manifest = generate(cfg)
-        if profiler:
-            profiler.disable()
-        cpu = time.process_time() - t
-    finally:
-        shutil.rmtree(out, ignore_errors=True)
-    counts = manifest["counts"]
-    return {"demos": counts["demos"], "attempts": counts["attempts"], "empty_slots": counts["empty_slots"],
-            "cpu_s": cpu, "profile": _profile_summary(profiler, args.profile_top) if profiler else None}
+    with GlobalExpert(time_limit=args.time_limit) as expert:
+        (demos, attempts, failures), cpu, profile = _measured(args, lambda: run(expert))
+    return {"demos": demos, "slots": args.slots, "attempts": attempts, "failures": failures, "cpu_s": cpu,
+            "profile": profile}
 
 
 def _worker(argv: list[str]) -> None:
@@ -153,16 +184,16 @@ def _worker(argv: list[str]) -> None:
 
     torch.set_num_threads(1)
     p = argparse.ArgumentParser()
-    p.add_argument("job", choices=("select", "expert", "generate"))
+    p.add_argument("job", choices=("select", "expert", "stream"))
     p.add_argument("--problems")
     p.add_argument("--per-family", type=int, default=6)
-    p.add_argument("--num-demos", type=int, default=10)
+    p.add_argument("--slots", type=int, default=10)
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--time-limit", type=float, default=3.0)
     p.add_argument("--profile", action="store_true")
     p.add_argument("--profile-top", type=int, default=25)
     args = p.parse_args(argv)
-    result = {"select": _select, "expert": _expert, "generate": _generate}[args.job](args)
+    result = {"select": _select, "expert": _expert, "stream": _stream}[args.job](args)
     print("RESULT " + json.dumps(result))
 
 
@@ -182,6 +213,22 @@ def _commit(tree: Path, rev: str = "HEAD") -> str:
                           check=True).stdout.strip()
 
 
+def _add(total: dict | None, part: dict) -> dict:
+    """Sum of repeated measurements (CPU, demos, attempts, failures; the first's digests and profile)."""
+    if total is None:
+        return part
+    out = dict(total)
+    for key in ("cpu_s", "demos", "attempts"):
+        if key in part:
+            out[key] = total[key] + part[key]
+    if "failures" in part:
+        out["failures"] = {k: total["failures"].get(k, 0) + part["failures"].get(k, 0)
+                           for k in {*total["failures"], *part["failures"]}}
+    if "digests" in part:
+        out["same_digests_each_run"] = total.get("same_digests_each_run", True) and part["digests"] == total["digests"]
+    return out
+
+
 def main(argv=None) -> dict:
     if argv is None and sys.argv[1:2] == ["--worker"]:
         _worker(sys.argv[2:])
@@ -189,53 +236,64 @@ def main(argv=None) -> dict:
     from raft_gym.validate import check_int, check_positive
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--baseline", default=DEFAULT_BASELINE, help="baseline commit (default: %(default)s)")
-    p.add_argument("--current", help="measure this commit (in a second worktree) instead of the working tree")
+    p.add_argument("--baselines", nargs="+", default=list(DEFAULT_BASELINES), help="baseline commits "
+                   "(default: %(default)s)")
+    p.add_argument("--current", help="measure this commit (in a worktree) instead of the working tree")
+    p.add_argument("--select", help="the tree whose expert picks the (a) problems (default: the last baseline)")
     p.add_argument("--per-family", type=int, default=6, help="solved problems per family in the expert set")
-    p.add_argument("--num-demos", type=int, default=10, help="demos of the generate run")
-    p.add_argument("--profile-demos", type=int, default=4, help="demos of the profiled generate run (0: none)")
-    p.add_argument("--seed", type=int, default=7, help="generate seed")
+    p.add_argument("--slots", type=int, default=10, help="slots of the (b) stream")
+    p.add_argument("--seed", type=int, default=7, help="(b) stream seed")
     p.add_argument("--time-limit", type=float, default=3.0, help="OMPL time limit (s) of both measurements")
-    p.add_argument("--profile-top", type=int, default=25, help="cumulative cProfile entries shown per run")
+    p.add_argument("--extra-time-limits", type=float, nargs="*", default=[], help="more (b) limits, current tree")
+    p.add_argument("--repeats", type=int, default=1, help="turns of every tree (sums are reported)")
+    p.add_argument("--profile-top", type=int, default=25, help="cumulative cProfile entries shown per run (0: none)")
     p.add_argument("--json", help="write the results here")
     args = p.parse_args(argv)
-    for name in ("per_family", "num_demos", "profile_top"):
+    for name in ("per_family", "slots", "repeats"):
         check_int(name, getattr(args, name), 1)
-    check_int("profile_demos", args.profile_demos, 0)
-    check_positive("time_limit", args.time_limit)
-    common = ["--time-limit", str(args.time_limit), "--profile-top", str(args.profile_top)]
+    check_int("profile_top", args.profile_top, 0)
+    for limit in (args.time_limit, *args.extra_time_limits):
+        check_positive("time_limit", limit)
+    common = ["--time-limit", str(args.time_limit), "--profile-top", str(max(args.profile_top, 1))]
     tmp = Path(tempfile.mkdtemp(prefix="bench_expert_cost_"))
-    base_tree = tmp / "baseline"
-    subprocess.run(["git", "worktree", "add", "--detach", str(base_tree), args.baseline], cwd=REPO, check=True,
-                   capture_output=True)
-    trees = {"baseline": base_tree, "current": REPO}
-    if args.current:
-        trees["current"] = tmp / "current"
-        subprocess.run(["git", "worktree", "add", "--detach", str(trees["current"]), args.current], cwd=REPO,
-                       check=True, capture_output=True)
+    trees = {}
+    for rev in [*args.baselines, *([args.current] if args.current else [])]:
+        trees[rev] = tmp / rev
+        subprocess.run(["git", "worktree", "add", "--detach", str(trees[rev]), rev], cwd=REPO, check=True,
+                       capture_output=True)
+    current = args.current or "current"
+    if not args.current:
+        trees["current"] = REPO
     dirty = not args.current and subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "raft_gym"],
                                                  cwd=REPO).returncode
-    report = {"commits": {"baseline": _commit(base_tree), "current": _commit(trees["current"]) + (
-        "+dirty" if dirty else "")}, "args": vars(args)}
+    names = {rev: _commit(tree) + ("+dirty" if rev == "current" and dirty else "") for rev, tree in trees.items()}
+    report = {"commits": names, "current": current, "args": vars(args), "sides": {}}
     try:
         problems = tmp / "problems.json"
-        selected = _run(base_tree, ["select", "--per-family", str(args.per_family), *common])
+        selected = _run(trees[args.select or args.baselines[-1]], ["select", "--per-family", str(args.per_family),
+                                                                   *common])
         problems.write_text(json.dumps(selected))
         report["expert_set"] = [{k: p[k] for k in ("family", "problem_type", "seed")} for p in selected["problems"]]
-        for side, tree in trees.items():
-            report[side] = {
-                "expert": _run(tree, ["expert", "--problems", str(problems), *common]),
-                "generate": _run(tree, ["generate", "--num-demos", str(args.num_demos), "--seed", str(args.seed),
-                                        *common]),
-                "expert_profile": _run(tree, ["expert", "--problems", str(problems), "--profile", *common])["profile"],
-            }
-            if args.profile_demos:
-                report[side]["generate_profile"] = _run(tree, ["generate", "--num-demos", str(args.profile_demos),
-                                                               "--seed", str(args.seed), "--profile", *common]
-                                                        )["profile"]
+        sides = report["sides"]
+        stream = ["stream", "--slots", str(args.slots), "--seed", str(args.seed)]
+        for _ in range(args.repeats):
+            for rev, tree in trees.items():
+                side = sides.setdefault(rev, {})
+                side["expert"] = _add(side.get("expert"), _run(tree, ["expert", "--problems", str(problems), *common]))
+                side["stream"] = _add(side.get("stream"), _run(tree, [*stream, *common]))
+            for limit in args.extra_time_limits:
+                key = f"stream at {limit:g} s"
+                sides[current][key] = _add(sides[current].get(key), _run(trees[current], [
+                    *stream, "--time-limit", str(limit), "--profile-top", "1"]))
+        if args.profile_top:
+            for rev, tree in trees.items():
+                sides[rev]["expert_profile"] = _run(tree, ["expert", "--problems", str(problems), "--profile",
+                                                           *common])["profile"]
+                sides[rev]["stream_profile"] = _run(tree, [*stream, "--profile", *common])["profile"]
     finally:
-        for tree in {base_tree, trees["current"]} - {REPO}:
-            subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=REPO, capture_output=True)
+        for tree in trees.values():
+            if tree != REPO:
+                subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=REPO, capture_output=True)
         shutil.rmtree(tmp, ignore_errors=True)
     _print(report)
     if args.json:
@@ -246,21 +304,33 @@ def main(argv=None) -> dict:
 
 
 def _print(report: dict) -> None:
-    b, c = report["baseline"], report["current"]
-    print(f"baseline {report['commits']['baseline']}  current {report['commits']['current']}  "
-          f"(CPU s per verified demo, one thread)")
-    print(f"{'measurement':<34}{'baseline':>22}{'current':>22}{'ratio':>8}")
-    for name in ("expert", "generate"):
-        per = [s[name]["cpu_s"] / max(s[name]["demos"], 1) for s in (b, c)]
-        cells = [f"{s[name]['demos']} demos {s[name]['cpu_s']:.1f} s {p:.3f}" for s, p in zip((b, c), per)]
-        label = (f"(a) expert, {b['expert']['problems']} solved problems" if name == "expert" else
-                 f"(b) generate, {report['args']['num_demos']} demos seed {report['args']['seed']}")
-        print(f"{label:<34}{cells[0]:>22}{cells[1]:>22}{per[0] / per[1]:>7.2f}x")
-    for side in ("baseline", "current"):
-        for key in ("expert_profile", "generate_profile"):
-            if report[side].get(key):
-                print(f"\n--- {side} {key} (cumulative)")
-                print("\n".join(report[side][key]))
+    sides, current, names = report["sides"], report["current"], report["commits"]
+    print(f"CPU s per verified demo, one thread, {report['args']['repeats']} turn(s) per tree; current = "
+          f"{names[current]}")
+    print(f"{'tree':<16}{'measurement':<22}{'demos':>12}{'attempts':>10}{'CPU s':>9}{'s/demo':>8}"
+          f"{'current is':>12}{'same paths':>12}")
+    for rev, side in sides.items():
+        for key in [k for k in side if k == "expert" or k.startswith("stream") and not k.endswith("profile")]:
+            m = side[key]
+            base = sides[current].get(key) or {}
+            per = m["cpu_s"] / max(m["demos"], 1)
+            ratio = per / (base["cpu_s"] / max(base["demos"], 1)) if base else float("nan")
+            demos = f"{m['demos']}/{m['problems'] if key == 'expert' else m['slots']}"
+            same = ""
+            if key == "expert" and rev != current:
+                same = f"{sum(a == b and a is not None for a, b in zip(m['digests'], base['digests']))}/" \
+                       f"{sum(b is not None for b in base['digests'])}"
+            print(f"{names[rev]:<16}{('(a) expert' if key == 'expert' else '(b) ' + key):<22}{demos:>12}"
+                  f"{m.get('attempts', ''):>10}{m['cpu_s']:>9.1f}{per:>8.3f}"
+                  f"{'' if rev == current else f'{ratio:.2f}x cheaper':>12}{same:>12}")
+    for rev, side in sides.items():
+        if "failures" in side["stream"]:
+            print(f"{names[rev]} (b) failures: {side['stream']['failures']}")
+    for rev, side in sides.items():
+        for key in ("expert_profile", "stream_profile"):
+            if side.get(key):
+                print(f"\n--- {names[rev]} {key} (cumulative, process time)")
+                print("\n".join(side[key]))
 
 
 if __name__ == "__main__":

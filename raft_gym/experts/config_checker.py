@@ -11,6 +11,7 @@ import time
 import numpy as np
 import torch
 
+from raft_gym.geometry import sphere_kernel
 from raft_gym.geometry.sdf import PreparedScene, prepare_scene, scene_sdf
 from raft_gym.robot import LINK_NAMES
 from raft_gym.robot.spheres import SphereModel, load_collision_spheres, load_self_collision_spheres
@@ -93,6 +94,18 @@ class SceneAndSelfSpheres:
         band = offset.clone()
         band[i[rigid], j[rigid]] = -torch.inf
         self.band_offset = as_t(band)  # the same without the RIGID_SELF_PAIR pairs
+        own = np.asarray(self_idx, dtype=np.int64)
+        self.fast = sphere_kernel.SphereScreen(self.model, scene_idx, (own[i.numpy()], own[j.numpy()],
+                                                                      offset[i, j].numpy(), ~rigid.numpy()))
+
+    def screen(self, q: np.ndarray, planes: "sphere_kernel.ScenePlanes", cap: float, self_cap: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`clearance_self_and_band` by the compiled float64 screen (:mod:`raft_gym.geometry.sphere_kernel`)
+        at configurations q (N, 7) float64 against the scene ``planes`` (float64 arrays of the same scene):
+        the torch values to float32 rounding where they are below ``cap`` (clearance) / ``self_cap`` (self
+        distances), values ≥ the cap elsewhere."""
+        c = self.fast.centers(q)
+        return (self.fast.clearance(c, planes, cap), *self.fast.gaps(c, self_cap))
 
     def clearance_and_self(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(scene clearance (N,), self distance (N,)) at configurations q (N, 7)."""
@@ -130,7 +143,11 @@ class ConfigChecker:
     rad steps: ≤ 0.6 mm), and pybullet decides a sample with no margin at all, so around every sample with
     scene clearance below ``margin`` (m), self distance below ``self_margin`` or in a pybullet band, the motion
     is re-sampled at ``band_resolution`` and those samples are decided as single configurations (pybullet in
-    chunks of 16 with an early exit). ``stats()`` counts calls, configurations and time per part.
+    chunks of 16 with an early exit). The sphere values come from a compiled float64 screen
+    (:mod:`raft_gym.geometry.sphere_kernel`, microseconds a call), the float32 torch pass deciding only the
+    configurations with a value within ``SCREEN_EPS`` of a threshold — the same verdicts as the torch pass
+    alone. ``stats()`` counts calls, configurations (``torch_configs``: those the torch pass decided) and time
+    per part.
     """
 
     def __init__(self, obstacles, verifier: BulletVerifier | None = None, device: str | torch.device = "cpu",
@@ -146,28 +163,37 @@ class ConfigChecker:
         self.spheres = SceneAndSelfSpheres(prepare_scene(prims.to(self.device, dtype), dtype, self.device), dtype,
                                    self.device)
         self.spheres.clearance_self_and_band(torch.zeros(1, 7, dtype=dtype, device=self.device))  # normal constants
+        self.planes = sphere_kernel.scene_planes(prepare_scene(prims.to("cpu", torch.float64), torch.float64))
         self.verifier = verifier
         self.resolution, self.band_resolution = float(resolution), float(band_resolution)
         self.margin, self.scene_band, self.self_margin, self.self_band = margin, scene_band, self_margin, self_band
-        self._counts = dict(calls=0, configs=0, bullet_configs=0)
+        self._counts = dict(calls=0, configs=0, torch_configs=0, bullet_configs=0)
         self._times = dict(spheres=0.0, bullet=0.0)
 
     def _spheres(self, q: np.ndarray, margin: float, early_exit: bool) -> tuple[np.ndarray, np.ndarray]:
         """(collision (N,), unsure (N,)) by the spheres; unsure = scene clearance < ``margin`` or self distance
-        < self_margin, and not a collision."""
+        < self_margin, and not a collision. The compiled screen decides every comparison that is farther than
+        :data:`raft_gym.geometry.sphere_kernel.SCREEN_EPS` from its threshold, the torch pass the others (so
+        the verdicts are the torch pass's)."""
         t = time.perf_counter()
         self._counts["configs"] += len(q)
-        with torch.inference_mode():  # ≈ 25 % less per-call overhead (the model's constants exist already)
-            qt = torch.from_numpy(q).to(self.device, self.dtype)
-            clear, gap, band = self.spheres.clearance_self_and_band(qt)
-            hit = (clear < -self.scene_band) | (gap < -self.self_band)
-            if early_exit and bool(hit.any()):
-                out = np.ones(len(q), bool), np.zeros(len(q), bool)
-            else:
-                unsure = ~hit & ((clear < margin) | (band < self.self_margin) | (gap < 0))
-                out = hit.cpu().numpy(), unsure.cpu().numpy()
+        hit, unsure, close = self.spheres.fast.checker_verdicts(q, self.planes, margin, self.scene_band,
+                                                                self.self_margin, self.self_band, early_exit)
+        if close.any():
+            self._counts["torch_configs"] += int(close.sum())
+            with torch.inference_mode():  # ≈ 25 % less per-call overhead (the model's constants exist already)
+                qt = torch.from_numpy(q[close]).to(self.device, self.dtype)
+                exact = self._verdicts(*self.spheres.clearance_self_and_band(qt), margin)
+            hit[close], unsure[close] = (x.cpu().numpy() for x in exact)
+        if early_exit and hit.any():
+            hit, unsure = np.ones(len(q), bool), np.zeros(len(q), bool)
         self._times["spheres"] += time.perf_counter() - t
-        return out
+        return hit, unsure
+
+    def _verdicts(self, clear, gap, band, margin: float):
+        """(collision, unsure) from the sphere values (torch or numpy, elementwise)."""
+        hit = (clear < -self.scene_band) | (gap < -self.self_band)
+        return hit, ~hit & ((clear < margin) | (band < self.self_margin) | (gap < 0))
 
     def _bullet(self, q: np.ndarray, early_exit: bool) -> np.ndarray:
         """(N,) bool: configurations q (N, 7) that violate MπNets' generator rule (the verifier's)."""

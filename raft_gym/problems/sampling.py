@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from raft_gym.geometry import sphere_kernel
 from raft_gym.geometry.sdf import prepare_scene, scene_sdf
 from raft_gym.problems.poses import POSES_PER_CANDIDATE, drawer_poses, pocket_poses, tabletop_poses
 from raft_gym.problems.problem import PROBLEM_TYPES, TARGET_CUBE, PlanningProblem, matrix_to_quat
@@ -131,6 +132,12 @@ def _hull_points() -> SphereModel:
     return SphereModel(clouds)
 
 
+@lru_cache(maxsize=1)
+def _hull_screen() -> sphere_kernel.SphereScreen:
+    """:func:`_hull_points` as a compiled screen (the points' SDF; their radii are not subtracted)."""
+    return sphere_kernel.SphereScreen(_hull_points(), np.arange(_hull_points().num_spheres), subtract_radii=False)
+
+
 class SceneChecker:
     """Collision tests of one obstacle set: the gripper-point screen, the hull-point screen and the generator
     rule."""
@@ -139,7 +146,8 @@ class SceneChecker:
         self.verifier = _verifier()
         self.verifier.set_scene(obstacles)
         self.prims = Primitives.from_scene(obstacles, dtype=torch.float64)
-        self.prepared = prepare_scene(self.prims, torch.float32)
+        self.prepared, self.prepared64 = prepare_scene(self.prims, torch.float32), prepare_scene(self.prims)
+        self.planes = sphere_kernel.scene_planes(self.prepared64)
 
     def surely_in_collision(self, q: np.ndarray) -> np.ndarray:
         """(N,) True where a point inside a low-detail hull (:func:`_hull_points`) of the arm at q (N, 7) is more
@@ -148,14 +156,25 @@ class SceneChecker:
         test_sampling_lazy.py). The fixed base is left out (bullet never reports it against the scene)."""
         if len(q) == 0:
             return np.zeros(0, bool)
-        with torch.inference_mode():  # the hull model is only ever used here
-            depth = scene_sdf(_hull_points().centers(torch.as_tensor(q, dtype=torch.float32)), self.prepared)
-            return (depth < -HULL_DEPTH).any(-1).numpy()
+        screen = _hull_screen()
+        depth = screen.clearance(screen.centers(q), self.planes, 0.01 - HULL_DEPTH)
+        out, close = depth < -HULL_DEPTH, sphere_kernel.near(depth, (-HULL_DEPTH,))
+        if close.any():  # the compiled screen leaves these to the float32 torch pass
+            with torch.inference_mode():  # the hull model is only ever used here
+                exact = scene_sdf(_hull_points().centers(torch.as_tensor(q[close], dtype=torch.float32)),
+                                  self.prepared)
+                out[close] = (exact < -HULL_DEPTH).any(-1).numpy()
+        return out
 
     def gripper_clear(self, poses: np.ndarray) -> np.ndarray:
         """(N,) False where a hand / finger surface point of the gripper at the pose is inside an obstacle."""
-        points = _gripper_points().gripper_points(torch.as_tensor(poses), num_points=None)
-        return (scene_sdf(points, self.prims) >= 0).all(-1).numpy()
+        local = _gripper_points().gripper_points_rg.double().cpu().numpy()
+        depth = sphere_kernel.posed_min_sdf(poses, local, self.planes, 0.01)
+        out, close = depth >= 0, sphere_kernel.near(depth, (0.0,))
+        if close.any():  # the compiled screen leaves these to the torch pass
+            points = _gripper_points().gripper_points(torch.as_tensor(poses[close]), num_points=None)
+            out[close] = (scene_sdf(points, self.prepared64) >= 0).all(-1).numpy()
+        return out
 
     def in_collision(self, q: torch.Tensor, screened: bool = False) -> torch.Tensor:
         """(N,) True where q violates MπNets' generator rule, for IK's ``collision_fn``: the verifier decides every

@@ -116,6 +116,18 @@ class SphereModel:
             out = torch.cat([t["base_centers"].expand(qf.shape[0], -1, 3), out], 1)
         return out.reshape(*lead, out.shape[-2], 3)
 
+    def chain_arrays(self) -> dict:
+        """The fused chain of :meth:`centers` as float64 numpy arrays (for the compiled passes of
+        :mod:`raft_gym.geometry.sphere_kernel`): joint constants ``a0``, ``a1``, ``a2`` (7, 3, 3), ``at`` (7, 3),
+        ``parents`` (7,); per sphere, in this model's order, its centre ``points`` (S, 3) in its joint frame and
+        ``frames`` (S,) (−1: the fixed base)."""
+        t = self._tensors(torch.float64, torch.device("cpu"))
+        frames = [-1] * len(t["base_centers"]) + [f for f, x in enumerate(t["frame_local"]) for _ in range(len(x))]
+        return {**{k: t[k].numpy().copy() for k in ("a0", "a1", "a2", "at")},
+                "parents": np.array(t["parents"], dtype=np.int64),
+                "points": torch.cat([t["base_centers"], *t["frame_local"]]).numpy().copy(),
+                "frames": np.array(frames, dtype=np.int64)}
+
     def self_distance(self, q: torch.Tensor, chunk_size: int = 2048) -> torch.Tensor:
         """(...,) min over non-adjacent sphere pairs of ‖c_i − c_j‖ − r_i − r_j (< 0 ⇔ self collision).
 

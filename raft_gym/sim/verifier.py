@@ -25,9 +25,12 @@ low-detail bullet contact at all (scene or filtered self), and no sphere self co
 :meth:`BulletVerifier.generator_valid` is that rule AND the evaluator's (so nothing generated is invalid
 under the rule it is judged by); :attr:`TrajectoryCheck.generator_violation` is its trajectory form.
 
-Cheap checks come first with early exit: limits (vectorised), the spheres (one batched torch pass), the
-low-detail model, and the high-detail model only where it can change the answer (it is needed for self
-contacts unless the spheres already flag one, and for the scene only where the low-detail model penetrates).
+Cheap checks come first with early exit: limits (vectorised), the spheres (a compiled float64 pass,
+:func:`raft_gym.geometry.sphere_kernel.self_collision`, with the torch pass of
+:func:`raft_gym.robot.spheres.self_collision` deciding every configuration whose gap is within 2e-5 m of 0:
+the same verdicts), the low-detail model, and the high-detail model only where it can change the answer (it
+is needed for self contacts unless the spheres already flag one, and for the scene only where the low-detail
+model penetrates; the generator's rule never needs it after a low-detail contact).
 ``collision_depth`` is the high-detail penetration depth where a configuration is in scene collision (the
 evaluator's depth); ``min_clearance`` the low-detail ``getClosestPoints`` distance (bullet's 1 mm hull margin
 makes it ≈ the true gap − 1 mm).
@@ -45,11 +48,11 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from raft_gym.geometry.sphere_kernel import self_collision as screened_self_collision
 from raft_gym.metrics import sparc
 from raft_gym.robot import URDF_PATH, fk, within_limits
 from raft_gym.robot.hd_model import require_hd_model
 from raft_gym.robot.spheres import SELF_SPHERES_PATH
-from raft_gym.robot.spheres import self_collision as sphere_self_collision
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
 from raft_gym.scene.bullet_world import BulletWorld
 from raft_gym.sim.verdicts import ConfigFlags, TrajectoryCheck, as_configs, target_matrix
@@ -188,7 +191,7 @@ class BulletVerifier:
         qs = as_configs(q)
         n = len(qs)
         limits = ~within_limits(torch.as_tensor(qs)).numpy()
-        spheres = sphere_self_collision(torch.as_tensor(qs)).numpy()
+        spheres = screened_self_collision(qs)
         scene, selfc, low = np.zeros(n, bool), spheres.copy(), np.zeros(n, bool)
         depth = np.zeros(n)
         if early_exit and (limits.any() or spheres.any()):
@@ -211,9 +214,22 @@ class BulletVerifier:
 
     def valid(self, q, generator: bool = False) -> np.ndarray:
         """(N,) bool: configuration n of q (7,) / (N, 7) is valid under the rule (or the generator's rule)."""
-        flags = self.config_flags(q)
-        bad = flags.violation | flags.low_contact if generator else flags.violation
-        return ~bad
+        if generator:
+            return ~self._generator_violation(q)
+        return ~self.config_flags(q).violation
+
+    def _generator_violation(self, q) -> np.ndarray:
+        """(N,) bool: the generator's rule rejects configuration n — ``violation | low_contact`` of
+        :meth:`config_flags`, without the checks that cannot change it: no bullet after a limit or sphere
+        violation, and no high-detail model after a low-detail contact (then only its self contacts could
+        matter, and the configuration is rejected already)."""
+        self._require_open()
+        qs = as_configs(q)
+        bad = ~within_limits(torch.as_tensor(qs)).numpy() | screened_self_collision(qs)
+        for i in np.flatnonzero(~bad):
+            _, low_hit, low_self = self._low.contacts(qs[i])
+            bad[i] = low_hit or bool(low_self) or bool(self._high.contacts(qs[i])[2])
+        return bad
 
     def all_valid(self, q, generator: bool = False) -> bool:
         """Every configuration of q is valid (stops at the first that is not)."""
