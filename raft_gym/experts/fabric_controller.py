@@ -210,13 +210,15 @@ class FabricController:
         cjac = (arm * k["mask"][None, :, :, None]).transpose(-1, -2)  # (B, S, 3, 7)
         return ee, jac, centers, cjac
 
-    def _scene_terms(self, centers, cjac, qd, scene: PreparedScene, radii, non_base):
-        """Scene clearance (B, S') of the non-base spheres and their (acc, metric, J (B, S', 7))."""
+    def _scene_terms(self, centers, cjac, qd, scene: PreparedScene, radii, non_base, fd_eye=None):
+        """Scene clearance (B, S') of the non-base spheres and their (acc, metric, J (B, S', 7)). The SDF runs
+        in tiles of one row (a tile of all rows outgrows the cache: ≈ 4× slower at B = 8, same values)."""
         c = centers[:, non_base]
         B, S = c.shape[:2]
-        eye = torch.eye(3, dtype=c.dtype, device=c.device) * _FD_STEP
+        eye = torch.eye(3, dtype=c.dtype, device=c.device) * _FD_STEP if fd_eye is None else fd_eye
         shifted = torch.cat([c[:, None], c[:, None] + eye[None, :, None], c[:, None] - eye[None, :, None]], 1)
-        sdf = scene_sdf(shifted.reshape(B, 7 * S, 3), scene).reshape(B, 7, S)
+        rows = 7 * S if len(scene.batch_shape) else None  # per-row scenes: one row per tile
+        sdf = scene_sdf(shifted.reshape(B, 7 * S, 3), scene, chunk_size=rows).reshape(B, 7, S)
         finite = torch.isfinite(sdf).all(1)
         sdf = torch.where(torch.isfinite(sdf), sdf, torch.full_like(sdf, _FAR))
         grad = ((sdf[:, 1:4] - sdf[:, 4:7]) / (2 * _FD_STEP)).transpose(1, 2)  # (B, S, 3)
@@ -228,10 +230,10 @@ class FabricController:
                                self.repulsion_weight, self.influence, self.floor)
         return dist, acc, metric, jac
 
-    def _self_terms(self, centers, cjac, qd, radii):
-        """Least self-pair gap (B,) and the repulsion terms of the ``self_pairs`` closest pairs (or None)."""
-        pairs = self.spheres.self_pairs.to(centers.device)
-        i, j = pairs.unbind(1)
+    def _self_terms(self, centers, cjac, qd, radii, pairs=None):
+        """Least self-pair gap (B,) and the repulsion terms of the ``self_pairs`` closest pairs (or None);
+        ``pairs`` the model's (i, j) index vectors if already on the device."""
+        i, j = self.spheres.self_pairs.to(centers.device).unbind(1) if pairs is None else pairs
         gap = (centers[:, i] - centers[:, j]).norm(dim=-1) - radii[i] - radii[j]  # (B, Q)
         k = min(self.self_pairs, gap.shape[1])
         if k == 0:
@@ -248,19 +250,36 @@ class FabricController:
         return gap.amin(1), (acc, metric, jac)
 
     # ------------------------------------------------------------------ one control step
-    def acceleration(self, q, qd, target, scene: PreparedScene, final: torch.Tensor, kinematics=None):
+    def _constants(self, dtype, device) -> dict:
+        """Per-call constants of :meth:`acceleration` (built once per :meth:`track`)."""
+        lim = JOINT_LIMITS.to(dtype=dtype, device=device)
+        return dict(radii=self.spheres.radii.to(dtype=dtype, device=device),
+                    non_base=(~self.spheres.is_base).nonzero()[:, 0].to(device),
+                    pairs=self.spheres.self_pairs.to(device).unbind(1), lim=lim,
+                    lo=lim[:, 0] + self.limit_margin, hi=lim[:, 1] - self.limit_margin,
+                    neutral=NEUTRAL.to(dtype=dtype, device=device),
+                    reg_eye=self.regularization * torch.eye(7, dtype=dtype, device=device),
+                    fd_eye=torch.eye(3, dtype=dtype, device=device) * _FD_STEP)
+
+    def acceleration(self, q, qd, target, scene: PreparedScene, final: torch.Tensor, kinematics=None,
+                     constants: dict | None = None, layout: tuple[int, torch.Tensor] | None = None):
         """Joint acceleration (B, 7) at (q, q̇) towards target poses (B, 4, 4); ``final`` (B,) bool marks the
         last waypoint (the goal boost of the attractor). Also returns (clearance (B,), self gap (B,),
-        position error (B,), orientation error (B,)). ``kinematics``: ``_kinematics(q)`` if already known."""
+        position error (B,), orientation error (B,)). ``kinematics``: ``_kinematics(q)`` if already known;
+        ``constants``: ``_constants`` of q's dtype / device. ``layout`` (n, rows): the rows are rows ``rows`` of a
+        batch of n (:meth:`track` drops finished problems): the one product whose bits depend on a matrix's place
+        in a batched MKL call (Σ Jᵀ M J of the scene spheres) is taken at those places, so the result does not
+        depend on which problems are still running."""
         ee, jac, centers, cjac = self._kinematics(q) if kinematics is None else kinematics
+        k = self._constants(q.dtype, q.device) if constants is None else constants
         err = pose_twist_error(ee, target)
         xd = (jac @ qd[..., None])[..., 0]
         acc_x = torch.empty_like(err)
-        for part, (k, vmax) in enumerate(((self.gain, self.max_speed), (self.gain, self.max_angular_speed))):
+        for part, (gain, vmax) in enumerate(((self.gain, self.max_speed), (self.gain, self.max_angular_speed))):
             e = err[:, 3 * part:3 * part + 3]
             norm = e.norm(dim=-1, keepdim=True)
-            ref = e * torch.minimum(torch.full_like(norm, k), vmax / norm.clamp_min(1e-12))
-            acc_x[:, 3 * part:3 * part + 3] = 4 * k * (ref - xd[:, 3 * part:3 * part + 3])
+            ref = e * torch.minimum(torch.full_like(norm, gain), vmax / norm.clamp_min(1e-12))
+            acc_x[:, 3 * part:3 * part + 3] = 4 * gain * (ref - xd[:, 3 * part:3 * part + 3])
         pos_err, rot_err = err[:, :3].norm(dim=-1), err[:, 3:].norm(dim=-1)
         boost = 1 + final.to(q.dtype) * self.goal_boost * torch.exp(-pos_err / self.goal_radius)
         w = torch.cat([torch.full_like(err[:, :3], self.position_weight),
@@ -268,32 +287,39 @@ class FabricController:
         jt = jac.transpose(-1, -2)
         A = jt @ (w[..., None] * jac)
         b = (jt @ (w * acc_x)[..., None])[..., 0]
-        radii = self.spheres.radii.to(q)
-        non_base = (~self.spheres.is_base).nonzero()[:, 0].to(q.device)
-        clear, acc, metric, sj = self._scene_terms(centers, cjac, qd, scene, radii, non_base)
-        A = A + sj.transpose(-1, -2) @ (metric[..., None] * sj)
+        radii = k["radii"]
+        clear, acc, metric, sj = self._scene_terms(centers, cjac, qd, scene, radii, k["non_base"], k["fd_eye"])
+        weighted = metric[..., None] * sj
+        if layout is None or len(layout[1]) == layout[0]:
+            A = A + sj.transpose(-1, -2) @ weighted
+        else:
+            n, rows = layout
+            at, mj = sj.new_zeros(n, *sj.shape[1:]), sj.new_zeros(n, *sj.shape[1:])
+            at[rows], mj[rows] = sj, weighted
+            A = A + (at.transpose(-1, -2) @ mj)[rows]
         b = b + (sj * (metric * acc)[..., None]).sum(1)
-        gap, self_terms = self._self_terms(centers, cjac, qd, radii)
+        gap, self_terms = self._self_terms(centers, cjac, qd, radii, k["pairs"])
         if self_terms is not None:
             acc, metric, pj = self_terms
             A = A + pj.transpose(-1, -2) @ (metric[..., None] * pj)
             b = b + (pj * (metric * acc)[..., None]).sum(1)
-        lim = JOINT_LIMITS.to(q)
-        lo, hi = lim[:, 0] + self.limit_margin, lim[:, 1] - self.limit_margin
-        for x, xdot, sign in ((q - lo, qd, 1.0), (hi - q, -qd, -1.0)):
+        for x, xdot, sign in ((q - k["lo"], qd, 1.0), (k["hi"] - q, -qd, -1.0)):
             acc, metric = _barrier(x, xdot, self.limit_gain, 0.05, 2 * math.sqrt(self.limit_gain), self.limit_weight,
                                    self.limit_influence, self.floor)
             A = A + torch.diag_embed(metric)
             b = b + sign * metric * acc
-        A = A + self.regularization * torch.eye(7, dtype=q.dtype, device=q.device)
-        b = b + self.regularization * (self.posture_gain * (NEUTRAL.to(q) - q) - self.damping * qd)
+        A = A + k["reg_eye"]
+        b = b + self.regularization * (self.posture_gain * (k["neutral"] - q) - self.damping * qd)
         qdd = torch.linalg.solve(A, b[..., None])[..., 0]
         return qdd, (clear.amin(1), gap, pos_err, rot_err)
 
     # ------------------------------------------------------------------ tracking
     def track(self, q_start: torch.Tensor, waypoints: torch.Tensor, obstacles) -> TrackingResult:
         """Track right_gripper paths ``waypoints`` (B, W, 4, 4) from ``q_start`` (B, 7) among ``obstacles``
-        (a Primitives of batch shape (B,) or a list of B obstacle lists). dtype / device follow q_start."""
+        (a Primitives of batch shape (B,) or a list of B obstacle lists). dtype / device follow q_start.
+        A problem leaves the batch the step it ends, so it costs nothing afterwards; every operation acts on each
+        row alone (or at the row's place in the full batch, :meth:`acceleration`), so the results are those of
+        running all B to the end."""
         check_q(q_start, "q_start")
         if q_start.ndim != 2:
             raise ValueError(f"q_start must have shape (B, 7), got {tuple(q_start.shape)}")
@@ -305,77 +331,103 @@ class FabricController:
         if not torch.isfinite(waypoints).all():
             raise ValueError("waypoints contain NaN or inf")
         dtype, device = q_start.dtype, q_start.device
-        lim = JOINT_LIMITS.to(q_start)
+        consts = self._constants(dtype, device)
+        lim = consts["lim"]
         if ((q_start < lim[:, 0] - 1e-6) | (q_start > lim[:, 1] + 1e-6)).any():
             raise ValueError("q_start is outside the joint limits")
-        scene = self._prepare(obstacles, B, dtype, device)
-        wp = waypoints.to(q_start)
-        W = wp.shape[1]
+        with torch.no_grad():
+            return self._run(q_start, waypoints.to(q_start), self._prepare(obstacles, B, dtype, device), consts)
+
+    def _run(self, q_start, wp, scene: PreparedScene, consts: dict) -> TrackingResult:
+        """The control loop of :meth:`track` on the rows still running (``rows``: their places in the batch)."""
+        B, W = wp.shape[:2]
+        dtype, device = q_start.dtype, q_start.device
         vel = VELOCITY_LIMITS.to(q_start) * self.speed_fraction
         accl = ACCELERATION_LIMITS.to(q_start)
-        q = q_start.clone()
-        qd = torch.full_like(q, 0.01)  # upstream starts every joint at 0.01 rad/s
-        index = torch.zeros(B, dtype=torch.long, device=device)
-        on_waypoint = torch.zeros(B, dtype=dtype, device=device)
-        final_time = torch.zeros(B, dtype=dtype, device=device)
-        active = torch.ones(B, dtype=torch.bool, device=device)
-        reached = torch.zeros(B, dtype=torch.bool, device=device)
-        steps = torch.zeros(B, dtype=torch.long, device=device)
-        min_clear = torch.full((B,), math.inf, dtype=dtype, device=device)
-        min_gap = torch.full((B,), math.inf, dtype=dtype, device=device)
-        pos_err = torch.full((B,), math.inf, dtype=dtype, device=device)
-        rot_err = torch.full((B,), math.inf, dtype=dtype, device=device)
-        history = [q.clone()]
+        lim = consts["lim"]
+        out = TrackingResult([None] * B, torch.zeros(B, dtype=torch.bool, device=device),
+                             *(torch.full((B,), math.inf, dtype=dtype, device=device) for _ in range(2)),
+                             torch.zeros(B, dtype=torch.long, device=device),
+                             *(torch.full((B,), math.inf, dtype=dtype, device=device) for _ in range(2)))
+        rows = torch.arange(B, device=device)
+        zero = torch.zeros(B, dtype=dtype, device=device)
+        s = dict(q=q_start.clone(), qd=torch.full_like(q_start, 0.01),  # upstream starts every joint at 0.01 rad/s
+                 index=rows * 0, on_waypoint=zero, final_time=zero.clone(), reached=out.reached.clone(),
+                 steps=rows * 0, min_clear=out.min_clearance.clone(), min_gap=out.min_self_distance.clone(),
+                 pos_err=out.position_error.clone(), rot_err=out.orientation_error.clone(),
+                 progress=rows * 0, checkpoint=rows * 0, wp=wp)  # progress: farthest waypoint nearest the gripper
+        pieces, history = [[] for _ in range(B)], [s["q"]]
         arange = torch.arange(W, device=device)
         max_steps = int(math.ceil(self.max_duration / self.dt))
         stall_steps = max(1, int(round(self.stall_timeout / self.dt)))
-        progress = torch.zeros(B, dtype=torch.long, device=device)  # farthest waypoint nearest to the gripper
-        checkpoint = progress.clone()
         for step in range(max_steps):
-            if not bool(active.any()):
-                break
+            n = len(rows)
             # advance: the first waypoint after the current one farther than the look-ahead radius
-            kinematics = self._kinematics(q)
-            ee = kinematics[0]
-            dist = (wp[:, :, :3, 3] - ee[:, None, :3, 3]).norm(dim=-1)  # (B, W)
+            kinematics = self._kinematics(s["q"])
+            ee, index = kinematics[0], s["index"]
+            dist = (s["wp"][:, :, :3, 3] - ee[:, None, :3, 3]).norm(dim=-1)  # (n, W)
             far = (dist > self.lookahead) & (arange[None] >= index[:, None])
             first_far = torch.where(far.any(1), far.float().argmax(1), torch.full_like(index, W - 1))
-            timed_out = on_waypoint >= self.waypoint_timeout
-            new_index = torch.maximum(first_far, torch.clamp(index + timed_out.long(), max=W - 1))
-            new_index = torch.where(active, torch.maximum(new_index, index), index)
-            on_waypoint = torch.where(new_index != index, torch.zeros_like(on_waypoint), on_waypoint)
-            index = new_index
+            timed_out = s["on_waypoint"] >= self.waypoint_timeout
+            new_index = torch.maximum(torch.maximum(first_far, torch.clamp(index + timed_out.long(), max=W - 1)), index)
+            s["on_waypoint"] = torch.where(new_index != index, torch.zeros_like(s["on_waypoint"]), s["on_waypoint"])
+            s["index"] = index = new_index
             final = index == W - 1
-            target = wp[torch.arange(B, device=device), index]
-            qdd, (clear, gap, perr, rerr) = self.acceleration(q, qd, target, scene, final, kinematics)
-            min_clear = torch.where(active, torch.minimum(min_clear, clear), min_clear)
-            min_gap = torch.where(active, torch.minimum(min_gap, gap), min_gap)
-            pos_err, rot_err = torch.where(active, perr, pos_err), torch.where(active, rerr, rot_err)
-            done = final & (perr < self.goal_tolerance) & (rerr < self.orientation_tolerance) & \
-                (qd.abs().amax(1) < self.settle_speed)
-            done |= final & (final_time >= self.final_timeout)
-            progress = torch.maximum(progress, dist.argmin(1))
+            target = s["wp"][torch.arange(n, device=device), index]
+            qdd, (clear, gap, perr, rerr) = self.acceleration(s["q"], s["qd"], target, scene, final, kinematics,
+                                                              consts, (B, rows))
+            s["min_clear"], s["min_gap"] = torch.minimum(s["min_clear"], clear), torch.minimum(s["min_gap"], gap)
+            s["pos_err"], s["rot_err"] = perr, rerr
+            near = (perr < self.goal_tolerance) & (rerr < self.orientation_tolerance)
+            done = final & near & (s["qd"].abs().amax(1) < self.settle_speed)
+            done |= final & (s["final_time"] >= self.final_timeout)
+            s["progress"] = torch.maximum(s["progress"], dist.argmin(1))
             if step and step % stall_steps == 0 and self.stall_timeout > 0:
-                done |= ~final & (progress <= checkpoint)
-                checkpoint = progress.clone()
-            reached |= active & final & (perr < self.goal_tolerance) & (rerr < self.orientation_tolerance)
-            active &= ~done
-            if not bool(active.any()):
-                break
+                done |= ~final & (s["progress"] <= s["checkpoint"])
+                s["checkpoint"] = s["progress"].clone()
+            s["reached"] = s["reached"] | (final & near)
+            if bool(done.any()):
+                self._flush(history, rows, pieces)
+                history = []
+                self._finish_rows(out, s, rows, done)
+                keep = (~done).nonzero()[:, 0]
+                if len(keep) == 0:
+                    break
+                rows, final, qdd = rows[keep], final[keep], qdd[keep]
+                s = {name: value[keep] for name, value in s.items()}
+                if len(scene.batch_shape):  # a scene per row (else one for all)
+                    scene = scene._replace(w=scene.w[keep], offset=scene.offset[:, keep],
+                                           radius=scene.radius[:, keep], valid=scene.valid[keep],
+                                           batch_shape=torch.Size([len(keep)]))
+            q, qd = s["q"], s["qd"]
             scale = (qdd.abs() / accl).amax(1, keepdim=True).clamp_min(1.0)
             qdd = qdd / scale
-            q_next = (q + self.dt * qd).clamp(lim[:, 0], lim[:, 1])
+            s["q"] = (q + self.dt * qd).clamp(lim[:, 0], lim[:, 1])
             qd_next = qd + self.dt * qdd
-            qd_next = qd_next / (qd_next.abs() / vel).amax(1, keepdim=True).clamp_min(1.0)
-            a = active[:, None]
-            q, qd = torch.where(a, q_next, q), torch.where(a, qd_next, qd)
-            steps += active.long()
-            on_waypoint = on_waypoint + self.dt * (active & ~final).to(dtype)
-            final_time = final_time + self.dt * (active & final).to(dtype)
-            history.append(q.clone())
-        stacked = torch.stack(history, 1)
-        paths = [stacked[b, :int(steps[b]) + 1] for b in range(B)]
-        return TrackingResult(paths, reached, pos_err, rot_err, steps, min_clear, min_gap)
+            s["qd"] = qd_next / (qd_next.abs() / vel).amax(1, keepdim=True).clamp_min(1.0)
+            s["steps"] = s["steps"] + 1
+            s["on_waypoint"] = s["on_waypoint"] + self.dt * (~final).to(dtype)
+            s["final_time"] = s["final_time"] + self.dt * final.to(dtype)
+            history.append(s["q"])
+        else:
+            self._flush(history, rows, pieces)
+            self._finish_rows(out, s, rows, torch.ones(len(rows), dtype=torch.bool, device=device))
+        out.paths = [torch.cat(p) if len(p) > 1 else p[0] for p in pieces]
+        return out
+
+    @staticmethod
+    def _flush(history: list, rows: torch.Tensor, pieces: list) -> None:
+        if history:
+            stacked = torch.stack(history, 1)
+            for k, b in enumerate(rows.tolist()):
+                pieces[b].append(stacked[k])
+
+    @staticmethod
+    def _finish_rows(out: TrackingResult, s: dict, rows: torch.Tensor, done: torch.Tensor) -> None:
+        idx = rows[done]
+        for field, name in (("reached", "reached"), ("position_error", "pos_err"), ("orientation_error", "rot_err"),
+                            ("steps", "steps"), ("min_clearance", "min_clear"), ("min_self_distance", "min_gap")):
+            getattr(out, field)[idx] = s[name][done]
 
     @staticmethod
     def _prepare(obstacles, B: int, dtype, device) -> PreparedScene:

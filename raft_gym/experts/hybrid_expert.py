@@ -82,12 +82,14 @@ def gripper_spheres() -> torch.Tensor:
     return torch.cat(rows)
 
 
-def _quat_to_matrix(w, x, y, z) -> np.ndarray:
-    n = math.sqrt(w * w + x * x + y * y + z * z)
+def _quat_to_matrix(quats: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations of (N, 4) quaternions (w, x, y, z), normalised first."""
+    w, x, y, z = np.asarray(quats, dtype=np.float64).T
+    n = np.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
 
 
 def _matrix_to_quat(r: np.ndarray) -> np.ndarray:
@@ -216,7 +218,7 @@ class HybridExpert(PybulletExpert):
 
             def state_valid(state) -> bool:
                 p, q = _state_pose(state)
-                return bool(checker.clearance(p[None], _quat_to_matrix(*q)[None])[0] >= threshold)
+                return bool(checker.clearance(p[None], _quat_to_matrix(q[None]))[0] >= threshold)
 
             ss.setStateValidityChecker(state_valid)
             validator = _motion_validator_class()(si, self, checker, threshold)
@@ -243,7 +245,7 @@ class HybridExpert(PybulletExpert):
             poses = np.tile(np.eye(4), (self.num_task_waypoints, 1, 1))
             for k, i in enumerate(keep):
                 p, q = _state_pose(states[i])
-                poses[k, :3, 3], poses[k, :3, :3] = p, _quat_to_matrix(*q)
+                poses[k, :3, 3], poses[k, :3, :3] = p, _quat_to_matrix(q[None])[0]
             ss.clear()
         if stats is not None:
             stats.update(task_checker_calls=checker.calls, task_checker_poses=checker.poses,
@@ -256,9 +258,8 @@ class HybridExpert(PybulletExpert):
         n = max(1, math.ceil(max(np.linalg.norm(p1 - p0) / self.position_resolution,
                                  angle / self.rotation_resolution)))
         t = np.arange(1, n + 1) / n
-        quats = _slerp(q0, q1, t)
-        rots = np.stack([_quat_to_matrix(*q) for q in quats])
-        return bool((checker.clearance(p0 + t[:, None] * (p1 - p0), rots) >= threshold).all())
+        return bool((checker.clearance(p0 + t[:, None] * (p1 - p0), _quat_to_matrix(_slerp(q0, q1, t))) >=
+                     threshold).all())
 
     @staticmethod
     def _pose(pose, name: str) -> np.ndarray:
