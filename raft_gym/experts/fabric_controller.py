@@ -74,7 +74,8 @@ def pose_twist_error(pose: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     cos = 0.5 * (rel.diagonal(dim1=-2, dim2=-1).sum(-1, keepdim=True) - 1)
     theta = torch.atan2(sin, cos)
     scale = torch.where(sin > 1e-9, theta / sin.clamp_min(1e-9), torch.ones_like(sin))
-    axis_pi = torch.where(theta > math.pi - 1e-3, _axis_at_pi(rel), torch.zeros_like(w))  # sin θ ≈ 0 at θ = π
+    near_pi = theta > math.pi - 1e-3
+    axis_pi = torch.where(near_pi, _axis_at_pi(rel), 0.0) if bool(near_pi.any()) else torch.zeros_like(w)  # sin θ ≈ 0
     return torch.cat([target[..., :3, 3] - pose[..., :3, 3], torch.where(sin > 1e-6, scale * w, axis_pi)], -1)
 
 
@@ -179,9 +180,11 @@ class FabricController:
             as_t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype, device=device)  # noqa: E731
             ee = to_link7["panda_link8"] @ RIGHT_GRIPPER_FROM_LINK8.numpy()
             frame_t = torch.tensor(frame, device=device)
+            origins = as_t([origin[n] for n in names[1:8]])
             self._chain_cache[key] = dict(
-                origins=as_t([origin[n] for n in names[1:8]]), frame=frame_t + 1, local=as_t(local),
-                mask=as_t([[j <= f for j in range(7)] for f in frame]), ee=as_t(ee))
+                origin_rot=origins[:, :3, :3], origin_t=list(origins[:, :3, 3:]), frame=frame_t + 1,
+                local=as_t(local), mask=as_t([[j <= f for j in range(7)] for f in frame]), ee_rot=as_t(ee)[:3, :3],
+                ee_t=as_t(ee)[:3, 3:], eye=torch.eye(3, dtype=dtype, device=device))
         return self._chain_cache[key]
 
     def _kinematics(self, q: torch.Tensor):
@@ -191,17 +194,17 @@ class FabricController:
         c, s = torch.cos(q), torch.sin(q)
         rz = torch.zeros(B, 7, 3, 3, dtype=q.dtype, device=q.device)
         rz[..., 0, 0], rz[..., 0, 1], rz[..., 1, 0], rz[..., 1, 1], rz[..., 2, 2] = c, -s, s, c, 1.0
-        local_rot = k["origins"][:, :3, :3] @ rz  # (B, 7, 3, 3)
-        rots = [torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 3, 3)]
+        local_rot = (k["origin_rot"] @ rz).unbind(1)  # 7 × (B, 3, 3)
+        rots = [k["eye"].expand(B, 3, 3)]
         trans = [q.new_zeros(B, 3)]
-        for i in range(7):
-            trans.append(trans[-1] + (rots[-1] @ k["origins"][i, :3, 3:])[..., 0])
-            rots.append(rots[-1] @ local_rot[:, i])
+        for origin_t, rot in zip(k["origin_t"], local_rot):
+            trans.append(trans[-1] + (rots[-1] @ origin_t)[..., 0])
+            rots.append(rots[-1] @ rot)
         R, t = torch.stack(rots, 1), torch.stack(trans, 1)  # (B, 8, 3, 3), (B, 8, 3): base, link1..link7
         z, p = R[:, 1:, :, 2], t[:, 1:]
         ee = torch.zeros(B, 4, 4, dtype=q.dtype, device=q.device)
-        ee[:, :3, :3] = R[:, 7] @ k["ee"][:3, :3]
-        ee[:, :3, 3] = t[:, 7] + (R[:, 7] @ k["ee"][:3, 3:])[..., 0]
+        ee[:, :3, :3] = R[:, 7] @ k["ee_rot"]
+        ee[:, :3, 3] = t[:, 7] + (R[:, 7] @ k["ee_t"])[..., 0]
         ee[:, 3, 3] = 1.0
         lin = torch.cross(z, ee[:, None, :3, 3] - p, dim=-1)
         jac = torch.cat([lin, z], -1).transpose(-1, -2)
@@ -367,7 +370,7 @@ class FabricController:
             ee, index = kinematics[0], s["index"]
             dist = (s["wp"][:, :, :3, 3] - ee[:, None, :3, 3]).norm(dim=-1)  # (n, W)
             far = (dist > self.lookahead) & (arange[None] >= index[:, None])
-            first_far = torch.where(far.any(1), far.float().argmax(1), torch.full_like(index, W - 1))
+            first_far = torch.where(far.any(1), far.float().argmax(1), W - 1)
             timed_out = s["on_waypoint"] >= self.waypoint_timeout
             new_index = torch.maximum(torch.maximum(first_far, torch.clamp(index + timed_out.long(), max=W - 1)), index)
             s["on_waypoint"] = torch.where(new_index != index, torch.zeros_like(s["on_waypoint"]), s["on_waypoint"])
