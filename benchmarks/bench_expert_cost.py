@@ -21,8 +21,9 @@ falls on all of them alike) and the CPU and demos are summed.
     problem seeds; an attempt is the tree's ``sample_problem(scene type, problem type, seed)`` and
     ``GlobalExpert(time_limit=…).plan(problem, seed=seed)`` (what a shard does per attempt, without the file
     writing), the first verified plan fills the slot; unsolvable and rejected problems count. CPU s per demo
-    = CPU / demos. ``--extra-time-limits`` adds the current tree's (b) at other OMPL limits (generate's own
-    ``--time-limit``: it changes which problems are solved).
+    = CPU / demos. ``--extra-settings TL[:RANGE] …`` adds the current tree's (b) at other OMPL time limits
+    (generate's own ``--time-limit``) and RRT-Connect ranges (``GlobalExpert(planner_range=…)``): settings that
+    change which problems are solved, not the experts' defaults.
 Then a cProfile pass (process-time clock) of (a) and (b) per tree: top cumulative entries.
 """
 from __future__ import annotations
@@ -173,7 +174,8 @@ def _stream(args) -> dict:
         return demos, attempts, failures
 
     _warm_up(args.time_limit)
-    with GlobalExpert(time_limit=args.time_limit) as expert:
+    extra = {} if args.planner_range is None else {"planner_range": args.planner_range}
+    with GlobalExpert(time_limit=args.time_limit, **extra) as expert:
         (demos, attempts, failures), cpu, profile = _measured(args, lambda: run(expert))
     return {"demos": demos, "slots": args.slots, "attempts": attempts, "failures": failures, "cpu_s": cpu,
             "profile": profile}
@@ -190,6 +192,7 @@ def _worker(argv: list[str]) -> None:
     p.add_argument("--slots", type=int, default=10)
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--time-limit", type=float, default=3.0)
+    p.add_argument("--planner-range", type=float)
     p.add_argument("--profile", action="store_true")
     p.add_argument("--profile-top", type=int, default=25)
     args = p.parse_args(argv)
@@ -244,7 +247,8 @@ def main(argv=None) -> dict:
     p.add_argument("--slots", type=int, default=10, help="slots of the (b) stream")
     p.add_argument("--seed", type=int, default=7, help="(b) stream seed")
     p.add_argument("--time-limit", type=float, default=3.0, help="OMPL time limit (s) of both measurements")
-    p.add_argument("--extra-time-limits", type=float, nargs="*", default=[], help="more (b) limits, current tree")
+    p.add_argument("--extra-settings", nargs="*", default=[], metavar="TL[:RANGE]",
+                   help="more (b) runs of the current tree: OMPL time limit [and RRT-Connect range]")
     p.add_argument("--repeats", type=int, default=1, help="turns of every tree (sums are reported)")
     p.add_argument("--profile-top", type=int, default=25, help="cumulative cProfile entries shown per run (0: none)")
     p.add_argument("--json", help="write the results here")
@@ -252,8 +256,14 @@ def main(argv=None) -> dict:
     for name in ("per_family", "slots", "repeats"):
         check_int(name, getattr(args, name), 1)
     check_int("profile_top", args.profile_top, 0)
-    for limit in (args.time_limit, *args.extra_time_limits):
-        check_positive("time_limit", limit)
+    extras = []
+    for spec in args.extra_settings:
+        try:
+            extras.append(tuple(float(x) for x in spec.split(":")))
+        except ValueError:
+            p.error(f"--extra-settings takes TL or TL:RANGE, got {spec!r}")
+    for value in (args.time_limit, *(x for e in extras for x in e)):
+        check_positive("time_limit / planner_range", value)
     common = ["--time-limit", str(args.time_limit), "--profile-top", str(max(args.profile_top, 1))]
     tmp = Path(tempfile.mkdtemp(prefix="bench_expert_cost_"))
     trees = {}
@@ -281,10 +291,11 @@ def main(argv=None) -> dict:
                 side = sides.setdefault(rev, {})
                 side["expert"] = _add(side.get("expert"), _run(tree, ["expert", "--problems", str(problems), *common]))
                 side["stream"] = _add(side.get("stream"), _run(tree, [*stream, *common]))
-            for limit in args.extra_time_limits:
-                key = f"stream at {limit:g} s"
+            for extra in extras:
+                key = f"stream {extra[0]:g} s" + (f" r{extra[1]:g}" if len(extra) > 1 else "")
+                more = ["--planner-range", str(extra[1])] if len(extra) > 1 else []
                 sides[current][key] = _add(sides[current].get(key), _run(trees[current], [
-                    *stream, "--time-limit", str(limit), "--profile-top", "1"]))
+                    *stream, "--time-limit", str(extra[0]), *more, "--profile-top", "1"]))
         if args.profile_top:
             for rev, tree in trees.items():
                 sides[rev]["expert_profile"] = _run(tree, ["expert", "--problems", str(problems), "--profile",
@@ -321,11 +332,11 @@ def _print(report: dict) -> None:
                 same = f"{sum(a == b and a is not None for a, b in zip(m['digests'], base['digests']))}/" \
                        f"{sum(b is not None for b in base['digests'])}"
             print(f"{names[rev]:<16}{('(a) expert' if key == 'expert' else '(b) ' + key):<22}{demos:>12}"
-                  f"{m.get('attempts', ''):>10}{m['cpu_s']:>9.1f}{per:>8.3f}"
+                  f"{m.get('attempts', ''):>10}{m['cpu_s']:>9.1f}{per:>8.3f} "
                   f"{'' if rev == current else f'{ratio:.2f}x cheaper':>12}{same:>12}")
     for rev, side in sides.items():
-        if "failures" in side["stream"]:
-            print(f"{names[rev]} (b) failures: {side['stream']['failures']}")
+        for key in [k for k in side if k.startswith("stream") and not k.endswith("profile")]:
+            print(f"{names[rev]} (b) {key} failures: {side[key]['failures']}")
     for rev, side in sides.items():
         for key in ("expert_profile", "stream_profile"):
             if side.get(key):

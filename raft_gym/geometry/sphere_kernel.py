@@ -148,7 +148,14 @@ def _gaps_one(c, i, j, offset, band, group_start, group_a, group_b, bound_radius
         if lower > min(gap_band if group_band[g] else gap, cap) + _SLACK:
             continue
         for p in range(group_start[g], group_start[g + 1]):
-            d = _dist(c[i[p]], c[j[p]]) - offset[p]
+            # the pair matters only below its cut (band pairs: the band's, which is ≥ the gap's)
+            cut = offset[p] + min(gap_band if band[p] else gap, cap) + _SLACK
+            a, b = c[i[p]], c[j[p]]
+            dx, dy, dz = a[0] - b[0], a[1] - b[1], a[2] - b[2]
+            d2 = dx * dx + dy * dy + dz * dz
+            if cut < 0.0 or d2 > cut * cut:
+                continue
+            d = np.sqrt(d2) - offset[p]
             gap = min(gap, d)
             if band[p]:
                 gap_band = min(gap_band, d)
@@ -319,3 +326,4 @@ def self_collision(q: np.ndarray) -> np.ndarray:
     if close.any():
         out[close] = model.self_collision(torch.from_numpy(q[close])).numpy()
     return out
+
