@@ -12,7 +12,6 @@ policy's samples toward a demonstration's goal (shared by the preference pass an
 """
 from __future__ import annotations
 
-import json
 from typing import Sequence
 
 import numpy as np
@@ -21,7 +20,6 @@ import torch
 from agents.data import DemoDataset
 from agents.flow import sample_anchors
 from raft_gym import engine
-from raft_gym.data.hdf5 import DatasetReader
 from raft_gym.problems import PlanningProblem, matrix_to_quat
 from raft_gym.robot import JOINT_LIMITS, fk
 from raft_gym.scene.primitives import Cuboid, Cylinder
@@ -36,7 +34,8 @@ FALLBACK_TARGET_SIDE = 0.02
 class DatasetProblems:
     """Dataset index → :class:`~raft_gym.problems.PlanningProblem` of a :class:`DemoDataset` row (cached).
 
-    Shards written by ``raft-gym generate`` store each row's problem (``problem_json``): that problem is returned
+    Shards written by ``raft-gym generate`` store each row's problem (compact shards: its geometry, start, goal
+    and volumes; HDF5 shards of generator version 1: ``problem_json``): :meth:`DemoDataset.problem` returns it
     (exact replay: its obstacles, q_start, goal, target and negative volumes). Rows without one (original MπNets
     files) get a problem rebuilt from the row: the row's obstacles (padding dropped), q_start, goal = FK of the
     demo's last anchor, and as target volume a cube of side FALLBACK_TARGET_SIDE (2 cm) centred on the goal
@@ -46,20 +45,12 @@ class DatasetProblems:
 
     def __init__(self, dataset: DemoDataset):
         self.dataset = dataset
-        self._offsets = np.cumsum([0, *dataset.file_rows])
-        self._readers: dict[int, DatasetReader] = {}
         self._cache: dict[int, PlanningProblem] = {}
 
     def __getitem__(self, index: int) -> PlanningProblem:
         index = int(index)
-        if not 0 <= index < len(self.dataset):
-            raise IndexError(f"dataset index {index} out of range [0, {len(self.dataset)})")
-        if index not in self._cache:
-            k = int(np.searchsorted(self._offsets, index, side="right") - 1)
-            if k not in self._readers:
-                self._readers[k] = DatasetReader(self.dataset.paths[k], expert=self.dataset.expert)
-            text = self._readers[k][index - int(self._offsets[k])].get("problem_json", "")
-            self._cache[index] = PlanningProblem.from_dict(json.loads(text)) if text else self._rebuild(index)
+        if index not in self._cache:  # DemoDataset.problem checks the range
+            self._cache[index] = self.dataset.problem(index) or self._rebuild(index)
         return self._cache[index]
 
     def get(self, indices) -> list[PlanningProblem]:

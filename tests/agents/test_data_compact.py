@@ -88,3 +88,15 @@ def test_the_loader_checks_the_checksums(demo_set, tmp_path):
         {"index": 0, "file": "shard_00000.npz", "status": "done", "sha256": sha256_file(d / "shard_00000.npz")},
         {"index": 1, "file": "shard_00001.npz", "status": "pending"}]}))
     assert resolve_paths(copy) == [copy / "shard_00000.npz"]  # a run in progress: its finished shards
+
+
+def test_finetuning_problems_of_compact_rows(demo_set):
+    """Fine-tuning's contexts (agents.train.rewards.DatasetProblems) are the stored problems, not rebuilt ones."""
+    from agents.train.rewards import DatasetProblems
+
+    d, rows = demo_set
+    problems = DatasetProblems(DemoDataset([d], num_anchors=6, num_robot_points=32, num_obstacle_points=64))
+    assert problems.get([4, 0]) == [rows[4].problem, rows[0].problem]
+    assert "rebuilt_from_dataset_row" not in problems[2].info
+    with pytest.raises(IndexError, match="out of range"):
+        problems[5]
