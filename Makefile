@@ -8,12 +8,13 @@ STAMP   := $(VENV)/.installed
 
 setup: $(STAMP)
 
-# Idempotent: the stamp is rebuilt only when the venv is missing or pyproject.toml changed.
-$(STAMP): pyproject.toml
+# Idempotent: the stamp is rebuilt only when the venv is missing or pyproject.toml / this file changed. The ray
+# extra is installed so that `make test` runs generate on a local Ray cluster (issue 16).
+$(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[dev,ray]'
 	touch $(STAMP)
 
 test: setup

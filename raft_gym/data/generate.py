@@ -35,7 +35,10 @@ family is demos / (sampling + planning seconds) of that family, each worker runn
 
 Workers: ``backend="mp"`` a spawn-context ``multiprocessing.Pool`` (``workers`` = 1 runs in this process)
 whose initialiser sets one torch thread; ``backend="ray"`` the same shard function as a ray task
-(``num_cpus=1``; ``ray.init(num_cpus=workers)`` unless ray is already initialised), needing the ``ray`` extra.
+(``num_cpus=1``), needing the ``ray`` extra: unless ray is already initialised, ``ray.init(address=$RAY_ADDRESS)``
+when that variable is set (an existing cluster), else ``ray.init(num_cpus=workers)`` (a local one). A ray task
+writes its shard on its own node and returns the bytes, which the driver writes under ``out``. Same rows on
+every backend (tested).
 """
 from __future__ import annotations
 
@@ -45,8 +48,9 @@ import math
 import multiprocessing as mp
 import os
 import queue
+import tempfile
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import torch
@@ -57,7 +61,7 @@ from raft_gym.data.shards import (GENERATOR_VERSION, ShardTask, empty_stats, ini
                                   shard_path)
 from raft_gym.data.workers import worker_pool
 from raft_gym.experts.ompl_tools import PLANNERS
-from raft_gym.files import write_json_atomic
+from raft_gym.files import write_atomic, write_json_atomic
 from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.scene.scenes import SCENE_TYPES
 from raft_gym.validate import check_choice, check_int, check_positive
@@ -124,9 +128,27 @@ def generate_command(settings: dict, out: str) -> str:
     return f"raft-gym generate --out {out} " + " ".join(options)
 
 
-def _ray_shard(task: ShardTask) -> dict:
+def _ray_shard(task: ShardTask) -> tuple[dict, bytes]:
+    """A ray task: the shard written in a temporary directory of the worker's node, returned with its bytes (the
+    driver writes them under ``out``, so ``out`` need not be on a filesystem the cluster's nodes share)."""
     init_worker(None)
-    return run_shard(task)
+    with tempfile.TemporaryDirectory(prefix="raft_gym_shard_") as tmp:
+        local = replace(task, path=os.path.join(tmp, os.path.basename(task.path)))
+        summary = run_shard(local)
+        with open(local.path, "rb") as f:
+            return summary, f.read()
+
+
+def _ray_init(workers: int) -> None:
+    """Connect to the cluster at ``RAY_ADDRESS`` when it is set (its nodes' CPUs decide the parallelism), else
+    start a local one of ``workers`` CPUs."""
+    import ray
+
+    address = os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address)
+    else:
+        ray.init(num_cpus=workers, include_dashboard=False)
 
 
 
@@ -258,12 +280,14 @@ def _run_tasks(cfg: GenerateConfig, todo: list[ShardTask], progress: _Progress, 
         import ray
 
         if not ray.is_initialized():
-            ray.init(num_cpus=cfg.workers, include_dashboard=False)
+            _ray_init(cfg.workers)
         remote = ray.remote(num_cpus=1)(_ray_shard)
+        paths = {task.index: task.path for task in todo}
         pending = [remote.remote(t) for t in todo]
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
-            summary = ray.get(ready[0])
+            summary, data = ray.get(ready[0])
+            write_atomic(paths[summary["index"]], data)
             progress.shard(summary, live=False)
             on_done(summary)
         return

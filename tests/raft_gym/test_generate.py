@@ -178,7 +178,7 @@ def test_merge_refuses_an_unfinished_or_corrupt_run(reference, tmp_path):
         merge_run(tmp_path / "nothing", tmp_path / "x.h5")
 
 
-def test_ray_backend(tmp_path, monkeypatch, capsys):
+def test_ray_backend(reference, tmp_path, monkeypatch, capsys):
     try:
         import ray  # noqa: F401
     except ImportError:
@@ -192,10 +192,12 @@ def test_ray_backend(tmp_path, monkeypatch, capsys):
         assert RAY_MISSING in capsys.readouterr().err
     else:
         out = tmp_path / "ray"
-        manifest = generate(GenerateConfig(out=str(out), workers=1, backend="ray", progress=False,
-                                           **{**SETTINGS, "num_demos": 1}))
-        assert manifest["counts"]["demos"] == 1 and len(CompactShard(shard_path(out, 0))) == 1
+        monkeypatch.delenv("RAY_ADDRESS", raising=False)
+        manifest = generate(GenerateConfig(out=str(out), workers=2, backend="ray", progress=False, **SETTINGS))
         ray.shutdown()
+        assert manifest["status"] == "complete" and manifest["runs"][-1]["backend"] == "ray"
+        assert _same_rows(_rows(out), _rows(reference[0]))  # a local 2-CPU ray cluster = the plain run
+        assert len(verified_shards(out)) == 3  # the files the driver wrote match their manifest checksums
     # The orchestration against ray's API (init / remote / wait / get), with a stand-in that runs the task
     # in this process when its result is asked for.
     calls = {}
@@ -212,11 +214,16 @@ def test_ray_backend(tmp_path, monkeypatch, capsys):
                                  remote=remote, wait=lambda refs, num_returns: (refs[:1], refs[1:]),
                                  get=lambda ref: ref.fn(*ref.args))
     monkeypatch.setitem(sys.modules, "ray", fake)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
     out = tmp_path / "fake_ray"
     manifest = generate(GenerateConfig(out=str(out), workers=3, backend="ray", progress=False,
                                        **{**SETTINGS, "num_demos": 2}))
     assert calls == {"init": {"num_cpus": 3, "include_dashboard": False}, "num_cpus": 1}
     assert manifest["counts"]["demos"] == 2 and len(CompactShard(shard_path(out, 0))) == 2
+    monkeypatch.setenv("RAY_ADDRESS", "ray://head.example:10001")  # an existing cluster: its CPUs, not --workers
+    generate(GenerateConfig(out=str(tmp_path / "cluster"), workers=3, backend="ray", progress=False,
+                            **{**SETTINGS, "num_demos": 2}))
+    assert calls["init"] == {"address": "ray://head.example:10001"}
 
 
 def test_config_validation():
