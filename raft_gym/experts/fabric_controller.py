@@ -34,8 +34,9 @@ look-ahead target moves on by timeouts. Measured with ``benchmarks/bench_experts
 --per-type 6`` (72 tuning problems, never a split's; commit d56564c, the shared 2-core dev machine, two runs at
 once): 35 solved in 148 s of expert wall time with the stall rule, 36 in 309 s with ``--controller
 '{"stall_timeout": 0}'`` (the one lost is a cubby problem; tabletop 81 → 15 s, cubby 110 → 24 s, dresser 97 → 87 s,
-whose time is mostly task-space planning). Every problem of a batch runs at once; finished
-ones are frozen. Deterministic: no random numbers.
+whose time is mostly task-space planning). Every problem of a batch runs at once and leaves the batch the step it
+ends (so it costs nothing afterwards); a problem's path is bit for bit what running every problem to the end
+gave (CPU float64, MKL: tests/raft_gym/test_hybrid_exact.py). Deterministic: no random numbers.
 
 Default gains: tuned on 84 sampled problems (seeds 100–102 and 200–203 of every family and type; never the
 bench's seeds 0–1) for the hybrid expert's solve rate under the validity rule of that time (one low-detail
@@ -63,6 +64,7 @@ __all__ = ["FabricController", "TrackingResult", "pose_twist_error"]
 
 _FD_STEP = 1e-3  # m, central differences of the scene SDF
 _FAR = 10.0  # m, clearance reported where a scene has no primitive
+_TILE = 1 << 16  # values of a temporary of the controller's SDF tile (512 kB in float64)
 
 
 def pose_twist_error(pose: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -214,14 +216,16 @@ class FabricController:
         return ee, jac, centers, cjac
 
     def _scene_terms(self, centers, cjac, qd, scene: PreparedScene, radii, non_base, fd_eye=None):
-        """Scene clearance (B, S') of the non-base spheres and their (acc, metric, J (B, S', 7)). The SDF runs
-        in tiles of one row (a tile of all rows outgrows the cache: ≈ 4× slower at B = 8, same values)."""
+        """Scene clearance (B, S') of the non-base spheres and their (acc, metric, J (B, S', 7)); the SDF in tiles
+        of whole rows within _TILE values (one dresser row: 8 outgrew the cache of the busy 2-core machine)."""
         c = centers[:, non_base]
         B, S = c.shape[:2]
         eye = torch.eye(3, dtype=c.dtype, device=c.device) * _FD_STEP if fd_eye is None else fd_eye
         shifted = torch.cat([c[:, None], c[:, None] + eye[None, :, None], c[:, None] - eye[None, :, None]], 1)
-        rows = 7 * S if len(scene.batch_shape) else None  # per-row scenes: one row per tile
-        sdf = scene_sdf(shifted.reshape(B, 7 * S, 3), scene, chunk_size=rows).reshape(B, 7, S)
+        chunk = None  # one scene for all rows: scene_sdf's default tiles; a scene per row: rows within _TILE
+        if len(scene.batch_shape):
+            chunk = 7 * S * max(1, _TILE // (3 * (scene.num_cuboids + scene.num_cylinders) * 7 * S))
+        sdf = scene_sdf(shifted.reshape(B, 7 * S, 3), scene, chunk_size=chunk).reshape(B, 7, S)
         finite = torch.isfinite(sdf).all(1)
         sdf = torch.where(torch.isfinite(sdf), sdf, torch.full_like(sdf, _FAR))
         grad = ((sdf[:, 1:4] - sdf[:, 4:7]) / (2 * _FD_STEP)).transpose(1, 2)  # (B, S, 3)
@@ -427,10 +431,9 @@ class FabricController:
 
     @staticmethod
     def _finish_rows(out: TrackingResult, s: dict, rows: torch.Tensor, done: torch.Tensor) -> None:
-        idx = rows[done]
         for field, name in (("reached", "reached"), ("position_error", "pos_err"), ("orientation_error", "rot_err"),
                             ("steps", "steps"), ("min_clearance", "min_clear"), ("min_self_distance", "min_gap")):
-            getattr(out, field)[idx] = s[name][done]
+            getattr(out, field)[rows[done]] = s[name][done]
 
     @staticmethod
     def _prepare(obstacles, B: int, dtype, device) -> PreparedScene:
