@@ -29,13 +29,16 @@ timing 0.008, pybullet verification 0.034; validator calls ≈ 72, 1.7 ms each, 
 pass), 0.41 s per verified demo counting the time spent on the unsolved ones. With 5 s, BIT* verified 32
 and AORRTC 37 of the 40, at 2× and 3.7× RRTConnect's CPU per solved problem.
 
-Cost (issue 16, ``benchmarks/bench_expert_cost.py``, one thread, the shared 2-core box at load ≈ 4): the same
-verdicts and the same trajectories as commit 9dc587e (bit for bit on the problems compared), 2.5× less CPU per
-verified demo on 20 fixed solvable problems (0.88 → 0.35 s), because MπNets' link6–hand sphere pair, always
-within 6 mm, no longer sends every state to pybullet (:data:`raft_gym.experts.config_checker.RIGID_SELF_PAIR`:
-bullet never reports it), RRT-Connect's state check rides in the motion's one batched check, and the sphere
-pass runs under ``torch.inference_mode``. What remains per solved problem: sphere passes ≈ 50 %, the final
-pybullet verification ≈ 25 %, pybullet in the bands ≈ 10 %.
+Cost (issue 16, ``benchmarks/bench_expert_cost.py``, one thread, CPU seconds, the shared 2-core box at load
+3.7–7.5; docs/RESULTS.md): the same verdicts and the same trajectories as a3f48b4 (bit for bit on its 22 fixed
+solvable problems), 0.10–0.16 s CPU per verified demo there against 0.31–0.41 s at a3f48b4 (2.5–3.1×) and
+0.22–0.26 s at c9a7d4e (before MπNets' rule; 1.6–2.2×). The sphere passes run as compiled float64 screens
+(:mod:`raft_gym.geometry.sphere_kernel`; the torch pass decides only values within 2e-5 m of a threshold), the
+generator's rule skips the high-detail model after a low-detail contact, and earlier (9dc587e → a3f48b4)
+MπNets' link6–hand sphere pair, always within 6 mm, stopped sending every state to pybullet
+(:data:`raft_gym.experts.config_checker.RIGID_SELF_PAIR`: bullet never reports it) and RRT-Connect's state
+check moved into the motion's one batched check. What remains per solved problem: the final pybullet
+verification ≈ 45 %, OMPL with its motion checks ≈ 30 % (pybullet in the bands ≈ 13 %), retiming ≈ 11 %.
 
 Determinism: ``ompl.util.RNG.setSeed`` is called before any OMPL object of a query is created, so the
 planner's and simplifier's generators (created per query) replay exactly for a given seed. Caveats: OMPL

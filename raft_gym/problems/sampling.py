@@ -32,7 +32,11 @@ Cost (issue 16; the same problems, bit for bit, as before — 36 of 36 compared)
 depend on it, in growing batches) and a candidate with a point of its low-detail hulls ≥ 5 mm inside an
 obstacle is rejected without pybullet (:meth:`SceneChecker.surely_in_collision`, a certain low-detail
 contact; ≈ 70 % of the contacts, none wrong on 1,500 checked configurations). Sampling 3 seeds × 3 types × 4
-families: 24.7 → 7.7 s CPU (dresser 21.0 → 5.7 s), one thread, the shared 2-core box.
+families: 24.7 → 7.7 s CPU (dresser 21.0 → 5.7 s), one thread, the shared 2-core box; then 14.0 → 6.5 s
+(a3f48b4 → f2bc2c9, side by side, load ≈ 6; the same 36 problems bit for bit): the hull-point and gripper
+screens and the verifier's sphere self-collision run as compiled float64 screens (the torch passes decide
+values within 2e-5 m of a threshold) and the generator's rule skips the high-detail model after a low-detail
+contact.
 
 Neutral configurations (spec §2.3): NEUTRAL + U[0, 0.25]^7 (one-sided), the first of 50 draws (from
 ``default_rng([scene_seed, family, 2])``) that is valid by the same generator rule in the final scene; no
