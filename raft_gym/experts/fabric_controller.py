@@ -224,7 +224,7 @@ class FabricController:
         shifted = torch.cat([c[:, None], c[:, None] + eye[None, :, None], c[:, None] - eye[None, :, None]], 1)
         chunk = None  # one scene for all rows: scene_sdf's default tiles; a scene per row: rows within _TILE
         if len(scene.batch_shape):
-            chunk = 7 * S * max(1, _TILE // (3 * (scene.num_cuboids + scene.num_cylinders) * 7 * S))
+            chunk = 7 * S * max(1, _TILE // max(1, 3 * (scene.num_cuboids + scene.num_cylinders) * 7 * S))
         sdf = scene_sdf(shifted.reshape(B, 7 * S, 3), scene, chunk_size=chunk).reshape(B, 7, S)
         finite = torch.isfinite(sdf).all(1)
         sdf = torch.where(torch.isfinite(sdf), sdf, torch.full_like(sdf, _FAR))

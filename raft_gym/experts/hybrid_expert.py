@@ -35,8 +35,10 @@ shared 2-core CPU, one torch thread; global expert on the same problems for comp
 cubby 1/6, merged cubby 2/6, dresser 0/6 (global 6, 5, 6, 4); 0.14 / 0.03 / 0.09 / 0 demos/s per core
 (global 4.1 / 0.76 / 1.3 / 0.55); mean EE path length of accepted demos 0.44 / 0.58 / 0.71 m (global 0.67 / 2.1 /
 1.7 m); EE SPARC −1.66 / −1.68 / −2.19 (global −1.86 / −2.20 / −2.11). Failures: misses (the controller stalls
-at joint limits or in narrow pockets), pybullet contacts and sphere self collisions. The tracking loop costs
-≈ 5 ms per 5 ms control step for 8 problems at once on CPU; it dominates the run time.
+at joint limits or in narrow pockets), pybullet contacts and sphere self collisions. Tracking dominates the run
+time (≈ 70 % for dressers, planning ≈ 28 %). Cost at the split builder's settings (``benchmarks/bench_hybrid_cost.py``,
+a3f48b4 → c05c1cb, shared 2-core CPU, one thread; same verdicts, reasons and demos bit for bit): dresser
+1.3–1.4× less CPU per problem (tracking + verification 1.2–1.5×), merged cubby 1.25×, cubby / tabletop 1.0–1.2×.
 
 Determinism: OMPL is seeded per query (``ompl.util.RNG.setSeed``) and the controller has no randomness; as for
 the global expert, whether the first exact plan comes before ``time_limit`` depends on the machine's speed.
