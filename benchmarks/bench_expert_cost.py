@@ -221,7 +221,7 @@ def _add(total: dict | None, part: dict) -> dict:
     if total is None:
         return part
     out = dict(total)
-    for key in ("cpu_s", "demos", "attempts"):
+    for key in ("cpu_s", "demos", "attempts", "problems", "slots"):
         if key in part:
             out[key] = total[key] + part[key]
     if "failures" in part:
