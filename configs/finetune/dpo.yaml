@@ -7,7 +7,7 @@
 #   raft-gym finetune --config configs/finetune/dpo.yaml       # or: raft-gym finetune --method dpo
 method: dpo
 base: runs/pretrain/paper/last.pt   # the pretrained checkpoint (also DPO's frozen reference)
-data: [data/demos]                  # the training demos (files or directories of shard_*.h5)
+data: [data/demos]                  # the training demos (files or directories of shard_*.npz / .h5)
 expert: global
 run_dir: runs/finetune/dpo
 problems:                           # the training problems used: prefs contexts / online problems

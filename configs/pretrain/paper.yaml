@@ -5,7 +5,7 @@
 # N = 8 for all remaining experiments"; Sec. Anchor-Level Flow Matching: L = L_FM + L_KIN).
 # Choices the paper does not state are marked "ours".
 #   raft-gym pretrain --config configs/pretrain/paper.yaml
-data: [data/demos]            # files or directories of shard_*.h5 (raft-gym generate) or MpiNets HDF5 files
+data: [data/demos]            # files or directories of raft-gym generate shards (shard_*.npz, docs/DATA.md) or MpiNets HDF5 files
 expert: global                # global | hybrid trajectories of those files
 run_dir: runs/pretrain/paper
 model:
