@@ -1,9 +1,9 @@
 """Compact demonstration shards (``raft-gym generate``'s ``shard_KKKKK.npz``): a demo is stored as what
-regenerates it plus what makes loading cheap; point clouds are never stored (they are sampled at load time).
+regenerates it; point clouds are never stored (they are sampled at load time), nor is what rebuilds cheaply.
 
 A shard is a zip of ``.npy`` arrays (no object dtype: ``numpy.load(path, allow_pickle=False)`` opens it too)
 plus ``meta.json``, written with fixed member order and timestamps, so the same content gives the same bytes.
-Columns, N rows in slot order, M primitives, G / H rows with a global / hybrid path, T = 50:
+Columns, N rows in slot order, T = 50:
 
 =========================  ===============  ====================================================================
 member                     shape, dtype     meaning
@@ -18,23 +18,38 @@ member                     shape, dtype     meaning
 ``goal_pose``              (N, 3, 4) f8     top three rows of the goal pose of ``right_gripper``
 ``num_obstacles``          (N,) uint16      obstacles of the row (upstream order, zero-volume boards kept)
 ``num_negative_volumes``   (N,) uint8       negative volumes of the row
-``primitive_kind``         (M,) uint8       0 cuboid, 1 cylinder
+``rejected_scenes``        (N,) int16       ≥ 0: the scene is ``generate_scene(scene_type, scene_seed(...))``
+                                            (:func:`scene_seed`: sample_problem's redraw rule), rebuilt at load
+                                            (no IK); −1: the row's primitives are stored
+``scene_hash``             (N,) uint32      :func:`digest` of the row's rebuilt primitive table (checked)
+``volume_codes``           (K,) uint8       rebuilt rows: target then negative volumes as indices into
+                                            [the goal pose's TARGET_CUBE cube, *support_volumes,
+                                            *metadata["merged_volumes"]]
+``primitive_kind``         (M,) uint8       stored rows: 0 cuboid, 1 cylinder
 ``primitives``             (M, 10) f8       centre xyz, size (cuboid: full dims; cylinder: radius, height, 0),
-                                            quaternion wxyz; per row: its obstacles, its target volume, its
-                                            negative volumes
-``has_global_path``        (N,) bool        whether the row has a global (OMPL) path; ``global_paths`` (G, T, 7)
-                                            float32 holds them in row order
+                                            quaternion wxyz; per stored row: obstacles, target, negatives
+``has_global_path``        (N,) bool        whether the row has a global (OMPL) path
+``global_sparse``          (N,) bool        stored as the expert's simplified path: ``global_vertex_counts``
+                                            (S,) uint16 interior vertices each, ``global_vertices`` (V, 7) f8
+                                            (q_start and q_goal are the ends), ``global_deviation`` (S,) f8
+                                            (ExpertResult.max_deviation) and ``global_hash`` (S,) uint32 of the
+                                            float64 path :func:`rebuild_global_path` gives (checked)
+``global_paths``           (G, T, 7) f4     the other global paths, dense
 ``has_hybrid_path``        (N,) bool        the same for the hybrid expert, ``hybrid_paths`` (H, T, 7) float32
 ``planning_time``          (N,) float32     seconds (machine dependent: left out of row identity)
 =========================  ===============  ====================================================================
 
 ``meta.json``: ``format`` = FORMAT_NAME, ``version``, ``labels``, ``sequence_length``, ``num_rows`` and the
-writer's ``summary`` (the generate shard's settings, stats and timings). Paths are stored as float32 exactly as
-given (a loaded path equals the written one bit for bit); primitives, configurations and poses as float64, so
-:meth:`CompactShard.problem` rebuilds the sampled problem's geometry without re-running the sampler (≈ 100 µs).
+writer's ``summary`` (the generate shard's settings, stats and timings). The writer stores a row's scene by
+seed only when ``generate_scene`` rebuilds its obstacles bit for bit and every volume is a candidate, and a
+global path sparse only when its vertices rebuild it bit for bit; a loaded path is float32 of the written one,
+and :meth:`CompactShard.problem` rebuilds the sampled geometry exactly. Rebuilt scenes and paths are checked
+against their hashes (one ValueError line: e.g. another numpy build) and kept in memory. Version 1 shards
+(every row dense and stored) are read as such.
 """
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -43,35 +58,43 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from raft_gym.experts.timing import time_parametrize
 from raft_gym.files import write_atomic
-from raft_gym.problems import PROBLEM_TYPES, PlanningProblem
+from raft_gym.problems import PROBLEM_TYPES, TARGET_CUBE, PlanningProblem, matrix_to_quat
 from raft_gym.scene.primitives import Cuboid, Cylinder
-from raft_gym.scene.scenes import SCENE_TYPES
+from raft_gym.scene.scenes import SCENE_TYPES, generate_scene
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "META", "SEQUENCE_LENGTH", "TIMING_COLUMNS", "DemoRow",
-           "rows_to_columns", "shard_bytes", "write_compact_shard", "is_compact_shard", "CompactShard"]
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "META", "SEQUENCE_LENGTH", "TIMING_COLUMNS", "DemoRow", "digest",
+           "scene_seed", "rebuild_global_path", "rows_to_columns", "shard_bytes", "write_compact_shard",
+           "is_compact_shard", "CompactShard"]
 
 FORMAT_NAME = "raft_gym.compact_demos"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 1: every row's primitives and dense paths stored (still read)
 META = "meta.json"
 SEQUENCE_LENGTH = 50
 TIMING_COLUMNS = ("planning_time",)
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)
-#: member → (trailing shape, dtype); a leading "M" / "G" / "H" row count instead of N is checked separately
+#: member → (trailing shape, dtype); members of other lengths than N are checked separately
 ROW_COLUMNS = {"slot": ((), np.uint32), "attempt": ((), np.uint16), "problem_seed": ((), np.int64),
                "scene_type": ((), np.uint8), "problem_type": ((), np.uint8), "q_start": ((7,), np.float64),
                "q_goal": ((7,), np.float64), "goal_pose": ((3, 4), np.float64), "num_obstacles": ((), np.uint16),
-               "num_negative_volumes": ((), np.uint8), "has_global_path": ((), np.bool_),
+               "num_negative_volumes": ((), np.uint8), "rejected_scenes": ((), np.int16),
+               "scene_hash": ((), np.uint32), "has_global_path": ((), np.bool_), "global_sparse": ((), np.bool_),
                "has_hybrid_path": ((), np.bool_), "planning_time": ((), np.float32)}
-OTHER_COLUMNS = {"primitive_kind": ((), np.uint8), "primitives": ((10,), np.float64),
+OTHER_COLUMNS = {"volume_codes": ((), np.uint8), "primitive_kind": ((), np.uint8), "primitives": ((10,), np.float64),
+                 "global_vertex_counts": ((), np.uint16), "global_vertices": ((7,), np.float64),
+                 "global_deviation": ((), np.float64), "global_hash": ((), np.uint32),
                  "global_paths": ((SEQUENCE_LENGTH, 7), np.float32), "hybrid_paths": ((SEQUENCE_LENGTH, 7), np.float32)}
+VERSION_2_MEMBERS = ("rejected_scenes", "scene_hash", "global_sparse", "volume_codes", "global_vertex_counts",
+                     "global_vertices", "global_deviation", "global_hash")
 EXPERT_PATHS = {"global": ("has_global_path", "global_paths"), "hybrid": ("has_hybrid_path", "hybrid_paths")}
 
 
 @dataclass(frozen=True)
 class DemoRow:
     """One demo to write: slot j of its shard, the attempt that filled it, the sampled problem and the
-    experts' paths ((T, 7), None = that expert has no demo of it)."""
+    experts' paths ((T, 7), None = that expert has no demo of it); ``global_vertices`` / ``global_deviation``
+    (ExpertResult.path / .max_deviation) store the global path as what rebuilds it."""
 
     slot: int
     attempt: int
@@ -79,29 +102,101 @@ class DemoRow:
     global_path: np.ndarray | None
     hybrid_path: np.ndarray | None
     planning_time: float
+    global_vertices: np.ndarray | None = None
+    global_deviation: float | None = None
 
 
-def _primitive_row(p: Cuboid | Cylinder) -> tuple[int, np.ndarray]:
-    if isinstance(p, Cuboid):
-        return 0, np.concatenate([p.center, p.dims, p.quat])
-    return 1, np.concatenate([p.center, [p.radius, p.height, 0.0], p.quat])
+def digest(*arrays: np.ndarray) -> int:
+    """A 32-bit hash (blake2b) of the arrays' little-endian bytes."""
+    h = hashlib.blake2b(digest_size=4)
+    for a in arrays:
+        a = np.asarray(a)
+        h.update(np.ascontiguousarray(a, a.dtype.newbyteorder("<")).tobytes())
+    return int.from_bytes(h.digest(), "little")
+
+
+def scene_seed(scene_type: str, seed: int, rejected_scenes: int) -> int:
+    """The seed of the scene ``sample_problem(scene_type, ·, seed)`` uses after ``rejected_scenes`` rejected
+    ones: ``seed`` itself, then the draws of ``default_rng([seed, family])``."""
+    reseed, out = np.random.default_rng([int(seed), SCENE_TYPES.index(scene_type)]), int(seed)
+    for _ in range(rejected_scenes):
+        out = int(reseed.integers(2**62))
+    return out
+
+
+def rebuild_global_path(vertices: np.ndarray, deviation: float) -> np.ndarray:
+    """The global expert's (T, 7) float64 trajectory of its simplified path ``vertices`` retimed with corner
+    blends of ``deviation`` (:meth:`raft_gym.experts.GlobalExpert._time_and_verify`'s passing retry)."""
+    return time_parametrize(vertices, max_deviation=deviation).aligned(SEQUENCE_LENGTH - 1).resample(SEQUENCE_LENGTH)[0]
+
+
+def _table(prims) -> tuple[np.ndarray, np.ndarray]:
+    """(kinds (n,) uint8, values (n, 10) float64) of Cuboids / Cylinders."""
+    rows = [np.concatenate([p.center, p.dims, p.quat]) if isinstance(p, Cuboid) else
+            np.concatenate([p.center, [p.radius, p.height, 0.0], p.quat]) for p in prims]
+    return (np.array([0 if isinstance(p, Cuboid) else 1 for p in prims], np.uint8),
+            np.array(rows, np.float64).reshape(-1, 10))
 
 
 def _primitive(kind: int, v: np.ndarray) -> Cuboid | Cylinder:
     return Cuboid(v[:3], v[3:6], v[6:]) if kind == 0 else Cylinder(v[:3], v[3], v[4], v[6:])
 
 
-def _path(x, what: str) -> np.ndarray:
-    x = np.asarray(x, dtype=np.float32)
+def _volume_candidates(scene, goal_pose: np.ndarray) -> list:
+    cube = Cuboid(goal_pose[:3, 3], [TARGET_CUBE] * 3, matrix_to_quat(goal_pose[:3, :3]))
+    return [cube, *scene.support_volumes, *scene.metadata.get("merged_volumes", [])]
+
+
+def _scene_from_seed(p: PlanningProblem) -> tuple[int, list[int], int] | None:
+    """(rejected scenes, volume codes, scene hash) when the row's scene rebuilds from its seed (module docstring),
+    else None."""
+    rejected = p.info.get("rejected_scenes")
+    if p.scene is None or not isinstance(rejected, int) or not 0 <= rejected < 2**15:
+        return None
+    scene = generate_scene(p.scene_type, scene_seed(p.scene_type, p.seed, rejected))
+    kinds, values = _table(scene.obstacles)
+    want = _table(p.obstacles)
+    if not (np.array_equal(kinds, want[0]) and np.array_equal(values, want[1])):
+        return None
+    candidates = [_table([c]) for c in _volume_candidates(scene, p.goal_pose)]
+    codes = []
+    for volume in (p.target_volume, *p.negative_volumes):
+        k, v = _table([volume])
+        code = next((j for j, (ck, cv) in enumerate(candidates) if np.array_equal(ck, k) and np.array_equal(cv, v)),
+                    None)
+        if code is None:
+            return None
+        codes.append(code)
+    table = np.concatenate([kinds, *(candidates[c][0] for c in codes)]), \
+        np.concatenate([values, *(candidates[c][1] for c in codes)])
+    return rejected, codes, digest(*table)
+
+
+def _path(x, what: str, dtype=np.float32) -> np.ndarray:
+    x = np.asarray(x, dtype=dtype)
     if x.shape != (SEQUENCE_LENGTH, 7) or not np.isfinite(x).all():
         raise ValueError(f"{what} must be a finite ({SEQUENCE_LENGTH}, 7) path, got shape {x.shape} (or NaN / inf)")
     return x
 
 
+def _sparse_global(i: int, r: DemoRow) -> tuple[np.ndarray, float, int]:
+    """(interior vertices, deviation, hash) of row ``i``'s global path; ValueError unless they rebuild it."""
+    path = _path(r.global_path, f"row {i}: global path", np.float64)
+    v = np.asarray(r.global_vertices, dtype=np.float64)
+    ends = np.stack([r.problem.q_start, np.full(7, np.nan) if r.problem.q_goal is None else r.problem.q_goal])
+    if v.ndim != 2 or v.shape[1:] != (7,) or len(v) < 2 or not np.array_equal(v[[0, -1]], ends):
+        raise ValueError(f"row {i}: global_vertices must be (M ≥ 2, 7) from the problem's q_start to its q_goal")
+    deviation = float(r.global_deviation)
+    if digest(rebuild_global_path(v, deviation)) != digest(path):
+        raise ValueError(f"row {i}: the global path is not the retiming of its global_vertices with max_deviation "
+                         f"{deviation!r} (raft_gym.data.compact.rebuild_global_path)")
+    return v[1:-1], deviation, digest(path)
+
+
 def rows_to_columns(rows: list[DemoRow]) -> dict[str, np.ndarray]:
     """Demo rows → the shard's columns (module docstring)."""
     cols = {k: np.zeros((len(rows), *shape), dtype) for k, (shape, dtype) in ROW_COLUMNS.items()}
-    kinds, prims, paths = [], [], {"global": [], "hybrid": []}
+    other = {k: [] for k in OTHER_COLUMNS}
     for i, r in enumerate(rows):
         p = r.problem
         cols["slot"][i], cols["attempt"][i], cols["problem_seed"][i] = r.slot, r.attempt, p.seed
@@ -111,19 +206,30 @@ def rows_to_columns(rows: list[DemoRow]) -> dict[str, np.ndarray]:
         cols["q_goal"][i] = np.nan if p.q_goal is None else p.q_goal
         cols["goal_pose"][i] = p.goal_pose[:3]
         cols["num_obstacles"][i], cols["num_negative_volumes"][i] = len(p.obstacles), len(p.negative_volumes)
-        for prim in (*p.obstacles, p.target_volume, *p.negative_volumes):
-            kind, v = _primitive_row(prim)
-            kinds.append(kind)
-            prims.append(v)
-        for expert, path in (("global", r.global_path), ("hybrid", r.hybrid_path)):
-            if path is not None:
-                paths[expert].append(_path(path, f"row {i}: {expert} path"))
-            cols[EXPERT_PATHS[expert][0]][i] = path is not None
+        rebuilt = _scene_from_seed(p)
+        if rebuilt is None:
+            cols["rejected_scenes"][i] = -1
+            kinds, values = _table([*p.obstacles, p.target_volume, *p.negative_volumes])
+            other["primitive_kind"] += list(kinds)
+            other["primitives"] += list(values)
+        else:
+            cols["rejected_scenes"][i], codes, cols["scene_hash"][i] = rebuilt
+            other["volume_codes"] += codes
+        if r.global_path is not None and r.global_vertices is not None:
+            interior, deviation, h = _sparse_global(i, r)
+            cols["global_sparse"][i] = True
+            other["global_vertex_counts"].append(len(interior))
+            other["global_vertices"] += list(interior)
+            other["global_deviation"].append(deviation)
+            other["global_hash"].append(h)
+        elif r.global_path is not None:
+            other["global_paths"].append(_path(r.global_path, f"row {i}: global path"))
+        if r.hybrid_path is not None:
+            other["hybrid_paths"].append(_path(r.hybrid_path, f"row {i}: hybrid path"))
+        cols["has_global_path"][i], cols["has_hybrid_path"][i] = r.global_path is not None, r.hybrid_path is not None
         cols["planning_time"][i] = r.planning_time
-    cols["primitive_kind"] = np.array(kinds, np.uint8)
-    cols["primitives"] = np.array(prims, np.float64).reshape(-1, 10)
-    for expert, (_, key) in EXPERT_PATHS.items():
-        cols[key] = np.array(paths[expert], np.float32).reshape(-1, SEQUENCE_LENGTH, 7)
+    for key, (shape, dtype) in OTHER_COLUMNS.items():
+        cols[key] = np.array(other[key], dtype).reshape(-1, *shape)
     return cols
 
 
@@ -160,50 +266,78 @@ def is_compact_shard(path: str | os.PathLike) -> bool:
     return zipfile.is_zipfile(path)
 
 
+def _version_1_defaults(n: int) -> dict[str, np.ndarray]:
+    """The version 2 members of a version 1 shard of ``n`` rows: stored primitives, dense paths."""
+    out = {k: np.zeros((0, *OTHER_COLUMNS[k][0]), OTHER_COLUMNS[k][1]) for k in VERSION_2_MEMBERS if k in OTHER_COLUMNS}
+    return {**out, "rejected_scenes": np.full(n, -1, np.int16), "scene_hash": np.zeros(n, np.uint32),
+            "global_sparse": np.zeros(n, bool)}
+
+
 class CompactShard:
     """A compact shard read into memory and validated (ValueError naming the file and the member).
 
     ``columns`` (module docstring), ``meta``, ``len()`` = rows; ``problem(i)`` the row's problem,
     ``paths(expert)`` → (rows that have one, (n, T, 7) float32), ``scene_columns()`` the padded Primitives
-    fields of all rows, ``identity()`` the columns that decide a row (timings left out)."""
+    fields of all rows, ``identity()`` the columns that decide a row (timings left out). Rebuilt scenes and
+    paths are computed on first use and kept."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = os.fspath(path)
         try:
             with zipfile.ZipFile(self.path) as zf:
                 self.meta = json.loads(zf.read(META).decode("utf-8"))
-                self.columns = {k: np.lib.format.read_array(zf.open(f"{k}.npy"), allow_pickle=False)
-                                for k in (*ROW_COLUMNS, *OTHER_COLUMNS)}
+                version = self.meta.get("version") if isinstance(self.meta, dict) else None
+                names = [k for k in (*ROW_COLUMNS, *OTHER_COLUMNS) if version != 1 or k not in VERSION_2_MEMBERS]
+                self.columns = {k: np.lib.format.read_array(zf.open(f"{k}.npy"), allow_pickle=False) for k in names}
         except FileNotFoundError:
             raise
         except (OSError, zipfile.BadZipFile, KeyError, ValueError, UnicodeDecodeError) as e:
             raise ValueError(f"{self.path}: not a readable {FORMAT_NAME} shard ({type(e).__name__}: {e})") from None
+        if version == 1:
+            self.columns.update(_version_1_defaults(len(self.columns["slot"])))
         self._validate()
-        counts = self.columns["num_obstacles"].astype(np.int64) + 1 + self.columns["num_negative_volumes"]
-        self.offsets = np.concatenate([[0], np.cumsum(counts)])
+        c = self.columns
+        stored = c["rejected_scenes"] < 0
+        volumes = 1 + c["num_negative_volumes"].astype(np.int64)
+        self._offsets = {"primitives": np.concatenate([[0], np.cumsum(np.where(stored, c["num_obstacles"] + volumes, 0))]),
+                         "volumes": np.concatenate([[0], np.cumsum(np.where(stored, 0, volumes))]),
+                         "vertices": np.concatenate([[0], np.cumsum(c["global_vertex_counts"].astype(np.int64))])}
+        self._tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._paths: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
     def _validate(self) -> None:
         meta, cols = self.meta, self.columns
         if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
             raise ValueError(f"{self.path}: {META} does not name the format {FORMAT_NAME!r}")
-        if meta.get("version") != FORMAT_VERSION:
-            raise ValueError(f"{self.path}: format version {meta.get('version')!r}, this reader supports "
+        if meta.get("version") not in (1, FORMAT_VERSION):
+            raise ValueError(f"{self.path}: format version {meta.get('version')!r}, this reader supports 1 and "
                              f"{FORMAT_VERSION}")
         n = len(cols["slot"])
-        expected = {"primitive_kind": None, "primitives": None,
-                    "global_paths": int(cols["has_global_path"].sum()), "hybrid_paths": int(cols["has_hybrid_path"].sum())}
-        for key, (shape, dtype) in {**ROW_COLUMNS, **OTHER_COLUMNS}.items():
+        for key, (shape, dtype) in ROW_COLUMNS.items():
             v = cols[key]
-            rows = n if key in ROW_COLUMNS else expected[key]
-            if v.dtype != dtype or v.shape[1:] != shape or (rows is not None and len(v) != rows):
+            if v.dtype != dtype or v.shape != (n, *shape):
                 raise ValueError(f"{self.path}: member {key!r} has shape {v.shape} dtype {v.dtype}, expected "
-                                 f"({rows if rows is not None else 'M'}, *{shape}) {np.dtype(dtype)}")
-        m = int(cols["num_obstacles"].sum()) + n + int(cols["num_negative_volumes"].sum())
-        if len(cols["primitives"]) != m or len(cols["primitive_kind"]) != m:
-            raise ValueError(f"{self.path}: {len(cols['primitives'])} primitives, the row counts say {m}")
+                                 f"{(n, *shape)} {np.dtype(dtype)}")
+        stored, sparse = cols["rejected_scenes"] < 0, cols["global_sparse"]
+        negatives, obstacles = cols["num_negative_volumes"].astype(np.int64), cols["num_obstacles"].astype(np.int64)
+        counts = cols["global_vertex_counts"]
+        expected = {"volume_codes": int((1 + negatives)[~stored].sum()),
+                    "primitive_kind": int((obstacles + 1 + negatives)[stored].sum()),
+                    "global_vertex_counts": int(sparse.sum()), "global_deviation": int(sparse.sum()),
+                    "global_hash": int(sparse.sum()), "hybrid_paths": int(cols["has_hybrid_path"].sum()),
+                    "global_paths": int((cols["has_global_path"] & ~sparse).sum())}
+        expected["primitives"], expected["global_vertices"] = expected["primitive_kind"], int(counts.sum())
+        for key, (shape, dtype) in OTHER_COLUMNS.items():  # the counts come before the vertices
+            v, rows = cols[key], expected[key]
+            if v.dtype != dtype or v.shape != (rows, *shape):
+                raise ValueError(f"{self.path}: member {key!r} has shape {v.shape} dtype {v.dtype}, expected "
+                                 f"{(rows, *shape)} {np.dtype(dtype)}")
         if meta.get("num_rows") != n:
             raise ValueError(f"{self.path}: {n} rows, {META} says {meta.get('num_rows')}")
-        for key in ("global_paths", "hybrid_paths", "primitives", "q_start", "goal_pose"):
+        if (sparse & ~cols["has_global_path"]).any() or (cols["rejected_scenes"] < -1).any():
+            raise ValueError(f"{self.path}: global_sparse on a row without a global path, or rejected_scenes < -1")
+        for key in ("global_paths", "hybrid_paths", "primitives", "q_start", "goal_pose", "global_vertices",
+                    "global_deviation"):
             if not np.isfinite(cols[key]).all():
                 raise ValueError(f"{self.path}: member {key!r} contains NaN or inf")
         if (cols["scene_type"] >= len(SCENE_TYPES)).any() or (cols["problem_type"] >= len(PROBLEM_TYPES)).any():
@@ -220,10 +354,30 @@ class CompactShard:
         """The columns that decide the rows (everything but the timings)."""
         return {k: v for k, v in self.columns.items() if k not in TIMING_COLUMNS}
 
+    def _row_table(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(kinds, values) of row ``i``'s obstacles, target and negative volumes: stored, or rebuilt from the seed
+        and checked against ``scene_hash`` (module docstring)."""
+        if i in self._tables:
+            return self._tables[i]
+        c = self.columns
+        rejected = int(c["rejected_scenes"][i])
+        if rejected < 0:
+            lo, hi = self._offsets["primitives"][i:i + 2]
+            return c["primitive_kind"][lo:hi], c["primitives"][lo:hi]
+        scene_type, seed = SCENE_TYPES[c["scene_type"][i]], int(c["problem_seed"][i])
+        scene = generate_scene(scene_type, scene_seed(scene_type, seed, rejected))
+        candidates = _volume_candidates(scene, np.vstack([c["goal_pose"][i], [0.0, 0.0, 0.0, 1.0]]))
+        lo, hi = self._offsets["volumes"][i:i + 2]
+        table = _table([*scene.obstacles, *(candidates[k] for k in c["volume_codes"][lo:hi] if k < len(candidates))])
+        if len(table[0]) != c["num_obstacles"][i] + hi - lo or digest(*table) != c["scene_hash"][i]:
+            raise ValueError(f"{self.path}: row {i}: the {scene_type} scene rebuilt from problem seed {seed} (after "
+                             f"{rejected} rejected scenes) does not match its stored hash: this numpy / raft_gym "
+                             f"build generates other scenes than the writer's; regenerate the shard with it")
+        self._tables[i] = table
+        return table
+
     def _row_primitives(self, i: int) -> list:
-        lo, hi = self.offsets[i], self.offsets[i + 1]
-        return [_primitive(int(k), v) for k, v in zip(self.columns["primitive_kind"][lo:hi],
-                                                      self.columns["primitives"][lo:hi])]
+        return [_primitive(int(k), v) for k, v in zip(*self._row_table(i))]
 
     def problem(self, i: int) -> PlanningProblem:
         """Row ``i``'s problem: its obstacles, start, goal pose, target / negative volumes, q_goal and seed as
@@ -240,19 +394,37 @@ class CompactShard:
                                q_goal=None if np.isnan(q_goal).any() else q_goal)
 
     def paths(self, expert: str) -> tuple[np.ndarray, np.ndarray]:
-        """(rows with an ``expert`` ("global" | "hybrid") path, their (n, T, 7) float32 paths)."""
-        has, key = EXPERT_PATHS[expert]
-        return np.flatnonzero(self.columns[has]), self.columns[key]
+        """(rows with an ``expert`` ("global" | "hybrid") path, their (n, T, 7) float32 paths); sparse global
+        paths are rebuilt (≈ 10 ms each, once) and checked against their hashes."""
+        if expert not in self._paths:
+            has, key = EXPERT_PATHS[expert]
+            c = self.columns
+            rows = np.flatnonzero(c[has])
+            out = c[key] if expert == "hybrid" else np.zeros((len(rows), SEQUENCE_LENGTH, 7), np.float32)
+            if expert == "global":
+                sparse = c["global_sparse"][rows]
+                out[~sparse] = c["global_paths"]
+                for k, (i, j) in enumerate(zip(rows[sparse], np.flatnonzero(sparse))):
+                    lo, hi = self._offsets["vertices"][k:k + 2]
+                    vertices = np.concatenate([c["q_start"][i:i + 1], c["global_vertices"][lo:hi], c["q_goal"][i:i + 1]])
+                    path = rebuild_global_path(vertices, float(c["global_deviation"][k]))
+                    if digest(path) != c["global_hash"][k]:
+                        raise ValueError(f"{self.path}: row {i}: the global path rebuilt from its vertices does not "
+                                         f"match its stored hash: this numpy / raft_gym build retimes differently "
+                                         f"from the writer's; regenerate the shard with it")
+                    out[j] = path
+            self._paths[expert] = rows, out
+        return self._paths[expert]
 
     def scene_columns(self, rows: np.ndarray | None = None, min_width: int = 1) -> dict[str, np.ndarray]:
         """The obstacles of ``rows`` (default all) as padded Primitives fields (``PRIMITIVE_FIELDS`` of
         :mod:`raft_gym.data.hdf5`; float64, widths ≥ ``min_width``, zero-volume boards masked out)."""
         rows = np.arange(len(self)) if rows is None else np.asarray(rows, dtype=np.int64)
-        c = self.columns
-        starts, counts = self.offsets[rows], c["num_obstacles"][rows].astype(np.int64)
+        counts = self.columns["num_obstacles"][rows].astype(np.int64)
+        tables = [self._row_table(int(r)) for r in rows]
         owner = np.repeat(np.arange(len(rows)), counts)
-        index = np.repeat(starts - (np.cumsum(counts) - counts), counts) + np.arange(counts.sum())
-        kind, prims = c["primitive_kind"][index], c["primitives"][index]
+        kind = np.concatenate([np.zeros(0, np.uint8), *(t[0][:n] for t, n in zip(tables, counts))])
+        prims = np.concatenate([np.zeros((0, 10)), *(t[1][:n] for t, n in zip(tables, counts))])
         out = {}
         for name, code in (("cuboid", 0), ("cylinder", 1)):
             sel = kind == code

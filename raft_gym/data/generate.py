@@ -21,12 +21,13 @@ cubby 1/6, dresser 1/3; problem types task-oriented 1/2, neutral start 1/4, neut
 planned both ways upstream, so start / goal are equally frequent).
 
 Files in ``out``. Shard k is written once its slots are done, as the compact shard ``shard_{k:05d}.npz``
-(:mod:`raft_gym.data.compact`: seeds, problem geometry and float32 paths, ≈ 2.1 kB a demo; written to a
-temporary file then renamed, so a killed worker leaves no partial file), its settings and per-family attempt
-statistics in its ``meta.json``. Run again with the same settings (``workers`` / ``backend`` may differ), a run
+(:mod:`raft_gym.data.compact`: seeds, the scene by seed, the global expert's simplified path, hybrid paths dense,
+bytes per demo in docs/DATA.md; written to a temporary file then renamed, so a killed worker leaves no partial
+file), its settings and per-family attempt statistics in its ``meta.json``. Run again with the same settings (``workers`` / ``backend`` may differ), a run
 skips every shard that opens and carries the same settings, removes the temporaries killed workers left and
-redoes the others: no corrupt, duplicated or missing rows after any number of kills. Directories of generator
-version 1 (HDF5 shards) are not resumed (one line says so); their shard files stay readable demo files.
+redoes the others: no corrupt, duplicated or missing rows after any number of kills. Directories of older
+generator versions (1: HDF5 shards, 2: format 1 compact shards) are not resumed (one line says so); their shard
+files stay readable demo files.
 ``manifest.json`` (written atomically after every shard) makes the directory a versioned demo set
 (:mod:`raft_gym.data.demo_set`: checksums, export, regeneration): the settings, the generator version, the
 equivalent command, the source commit, the seed derivation, per shard its file, sha256, bytes, demos and

@@ -28,8 +28,9 @@ __all__ = ["GENERATOR_VERSION", "TRAINING_DOMAIN", "TRAINING_SEED_OFFSET", "SCEN
            "empty_stats"]
 
 #: 1: HDF5 shards, slot streams default_rng([seed, k, j]), problem seeds integers(2**62); 2: compact shards and
-#: the training seed domain (module docstring)
-GENERATOR_VERSION = 2
+#: the training seed domain (module docstring); 3: the same rows in format 2 (scenes from seeds, global paths as
+#: the expert's simplified path)
+GENERATOR_VERSION = 3
 TRAINING_DOMAIN = 0x72616674_67656E31  # "raftgen1"
 TRAINING_SEED_OFFSET = 2**62
 SCENE_MIX = {"tabletop": 1 / 3, "cubby": 1 / 6, "merged_cubby": 1 / 6, "dresser": 1 / 3}
@@ -164,7 +165,8 @@ def run_shard(task: ShardTask) -> dict:
                     _count(st, "failures", expert.last_result.reason or "expert failed")
             _event(scene, kind, result is not None)
             if result is not None:
-                rows[j] = DemoRow(j, attempt, problem, result.trajectory, None, float(result.planning_time))
+                rows[j] = DemoRow(j, attempt, problem, result.trajectory, None, float(result.planning_time),
+                                  result.path, result.max_deviation)
                 break
     return _finish(task, rows, stats, t0)
 
@@ -220,7 +222,8 @@ def _run_hybrid_shard(task: ShardTask) -> dict:
             if ok:
                 rows[j] = DemoRow(j, attempt, problem, None if g is None else g.trajectory,
                                   h.trajectory if h.success else None,
-                                  float((g.planning_time if g is not None else 0.0) + h.planning_time))
+                                  float((g.planning_time if g is not None else 0.0) + h.planning_time),
+                                  None if g is None else g.path, None if g is None else g.max_deviation)
     return _finish(task, rows, stats, t0)
 
 

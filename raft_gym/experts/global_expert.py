@@ -72,8 +72,10 @@ MERGE_STATE_CHECKS = True
 class ExpertResult:
     """Outcome of one query. On success ``trajectory`` (H, 7) float64 equally spaced in ``times`` (H,) over
     ``duration`` s, starting exactly at q_start and ending exactly at ``q_goal``; ``raw_path`` (the planner's
-    states) and ``path`` (after simplification) are (M, 7). On failure ``reason`` says which step failed and
-    the fields of the steps not reached are None. ``planning_time`` is the OMPL solve time (s);
+    states) and ``path`` (after simplification) are (M, 7); ``max_deviation`` is the corner-blend deviation of
+    the retry that passed, so ``trajectory`` is ``time_parametrize(path, max_deviation=max_deviation)
+    .aligned(H - 1).resample(H)[0]`` bit for bit (what compact shards store instead of it). On failure ``reason``
+    says which step failed and the fields of the steps not reached are None. ``planning_time`` is the OMPL solve time (s);
     ``timings`` the wall time (s) of every step; ``stats`` the validity / motion call counts."""
 
     success: bool
@@ -85,6 +87,7 @@ class ExpertResult:
     planning_time: float | None = None
     raw_path: np.ndarray | None = None
     path: np.ndarray | None = None
+    max_deviation: float | None = None
     q_goal: np.ndarray | None = None
     seed: int | None = None
     timings: dict = field(default_factory=dict)
@@ -333,6 +336,7 @@ class GlobalExpert(PybulletExpert):
             result.stats["retime_attempts"] = attempt + 1
             if reason is None:
                 result.trajectory, result.times, result.duration = traj, times, float(times[-1])
+                result.max_deviation = deviation
                 result.success = True
                 return
         result.reason = reason
