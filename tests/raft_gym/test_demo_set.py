@@ -1,5 +1,6 @@
-"""Compact shards (exact round trip, fixed bytes, the scene columns, corrupt members, bytes per demo), a demo set's
-manifest (regenerating a shard from its entry), the rule on loaded paths, and no leakage of the splits."""
+"""Compact shards (exact round trip, fixed bytes, the scene columns, corrupt members, bytes per demo, format 1
+still read), a demo set's manifest (regenerating a shard from its entry), scenes and global paths rebuilt from
+what regenerates them (hash-checked), the rule on loaded paths, and no leakage of the splits."""
 import io
 import json
 import zipfile
@@ -8,12 +9,14 @@ import numpy as np
 import pytest
 import torch
 
-from raft_gym.data.compact import CompactShard, DemoRow, shard_bytes, rows_to_columns, write_compact_shard
+from raft_gym.data.compact import (META, VERSION_2_MEMBERS, CompactShard, DemoRow, rebuild_global_path, rows_to_columns,
+                                   shard_bytes, write_compact_shard)
 from raft_gym.data.demo_set import regenerate_shard
 from raft_gym.data.generate import GenerateConfig, generate
 from raft_gym.data.leakage import check_disjoint
 from raft_gym.data.shards import SCENE_MIX, TRAINING_SEED_OFFSET, shard_path
 from raft_gym.data.splits import available_splits, load_split
+from raft_gym.problems import PROBLEM_TYPES, sample_problem
 from raft_gym.scene.primitives import Primitives
 from raft_gym.sim.verifier import BulletVerifier
 
@@ -94,6 +97,24 @@ def test_a_corrupt_member_is_one_line(tmp_path):
         CompactShard(tmp_path / "junk.npz")
 
 
+def test_format_1_shards_are_read_and_other_versions_refused(tmp_path):
+    rows = _rows([("tabletop", 1), ("cubby", 2)], np.random.default_rng(6))
+    cols = rows_to_columns(rows)
+    for version, drop in ((1, VERSION_2_MEMBERS), (3, ())):
+        with zipfile.ZipFile(tmp_path / f"v{version}.npz", "w") as zf:
+            for key, value in cols.items():
+                if key not in drop:
+                    buf = io.BytesIO()
+                    np.save(buf, value)
+                    zf.writestr(f"{key}.npy", buf.getvalue())
+            zf.writestr(META, json.dumps({"format": "raft_gym.compact_demos", "version": version, "num_rows": 2}))
+    old = CompactShard(tmp_path / "v1.npz")
+    assert [old.problem(i) for i in range(2)] == [r.problem for r in rows]
+    assert np.array_equal(old.paths("global")[1], np.stack([r.global_path for r in rows]).astype(np.float32))
+    with pytest.raises(ValueError, match=r"v3.npz: format version 3, this reader supports 1 and 2$"):
+        CompactShard(tmp_path / "v3.npz")
+
+
 def test_bytes_per_demo_stay_within_budget(tmp_path):
     """100 rows in the families' proportions, every row with both experts' paths (the largest rows "both" writes),
     plus the cylinder, board and volumes demo_problem adds: ≤ 5,000 bytes a demo, file size ÷ rows."""
@@ -124,6 +145,40 @@ def test_a_shard_regenerates_from_its_manifest_entry(run, tmp_path):
     assert regenerated.summary["settings"] == original.summary["settings"]
     with pytest.raises(ValueError, match="no shard 5"):
         regenerate_shard(run, 5, tmp_path)
+
+
+def test_generated_rows_store_what_regenerates_them(run, tmp_path):
+    """A generated row stores no primitives and no dense global path: its scene and volumes rebuild from the seed
+    (= sample_problem's), its path from the expert's vertices (hash-checked; a wrong hash is one line)."""
+    shard = CompactShard(shard_path(run, 0))
+    c = shard.columns
+    assert (c["rejected_scenes"] >= 0).all() and c["global_sparse"].all() and len(c["primitives"]) == 0
+    assert len(c["global_paths"]) == 0 and len(c["global_vertices"]) == c["global_vertex_counts"].sum()
+    for i in range(len(shard)):
+        sampled = sample_problem("tabletop", PROBLEM_TYPES[c["problem_type"][i]], int(c["problem_seed"][i]))
+        assert shard.problem(i).to_dict() == {**sampled.to_dict(), "scene": None, "info": {}}
+    for key, call in (("scene_hash", lambda s: s.problem(1)), ("global_hash", lambda s: s.paths("global"))):
+        cols = {k: v.copy() for k, v in c.items()}
+        cols[key][-1] ^= 1
+        (tmp_path / "bad.npz").write_bytes(shard_bytes(cols, {}))
+        with pytest.raises(ValueError, match=r"bad.npz: row 1: the .* rebuilt from .* does not match its stored "
+                                             r"hash") as e:
+            call(CompactShard(tmp_path / "bad.npz"))
+        assert "\n" not in str(e.value)
+
+
+def test_a_sparse_path_must_rebuild_the_given_one():
+    rng = np.random.default_rng(7)
+    p = demo_problem("cubby", 1, rng)
+    vertices = np.stack([p.q_start, (p.q_start + p.q_goal) / 2 + 0.1, p.q_goal])
+    path = rebuild_global_path(vertices, 0.025)
+    cols = rows_to_columns([DemoRow(0, 0, p, path, None, 0.0, vertices, 0.025)])
+    assert cols["global_sparse"].tolist() == [True] and cols["global_vertices"].shape == (1, 7)
+    for bad, words in (((path, vertices, 0.1), "not the retiming of its global_vertices with max_deviation 0.1"),
+                       ((path.astype(np.float32), vertices, 0.025), "not the retiming"),
+                       ((path, vertices[1:], 0.025), "must be .* from the problem's q_start to its q_goal")):
+        with pytest.raises(ValueError, match=f"row 0: .*{words}"):
+            rows_to_columns([DemoRow(0, 0, p, bad[0], None, 0.0, bad[1], bad[2])])
 
 
 def test_loaded_paths_pass_the_rule_on_the_loaded_problems(run):

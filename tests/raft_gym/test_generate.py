@@ -139,9 +139,12 @@ def test_other_settings_and_older_generators_are_refused(reference, tmp_path):
     old = tmp_path / "old"
     old.mkdir()
     settings = {k: v for k, v in GenerateConfig(out=str(old), **SETTINGS).fingerprint().items() if k != "generator"}
-    (old / "manifest.json").write_text(json.dumps({"settings": settings, "shards": []}))
-    with pytest.raises(ValueError, match=f"generator version 1, this raft-gym writes version {GENERATOR_VERSION}"):
-        generate(GenerateConfig(out=str(old), progress=False, **SETTINGS))
+    for version in (1, 2):  # 2: format 1 compact shards (dense paths, stored primitives)
+        stored = settings if version == 1 else {**settings, "generator": version}
+        (old / "manifest.json").write_text(json.dumps({"settings": stored, "shards": []}))
+        with pytest.raises(ValueError, match=f"generator version {version}, this raft-gym writes version "
+                                             f"{GENERATOR_VERSION}"):
+            generate(GenerateConfig(out=str(old), progress=False, **SETTINGS))
 
 
 def test_merge_exports_mpinets_hdf5(reference, tmp_path):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from raft_gym.data.compact import rebuild_global_path
 from raft_gym.experts import ConfigChecker, GlobalExpert
 from raft_gym.experts.config_checker import SceneAndSelfSpheres
 from raft_gym.experts.global_expert import BatchedMotionValidator
@@ -72,6 +73,9 @@ def test_expert_demo_per_family(expert, problems, key):
     assert result.planner == "rrtconnect" and result.planning_time > 0
     np.testing.assert_array_equal(result.raw_path[[0, -1]], [problem.q_start, problem.q_goal])
     np.testing.assert_array_equal(result.path[[0, -1]], [problem.q_start, problem.q_goal])
+    # what compact shards store instead of the 50 waypoints rebuilds them bit for bit
+    assert result.max_deviation in (0.1, 0.025, 0.0)
+    assert rebuild_global_path(result.path, result.max_deviation).tobytes() == result.trajectory.tobytes()
     assert result.stats["plan_motions"] >= 1 and result.timings["total"] >= result.planning_time
 
 
