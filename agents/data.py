@@ -4,7 +4,8 @@
 (:class:`raft_gym.data.compact.CompactShard`; a directory with a ``manifest.json`` is a demo set whose shards are
 checked against their sha256 first, :func:`raft_gym.data.demo_set.verified_shards`) or HDF5 files in MπNets'
 layout (users' MπNets files, older HDF5 shards; :class:`raft_gym.data.hdf5.DatasetReader`, in blocks) — and
-keeps per row, as tensors on ``device``:
+keeps per row, as tensors on ``device`` (format 2 compact shards rebuild their scenes and global paths once, here:
+≈ 10 ms of CPU a demo, docs/DATA.md):
 
 - ``anchors`` (N, 7) float32: :func:`raft_gym.geometry.spline.subsample_arc_length` of the expert trajectory to
   N = ``num_anchors`` configurations at uniform joint-space arc length (computed in float64, then cast), so

@@ -10,42 +10,36 @@ member                     shape, dtype     meaning
 =========================  ===============  ====================================================================
 ``slot``                   (N,) uint32      slot j of the shard the row fills
 ``attempt``                (N,) uint16      which of the slot's problem seeds filled it (0 = the first)
-``problem_seed``           (N,) int64       ``sample_problem(scene_type, problem_type, problem_seed)`` rebuilds
-                                            the problem exactly (≈ 0.5 s: IK), the experts' seed too
+``problem_seed``           (N,) int64       ``sample_problem(scene_type, problem_type, ·)``'s and the experts'
 ``scene_type``             (N,) uint8       index into ``meta["labels"]["scene_type"]`` (SCENE_TYPES)
 ``problem_type``           (N,) uint8       index into ``meta["labels"]["problem_type"]`` (PROBLEM_TYPES)
-``q_start`` / ``q_goal``   (N, 7) float64   the problem's start / sampled goal configuration (q_goal NaN: none)
+``q_start`` / ``q_goal``   (N, 7) float64   the start / sampled goal configuration (q_goal NaN: none)
 ``goal_pose``              (N, 3, 4) f8     top three rows of the goal pose of ``right_gripper``
 ``num_obstacles``          (N,) uint16      obstacles of the row (upstream order, zero-volume boards kept)
 ``num_negative_volumes``   (N,) uint8       negative volumes of the row
 ``rejected_scenes``        (N,) int16       ≥ 0: the scene is ``generate_scene(scene_type, scene_seed(...))``
-                                            (:func:`scene_seed`: sample_problem's redraw rule), rebuilt at load
-                                            (no IK); −1: the row's primitives are stored
-``scene_hash``             (N,) uint32      :func:`digest` of the row's rebuilt primitive table (checked)
-``volume_codes``           (K,) uint8       rebuilt rows: target then negative volumes as indices into
-                                            [the goal pose's TARGET_CUBE cube, *support_volumes,
-                                            *metadata["merged_volumes"]]
+                                            (sample_problem's redraw rule; no IK); −1: primitives stored
+``neutral_draw``           (N,) int8        ≥ 0: the neutral q_start / q_goal (stored as zeros) is that row of
+                                            :func:`neutral_draws` of the scene; −1: stored
+``scene_hash``             (N,) uint32      :func:`digest` of the rebuilt primitive table, q_start, q_goal
+``volume_codes``           (K,) uint8       target, negatives: indices into [the TARGET_CUBE cube at the goal
+                                            pose, *support_volumes, *metadata["merged_volumes"]]
 ``primitive_kind``         (M,) uint8       stored rows: 0 cuboid, 1 cylinder
 ``primitives``             (M, 10) f8       centre xyz, size (cuboid: full dims; cylinder: radius, height, 0),
                                             quaternion wxyz; per stored row: obstacles, target, negatives
 ``has_global_path``        (N,) bool        whether the row has a global (OMPL) path
-``global_sparse``          (N,) bool        stored as the expert's simplified path: ``global_vertex_counts``
-                                            (S,) uint16 interior vertices each, ``global_vertices`` (V, 7) f8
-                                            (q_start and q_goal are the ends), ``global_deviation`` (S,) f8
-                                            (ExpertResult.max_deviation) and ``global_hash`` (S,) uint32 of the
-                                            float64 path :func:`rebuild_global_path` gives (checked)
+``global_sparse``          (N,) bool        as the expert's simplified path: ``global_vertex_counts`` (S,) u2,
+                                            interior ``global_vertices`` (V, 7) f8, ``global_deviation`` (S,)
+                                            f8 (max_deviation), ``global_hash`` (S,) u4 of the float64 path
 ``global_paths``           (G, T, 7) f4     the other global paths, dense
 ``has_hybrid_path``        (N,) bool        the same for the hybrid expert, ``hybrid_paths`` (H, T, 7) float32
 ``planning_time``          (N,) float32     seconds (machine dependent: left out of row identity)
 =========================  ===============  ====================================================================
 
-``meta.json``: ``format`` = FORMAT_NAME, ``version``, ``labels``, ``sequence_length``, ``num_rows`` and the
-writer's ``summary`` (the generate shard's settings, stats and timings). The writer stores a row's scene by
-seed only when ``generate_scene`` rebuilds its obstacles bit for bit and every volume is a candidate, and a
-global path sparse only when its vertices rebuild it bit for bit; a loaded path is float32 of the written one,
-and :meth:`CompactShard.problem` rebuilds the sampled geometry exactly. Rebuilt scenes and paths are checked
-against their hashes (one ValueError line: e.g. another numpy build) and kept in memory. Version 1 shards
-(every row dense and stored) are read as such.
+``meta.json``: ``format`` = FORMAT_NAME, ``version``, ``labels``, ``sequence_length``, ``num_rows``, the writer's
+``summary``. The writer rebuilds a row's scene from its seed (and neutral draw) and its global path from its
+vertices, and stores them that way only when they are bit for bit the given ones. Rebuilt rows are checked
+against their hashes (one ValueError line: e.g. another numpy build) and kept; format 1 shards are read.
 """
 from __future__ import annotations
 
@@ -61,11 +55,13 @@ import numpy as np
 from raft_gym.experts.timing import time_parametrize
 from raft_gym.files import write_atomic
 from raft_gym.problems import PROBLEM_TYPES, TARGET_CUBE, PlanningProblem, matrix_to_quat
+from raft_gym.problems.sampling import NEUTRAL_RANGE, NEUTRAL_TRIES
+from raft_gym.robot import NEUTRAL
 from raft_gym.scene.primitives import Cuboid, Cylinder
 from raft_gym.scene.scenes import SCENE_TYPES, generate_scene
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "META", "SEQUENCE_LENGTH", "TIMING_COLUMNS", "DemoRow", "digest",
-           "scene_seed", "rebuild_global_path", "rows_to_columns", "shard_bytes", "write_compact_shard",
+           "scene_seed", "neutral_draws", "rebuild_global_path", "rows_to_columns", "shard_bytes", "write_compact_shard",
            "is_compact_shard", "CompactShard"]
 
 FORMAT_NAME = "raft_gym.compact_demos"
@@ -78,15 +74,16 @@ ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 ROW_COLUMNS = {"slot": ((), np.uint32), "attempt": ((), np.uint16), "problem_seed": ((), np.int64),
                "scene_type": ((), np.uint8), "problem_type": ((), np.uint8), "q_start": ((7,), np.float64),
                "q_goal": ((7,), np.float64), "goal_pose": ((3, 4), np.float64), "num_obstacles": ((), np.uint16),
-               "num_negative_volumes": ((), np.uint8), "rejected_scenes": ((), np.int16),
+               "num_negative_volumes": ((), np.uint8), "rejected_scenes": ((), np.int16), "neutral_draw": ((), np.int8),
                "scene_hash": ((), np.uint32), "has_global_path": ((), np.bool_), "global_sparse": ((), np.bool_),
                "has_hybrid_path": ((), np.bool_), "planning_time": ((), np.float32)}
 OTHER_COLUMNS = {"volume_codes": ((), np.uint8), "primitive_kind": ((), np.uint8), "primitives": ((10,), np.float64),
                  "global_vertex_counts": ((), np.uint16), "global_vertices": ((7,), np.float64),
                  "global_deviation": ((), np.float64), "global_hash": ((), np.uint32),
                  "global_paths": ((SEQUENCE_LENGTH, 7), np.float32), "hybrid_paths": ((SEQUENCE_LENGTH, 7), np.float32)}
-VERSION_2_MEMBERS = ("rejected_scenes", "scene_hash", "global_sparse", "volume_codes", "global_vertex_counts",
-                     "global_vertices", "global_deviation", "global_hash")
+VERSION_2_MEMBERS = ("rejected_scenes", "neutral_draw", "scene_hash", "global_sparse", "volume_codes",
+                     "global_vertex_counts", "global_vertices", "global_deviation", "global_hash")
+NEUTRAL_COLUMN = {"neutral_start": "q_start", "neutral_goal": "q_goal"}  # where a problem type's neutral q is
 EXPERT_PATHS = {"global": ("has_global_path", "global_paths"), "hybrid": ("has_hybrid_path", "hybrid_paths")}
 
 
@@ -124,6 +121,12 @@ def scene_seed(scene_type: str, seed: int, rejected_scenes: int) -> int:
     return out
 
 
+def neutral_draws(scene_type: str, seed: int) -> np.ndarray:
+    """The (NEUTRAL_TRIES, 7) neutral configurations ``sample_problem`` draws in the scene seeded ``seed``."""
+    rng = np.random.default_rng([int(seed), SCENE_TYPES.index(scene_type), 2])
+    return NEUTRAL.numpy() + rng.uniform(0.0, NEUTRAL_RANGE, (NEUTRAL_TRIES, 7))
+
+
 def rebuild_global_path(vertices: np.ndarray, deviation: float) -> np.ndarray:
     """The global expert's (T, 7) float64 trajectory of its simplified path ``vertices`` retimed with corner
     blends of ``deviation`` (:meth:`raft_gym.experts.GlobalExpert._time_and_verify`'s passing retry)."""
@@ -147,29 +150,26 @@ def _volume_candidates(scene, goal_pose: np.ndarray) -> list:
     return [cube, *scene.support_volumes, *scene.metadata.get("merged_volumes", [])]
 
 
-def _scene_from_seed(p: PlanningProblem) -> tuple[int, list[int], int] | None:
-    """(rejected scenes, volume codes, scene hash) when the row's scene rebuilds from its seed (module docstring),
-    else None."""
+def _scene_from_seed(p: PlanningProblem) -> tuple[int, int, list[int], tuple] | None:
+    """(rejected scenes, scene seed, volume codes, primitive table) when the row's scene rebuilds from its seed
+    (module docstring), else None."""
     rejected = p.info.get("rejected_scenes")
     if p.scene is None or not isinstance(rejected, int) or not 0 <= rejected < 2**15:
         return None
-    scene = generate_scene(p.scene_type, scene_seed(p.scene_type, p.seed, rejected))
-    kinds, values = _table(scene.obstacles)
-    want = _table(p.obstacles)
-    if not (np.array_equal(kinds, want[0]) and np.array_equal(values, want[1])):
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(_table(a), _table(b)))  # noqa: E731
+    seed = scene_seed(p.scene_type, p.seed, rejected)
+    scene = generate_scene(p.scene_type, seed)
+    if not same(scene.obstacles, p.obstacles):
         return None
-    candidates = [_table([c]) for c in _volume_candidates(scene, p.goal_pose)]
-    codes = []
-    for volume in (p.target_volume, *p.negative_volumes):
-        k, v = _table([volume])
-        code = next((j for j, (ck, cv) in enumerate(candidates) if np.array_equal(ck, k) and np.array_equal(cv, v)),
-                    None)
-        if code is None:
-            return None
-        codes.append(code)
-    table = np.concatenate([kinds, *(candidates[c][0] for c in codes)]), \
-        np.concatenate([values, *(candidates[c][1] for c in codes)])
-    return rejected, codes, digest(*table)
+    candidates = _volume_candidates(scene, p.goal_pose)
+    codes = [next((j for j, c in enumerate(candidates) if same([c], [v])), None)
+             for v in (p.target_volume, *p.negative_volumes)]
+    if None in codes:
+        return None
+    kinds, values = _table(scene.obstacles)
+    candidates = [_table([c]) for c in candidates]
+    return rejected, seed, codes, (np.concatenate([kinds, *(candidates[c][0] for c in codes)]),
+                                   np.concatenate([values, *(candidates[c][1] for c in codes)]))
 
 
 def _path(x, what: str, dtype=np.float32) -> np.ndarray:
@@ -208,20 +208,25 @@ def rows_to_columns(rows: list[DemoRow]) -> dict[str, np.ndarray]:
         cols["num_obstacles"][i], cols["num_negative_volumes"][i] = len(p.obstacles), len(p.negative_volumes)
         rebuilt = _scene_from_seed(p)
         if rebuilt is None:
-            cols["rejected_scenes"][i] = -1
+            cols["rejected_scenes"][i] = cols["neutral_draw"][i] = -1
             kinds, values = _table([*p.obstacles, p.target_volume, *p.negative_volumes])
             other["primitive_kind"] += list(kinds)
             other["primitives"] += list(values)
         else:
-            cols["rejected_scenes"][i], codes, cols["scene_hash"][i] = rebuilt
+            cols["rejected_scenes"][i], seed, codes, table = rebuilt
             other["volume_codes"] += codes
+            cols["scene_hash"][i] = digest(*table, cols["q_start"][i], cols["q_goal"][i])
+            key = NEUTRAL_COLUMN.get(p.problem_type)
+            k = next(iter(np.flatnonzero((neutral_draws(p.scene_type, seed) == cols[key][i]).all(1))), -1) if key else -1
+            cols["neutral_draw"][i] = k
+            if k >= 0:
+                cols[key][i] = 0.0
         if r.global_path is not None and r.global_vertices is not None:
             interior, deviation, h = _sparse_global(i, r)
-            cols["global_sparse"][i] = True
-            other["global_vertex_counts"].append(len(interior))
-            other["global_vertices"] += list(interior)
-            other["global_deviation"].append(deviation)
-            other["global_hash"].append(h)
+            cols["global_sparse"][i], other["global_vertices"] = True, other["global_vertices"] + list(interior)
+            for key, value in (("global_vertex_counts", len(interior)), ("global_deviation", deviation),
+                               ("global_hash", h)):
+                other[key].append(value)
         elif r.global_path is not None:
             other["global_paths"].append(_path(r.global_path, f"row {i}: global path"))
         if r.hybrid_path is not None:
@@ -269,8 +274,8 @@ def is_compact_shard(path: str | os.PathLike) -> bool:
 def _version_1_defaults(n: int) -> dict[str, np.ndarray]:
     """The version 2 members of a version 1 shard of ``n`` rows: stored primitives, dense paths."""
     out = {k: np.zeros((0, *OTHER_COLUMNS[k][0]), OTHER_COLUMNS[k][1]) for k in VERSION_2_MEMBERS if k in OTHER_COLUMNS}
-    return {**out, "rejected_scenes": np.full(n, -1, np.int16), "scene_hash": np.zeros(n, np.uint32),
-            "global_sparse": np.zeros(n, bool)}
+    return {**out, "rejected_scenes": np.full(n, -1, np.int16), "neutral_draw": np.full(n, -1, np.int8),
+            "scene_hash": np.zeros(n, np.uint32), "global_sparse": np.zeros(n, bool)}
 
 
 class CompactShard:
@@ -318,15 +323,14 @@ class CompactShard:
             if v.dtype != dtype or v.shape != (n, *shape):
                 raise ValueError(f"{self.path}: member {key!r} has shape {v.shape} dtype {v.dtype}, expected "
                                  f"{(n, *shape)} {np.dtype(dtype)}")
-        stored, sparse = cols["rejected_scenes"] < 0, cols["global_sparse"]
-        negatives, obstacles = cols["num_negative_volumes"].astype(np.int64), cols["num_obstacles"].astype(np.int64)
-        counts = cols["global_vertex_counts"]
-        expected = {"volume_codes": int((1 + negatives)[~stored].sum()),
-                    "primitive_kind": int((obstacles + 1 + negatives)[stored].sum()),
-                    "global_vertex_counts": int(sparse.sum()), "global_deviation": int(sparse.sum()),
-                    "global_hash": int(sparse.sum()), "hybrid_paths": int(cols["has_hybrid_path"].sum()),
+        stored, sparse, s = cols["rejected_scenes"] < 0, cols["global_sparse"], int(cols["global_sparse"].sum())
+        volumes = 1 + cols["num_negative_volumes"].astype(np.int64)
+        prims = int((cols["num_obstacles"] + volumes)[stored].sum())
+        expected = {"volume_codes": int(volumes[~stored].sum()), "primitive_kind": prims, "primitives": prims,
+                    "global_vertex_counts": s, "global_deviation": s, "global_hash": s,
+                    "global_vertices": int(cols["global_vertex_counts"].sum()),
+                    "hybrid_paths": int(cols["has_hybrid_path"].sum()),
                     "global_paths": int((cols["has_global_path"] & ~sparse).sum())}
-        expected["primitives"], expected["global_vertices"] = expected["primitive_kind"], int(counts.sum())
         for key, (shape, dtype) in OTHER_COLUMNS.items():  # the counts come before the vertices
             v, rows = cols[key], expected[key]
             if v.dtype != dtype or v.shape != (rows, *shape):
@@ -334,8 +338,11 @@ class CompactShard:
                                  f"{(rows, *shape)} {np.dtype(dtype)}")
         if meta.get("num_rows") != n:
             raise ValueError(f"{self.path}: {n} rows, {META} says {meta.get('num_rows')}")
-        if (sparse & ~cols["has_global_path"]).any() or (cols["rejected_scenes"] < -1).any():
-            raise ValueError(f"{self.path}: global_sparse on a row without a global path, or rejected_scenes < -1")
+        draw = cols["neutral_draw"]
+        if (sparse & ~cols["has_global_path"]).any() or (cols["rejected_scenes"] < -1).any() or (draw >= NEUTRAL_TRIES).any() \
+                or ((draw >= 0) & (stored | (cols["problem_type"] == PROBLEM_TYPES.index("task_oriented")))).any():
+            raise ValueError(f"{self.path}: global_sparse without a global path, rejected_scenes < -1, or neutral_draw "
+                             f"≥ {NEUTRAL_TRIES}, on a stored scene or on a task_oriented row")
         for key in ("global_paths", "hybrid_paths", "primitives", "q_start", "goal_pose", "global_vertices",
                     "global_deviation"):
             if not np.isfinite(cols[key]).all():
@@ -354,41 +361,39 @@ class CompactShard:
         """The columns that decide the rows (everything but the timings)."""
         return {k: v for k, v in self.columns.items() if k not in TIMING_COLUMNS}
 
-    def _row_table(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """(kinds, values) of row ``i``'s obstacles, target and negative volumes: stored, or rebuilt from the seed
-        and checked against ``scene_hash`` (module docstring)."""
+    def _row(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(kinds, values) of row ``i``'s obstacles, target, negatives; q_start, q_goal: stored or rebuilt (hash-checked)."""
         if i in self._tables:
             return self._tables[i]
         c = self.columns
-        rejected = int(c["rejected_scenes"][i])
+        rejected, q_start, q_goal = int(c["rejected_scenes"][i]), c["q_start"][i].copy(), c["q_goal"][i].copy()
         if rejected < 0:
             lo, hi = self._offsets["primitives"][i:i + 2]
-            return c["primitive_kind"][lo:hi], c["primitives"][lo:hi]
+            return c["primitive_kind"][lo:hi], c["primitives"][lo:hi], q_start, q_goal
         scene_type, seed = SCENE_TYPES[c["scene_type"][i]], int(c["problem_seed"][i])
         scene = generate_scene(scene_type, scene_seed(scene_type, seed, rejected))
+        if c["neutral_draw"][i] >= 0:
+            q = neutral_draws(scene_type, scene.seed)[c["neutral_draw"][i]]
+            {"q_start": q_start, "q_goal": q_goal}[NEUTRAL_COLUMN[PROBLEM_TYPES[c["problem_type"][i]]]][:] = q
         candidates = _volume_candidates(scene, np.vstack([c["goal_pose"][i], [0.0, 0.0, 0.0, 1.0]]))
         lo, hi = self._offsets["volumes"][i:i + 2]
         table = _table([*scene.obstacles, *(candidates[k] for k in c["volume_codes"][lo:hi] if k < len(candidates))])
-        if len(table[0]) != c["num_obstacles"][i] + hi - lo or digest(*table) != c["scene_hash"][i]:
+        if len(table[0]) != c["num_obstacles"][i] + hi - lo or digest(*table, q_start, q_goal) != c["scene_hash"][i]:
             raise ValueError(f"{self.path}: row {i}: the {scene_type} scene rebuilt from problem seed {seed} (after "
                              f"{rejected} rejected scenes) does not match its stored hash: this numpy / raft_gym "
                              f"build generates other scenes than the writer's; regenerate the shard with it")
-        self._tables[i] = table
-        return table
-
-    def _row_primitives(self, i: int) -> list:
-        return [_primitive(int(k), v) for k, v in zip(*self._row_table(i))]
+        self._tables[i] = (*table, q_start, q_goal)
+        return self._tables[i]
 
     def problem(self, i: int) -> PlanningProblem:
         """Row ``i``'s problem: its obstacles, start, goal pose, target / negative volumes, q_goal and seed as
         sampled (``scene`` and ``info`` are not stored: ``sample_problem`` with the row's seed has them)."""
         if not 0 <= i < len(self):
             raise IndexError(f"{self.path}: row {i} out of range for {len(self)} rows")
-        c, prims = self.columns, self._row_primitives(i)
-        n_obs = int(c["num_obstacles"][i])
-        q_goal = c["q_goal"][i]
+        c, (kinds, values, q_start, q_goal) = self.columns, self._row(i)
+        prims, n_obs = [_primitive(int(k), v) for k, v in zip(kinds, values)], int(c["num_obstacles"][i])
         return PlanningProblem(scene_type=SCENE_TYPES[c["scene_type"][i]], problem_type=PROBLEM_TYPES[c["problem_type"][i]],
-                               seed=int(c["problem_seed"][i]), obstacles=prims[:n_obs], q_start=c["q_start"][i],
+                               seed=int(c["problem_seed"][i]), obstacles=prims[:n_obs], q_start=q_start,
                                goal_pose=np.vstack([c["goal_pose"][i], [0.0, 0.0, 0.0, 1.0]]),
                                target_volume=prims[n_obs], negative_volumes=prims[n_obs + 1:],
                                q_goal=None if np.isnan(q_goal).any() else q_goal)
@@ -406,7 +411,7 @@ class CompactShard:
                 out[~sparse] = c["global_paths"]
                 for k, (i, j) in enumerate(zip(rows[sparse], np.flatnonzero(sparse))):
                     lo, hi = self._offsets["vertices"][k:k + 2]
-                    vertices = np.concatenate([c["q_start"][i:i + 1], c["global_vertices"][lo:hi], c["q_goal"][i:i + 1]])
+                    vertices = np.concatenate([self._row(i)[2][None], c["global_vertices"][lo:hi], self._row(i)[3][None]])
                     path = rebuild_global_path(vertices, float(c["global_deviation"][k]))
                     if digest(path) != c["global_hash"][k]:
                         raise ValueError(f"{self.path}: row {i}: the global path rebuilt from its vertices does not "
@@ -421,7 +426,7 @@ class CompactShard:
         :mod:`raft_gym.data.hdf5`; float64, widths ≥ ``min_width``, zero-volume boards masked out)."""
         rows = np.arange(len(self)) if rows is None else np.asarray(rows, dtype=np.int64)
         counts = self.columns["num_obstacles"][rows].astype(np.int64)
-        tables = [self._row_table(int(r)) for r in rows]
+        tables = [self._row(int(r)) for r in rows]
         owner = np.repeat(np.arange(len(rows)), counts)
         kind = np.concatenate([np.zeros(0, np.uint8), *(t[0][:n] for t, n in zip(tables, counts))])
         prims = np.concatenate([np.zeros((0, 10)), *(t[1][:n] for t, n in zip(tables, counts))])

@@ -167,6 +167,24 @@ def test_generated_rows_store_what_regenerates_them(run, tmp_path):
         assert "\n" not in str(e.value)
 
 
+def test_neutral_configurations_rebuild_from_the_scene_seed(tmp_path):
+    rng = np.random.default_rng(8)
+    rows = [DemoRow(j, 0, p, smooth_path(p.q_start, p.q_goal, rng), None, 0.0) for j, p in
+            enumerate(sample_problem("cubby", kind, TRAINING_SEED_OFFSET + 5) for kind in PROBLEM_TYPES)]
+    write_compact_shard(tmp_path / "s.npz", rows, {})
+    shard = CompactShard(tmp_path / "s.npz")
+    c = shard.columns
+    assert c["neutral_draw"][0] == -1 and (c["neutral_draw"][1:] >= 0).all() and (c["rejected_scenes"] >= 0).all()
+    assert not c["q_start"][1].any() and not c["q_goal"][2].any()  # stored as zeros, rebuilt at load
+    assert [shard.problem(i).to_dict() for i in range(3)] == [{**r.problem.to_dict(), "scene": None, "info": {}}
+                                                               for r in rows]
+    cols = {k: v.copy() for k, v in c.items()}
+    cols["neutral_draw"][2] += 1
+    (tmp_path / "bad.npz").write_bytes(shard_bytes(cols, {}))
+    with pytest.raises(ValueError, match="bad.npz: row 2: the cubby scene rebuilt from problem seed .* does not match"):
+        CompactShard(tmp_path / "bad.npz").problem(2)
+
+
 def test_a_sparse_path_must_rebuild_the_given_one():
     rng = np.random.default_rng(7)
     p = demo_problem("cubby", 1, rng)
