@@ -23,8 +23,8 @@ planned both ways upstream, so start / goal are equally frequent).
 Files in ``out``. Shard k is written once its slots are done, as the compact shard ``shard_{k:05d}.npz``
 (:mod:`raft_gym.data.compact`: seeds, the scene by seed, the global expert's simplified path, hybrid paths dense,
 bytes per demo in docs/DATA.md; written to a temporary file then renamed, so a killed worker leaves no partial
-file), its settings and per-family attempt statistics in its ``meta.json``. Run again with the same settings (``workers`` / ``backend`` may differ), a run
-skips every shard that opens and carries the same settings, removes the temporaries killed workers left and
+file), its settings and per-family attempt statistics in its ``meta.json``. Run again with the same settings
+(``workers`` / ``backend`` may differ), a run skips every shard that opens and carries the same settings, removes the temporaries killed workers left and
 redoes the others: no corrupt, duplicated or missing rows after any number of kills. Directories of older
 generator versions (1: HDF5 shards, 2: format 1 compact shards) are not resumed (one line says so); their shard
 files stay readable demo files.

@@ -74,9 +74,10 @@ class ExpertResult:
     ``duration`` s, starting exactly at q_start and ending exactly at ``q_goal``; ``raw_path`` (the planner's
     states) and ``path`` (after simplification) are (M, 7); ``max_deviation`` is the corner-blend deviation of
     the retry that passed, so ``trajectory`` is ``time_parametrize(path, max_deviation=max_deviation)
-    .aligned(H - 1).resample(H)[0]`` bit for bit (what compact shards store instead of it). On failure ``reason``
-    says which step failed and the fields of the steps not reached are None. ``planning_time`` is the OMPL solve time (s);
-    ``timings`` the wall time (s) of every step; ``stats`` the validity / motion call counts."""
+    .aligned(H - 1).resample(H)[0]`` bit for bit (what compact shards store instead of it). On failure
+    ``reason`` says which step failed and the fields of the steps not reached are None. ``planning_time`` is the
+    OMPL solve time (s); ``timings`` the wall time (s) of every step; ``stats`` the validity / motion call
+    counts."""
 
     success: bool
     planner: str
