@@ -174,8 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     gen = sub.add_parser("generate", help="expert demos in resumable compact shards (rerun to resume)",
                          description="Sample problems, solve them with the global (or hybrid) expert and write "
-                                     "verified demos as compact shard_KKKKK.npz files (seeds, scene geometry, "
-                                     "float32 paths; raft_gym/data/compact.py) plus manifest.json (checksums, "
+                                     "verified demos as compact shard_KKKKK.npz files (the seeds that rebuild each "
+                                     "scene, start and goal, the global expert's simplified path, dense float32 "
+                                     "hybrid paths; docs/DATA.md) plus manifest.json (checksums, "
                                      "counts, command, commit) under --out. Killed and run again with the same "
                                      "arguments, it redoes only the unfinished shards.")
     gen.add_argument("--out", required=True, help="output directory (shards + manifest.json)")
