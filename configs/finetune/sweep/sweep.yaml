@@ -1,0 +1,37 @@
+# Issue 18 items 2-4: DPO / RWR / PPO of the bundled cpu_small checkpoint, tuned, then 3 budgets x 3 seeds
+# (python scripts/finetune_sweep.py all; scripts/finetune_sweep.py's docstring says what each step writes).
+#
+# Budgets are reward evaluations R (= env steps; the equal-budget mode of agents/train/finetune.py). Every arm of
+# a budget trains on the same 256 contexts (the arm files' problems.limit: the largest power of two <= the 499
+# even demo rows, so it divides every budget): rwr / ppo run R / (16 x 8) iterations; dpo spends R on its pairs
+# pass, 256 contexts x R / 256 demo-goal samples each (8 / 32 / 128: best vs worst of more candidates, one pair
+# per context). Gradient steps S = R / 32 for every arm (the ratio of configs/finetune/equal_budget/: 4 steps per
+# online iteration), so S = 64 / 256 / 1024.
+methods:                      # method -> its arm config (relative to this file)
+  dpo: dpo.yaml
+  rwr: rwr.yaml
+  ppo: ppo.yaml
+budgets: [2048, 8192, 32768]
+evals_per_grad_step: 32
+seeds: [0, 1, 2]
+validation:                   # demo rows for the tuning step's validation problems: the odd rows, never contexts
+  stride: 2
+  offset: 1
+tune:                         # at the middle budget, seed 0; the pick: best validation Kx5 success, ties -> 1x1
+  budget: 8192
+  seed: 0
+  grid:                       # full product of each method's lists; the other settings are the arm file's
+    dpo:
+      # beta sets how hard DPO pushes the winner over the loser relative to the reference: the paper's 100 and a
+      # factor 5 either side (beta 20 is near the old sweep's L_FM-only end, 500 near a hard margin)
+      dpo.beta: [20.0, 100.0, 500.0]
+    rwr:
+      # beta is RWR's only strength knob: the temperature of exp(beta z) on group z-scores (0.3: nearly uniform
+      # weights = flow matching on own samples; 3: close to best-of-group)
+      rwr.beta: [0.3, 1.0, 3.0]
+    ppo:
+      # sigma is the exploration noise of the chain AND the scale of its log-ratio (training samples are noisy,
+      # evaluation deterministic), clip_epsilon the per-update trust region of the per-dimension ratio; the lr is
+      # fixed for all arms (5e-5) so that the budget, not the optimiser, is what differs
+      ppo.sigma: [0.05, 0.1]
+      ppo.clip_epsilon: [0.01, 0.03]
