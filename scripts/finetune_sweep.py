@@ -22,8 +22,9 @@ pairs with ``prefs.samples`` = R / contexts, so the pass spends exactly R. Steps
 5. plot: ``--figure``: success vs budget at 1x1 and Kx5 with the intervals, and the monitor's
    ``charts/success_rate`` over gradient steps at the largest budget (TensorBoard).
 
-Resumable: a finished step is skipped when its output exists (a killed training resumes from its ``last.pt``);
-a new ``--base`` or grid needs a new ``--out``. Every error is one line.
+Resumable: a finished step is skipped when its output exists (a killed training resumes from its ``last.pt``,
+and its timing.json counts the resumed part only); a new ``--base`` needs a new ``--out``. Every error is one
+line. One driver per ``--out`` at a time.
 """
 from __future__ import annotations
 
@@ -31,7 +32,6 @@ import argparse
 import contextlib
 import itertools
 import json
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +40,7 @@ import numpy as np
 import yaml
 
 from agents.eval_stats import bootstrap_rate, compare_runs, delta_cell, mcnemar_cell, rate_cell
+from raft_gym.files import write_atomic, write_json_atomic
 
 SWEEP = "configs/finetune/sweep/sweep.yaml"
 REGIMES = ("1x1", "Kx5")
@@ -169,10 +170,10 @@ def train(cfg) -> None:
         prefs_timing = Path(cfg.prefs["dir"]) / "timing.json"
         if not prefs_timing.exists():
             t = timed(build_preferences, PrefsConfig.from_finetune(cfg))
-            prefs_timing.write_text(json.dumps(t))
+            write_json_atomic(prefs_timing, t)
         timing["prefs"] = json.loads(prefs_timing.read_text())
     timing["finetune"] = timed(finetune, cfg)
-    (run / "timing.json").write_text(json.dumps(timing, indent=1))
+    write_json_atomic(run / "timing.json", timing)
 
 
 def evaluate(checkpoint: Path | str, out: Path, split: str, stride: int, num_problems: int | None) -> None:
@@ -233,7 +234,7 @@ def step_tune(args, sweep: Sweep) -> dict:
                                                        for r, v in outcomes(val).items()}}
         best = max(scores.values(), key=lambda s: (s["Kx5"], s["1x1"]))   # max keeps the first of equal keys
         tuned[method] = {"setting": best["setting"], "tag": tag(best["setting"]), "validation": scores}
-    (args.out / "tuned.json").write_text(json.dumps(tuned, indent=1))
+    write_json_atomic(args.out / "tuned.json", tuned)
     return tuned
 
 
@@ -324,9 +325,9 @@ def step_stats(args, sweep: Sweep) -> dict:
         if method != "dpo" and ("dpo", budget) in arms:
             stats["dpo_vs"].setdefault(method, {})[str(budget)] = {
                 r: compare_runs(arms[("dpo", budget)][r]["success"], arm[r]["success"]) for r in REGIMES}
-    (args.out / "stats.json").write_text(json.dumps(stats, indent=1))
+    write_json_atomic(args.out / "stats.json", stats)
     markdown = stats_markdown(stats, sweep)
-    (args.out / "stats.md").write_text(markdown)
+    write_atomic(args.out / "stats.md", markdown)
     print(markdown)
     return stats
 

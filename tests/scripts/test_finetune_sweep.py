@@ -126,8 +126,7 @@ def one_line_error(script, argv) -> str:
     return message
 
 
-def test_bad_arguments_are_one_line(script, world, tmp_path):
-    d, _ = world
+def test_bad_arguments_are_one_line(script, world, sweep, tmp_path):
     assert "invalid choice: 'fly'" in one_line_error(script, ["fly", *args(world)])
     assert "--stride must be >= 1" in one_line_error(script, ["eval", *args(world), "--stride", "0"])
     assert "--base nope.pt: no such checkpoint" in one_line_error(script, ["tune", *args(world), "--base", "nope.pt"])
