@@ -342,7 +342,8 @@ def stats_markdown(stats: dict, sweep: Sweep) -> str:
         lines += ["", f"## {budget} reward evaluations ({sweep.grad_steps(budget)} gradient steps)", "",
                   "| arm | " + " | ".join(f"{r} success % | {r} Δ vs base | {r} McNemar vs base" for r in REGIMES)
                   + " |", "|---|" + "---|---|---|" * len(REGIMES),
-                  "| base | " + " | ".join(f"{rate_cell(stats['base'][r]['success'])} | – | –" for r in REGIMES) + " |"]
+                  "| base | " + " | ".join(f"{rate_cell(stats['base'][r]['success'])} | – | –" for r in REGIMES)
+                  + " |"]
         lines += [f"| {m} ({e['tag']}, {len(e['seeds'])} seeds) | " + " | ".join(
             f"{rate_cell(e[r]['success'])} | {delta_cell(e[r]['vs_base'])} | {mcnemar_cell(e[r]['vs_base'])}"
             for r in REGIMES) + " |" for m, e in rows.items()]

@@ -15,7 +15,7 @@ from raft_gym.formats import read_problem_file
 from raft_gym.problems import load_problems
 
 ROOT = Path(__file__).resolve().parents[2]
-ARM = {"data": None, "problems": {"limit": 2}, "batch_size": 2, "group_size": 3, "prefs": {"margin": 0.0},
+ARM = {"problems": {"limit": 2}, "batch_size": 2, "group_size": 3, "prefs": {"margin": 0.0},
        "monitor": {"every": 1, "problems": 2, "samples": 2}, "log_every": 1}
 SWEEP = {"methods": {"dpo": "dpo.yaml", "rwr": "rwr.yaml"}, "budgets": [6], "evals_per_grad_step": 3,
          "seeds": [0, 1], "validation": {"stride": 2, "offset": 1},
@@ -104,7 +104,8 @@ def test_stats_are_those_of_the_per_problem_records(world, sweep):
         assert entry["joint_limit_violation"] == jl
         assert stats["dpo_vs"]["rwr"]["6"][regime]["delta"][0] == pytest.approx(
             success.mean() - stats["arms"]["rwr"]["6"][regime]["success"][0])
-    assert stats["arms"]["dpo"]["6"]["likelihood_drift"] is not None and stats["arms"]["rwr"]["6"]["likelihood_drift"] is None
+    drift = {m: stats["arms"][m]["6"]["likelihood_drift"] for m in ("dpo", "rwr")}
+    assert 0 <= drift["dpo"] <= 1 and drift["rwr"] is None                # DPO's diagnostic only
     assert "## 6 reward evaluations (2 gradient steps)" in (d / "out" / "stats.md").read_text()
 
 
@@ -115,7 +116,7 @@ def test_a_finished_sweep_is_skipped_on_resume(script, world, sweep, monkeypatch
     monkeypatch.setattr(script, "timed", no_work)
     monkeypatch.setattr("agents.evaluate.main", no_work)
     again = script.main(["all", *args(world)])
-    assert json.dumps(again["tune"]) == json.dumps(sweep["tune"]) and json.dumps(again["stats"]) == json.dumps(sweep["stats"])
+    assert [json.dumps(again[k]) for k in ("tune", "stats")] == [json.dumps(sweep[k]) for k in ("tune", "stats")]
 
 
 def one_line_error(script, argv) -> str:

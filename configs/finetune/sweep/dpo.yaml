@@ -1,9 +1,9 @@
-# Issue 18 sweep, dpo arm (scripts/finetune_sweep.py; sweep.yaml holds the budgets, seeds and tuning grid): the cpu_small
-# equal-budget recipe (../cpu_small/equal_budget_dpo.yaml: batch 16 pairs / problems, 8 demo-goal samples, lr 5e-5, L_FM on
-# the expert demos, 1 thread) on the 997 rule-era demos with MPiNets' whole rule as the reward. Identical in the three
-# arm files apart from the parent. Training contexts = the first 256 even rows (stride 2, offset 0): the odd rows are
-# the validation problems of the tuning step. The driver sets budget, prefs.samples / prefs.dir (dpo), the tuned
-# setting, seed, base and run_dir of every run.
+# Issue 18 sweep, dpo arm (scripts/finetune_sweep.py; sweep.yaml holds the budgets, seeds and tuning grid): the
+# cpu_small equal-budget recipe (../cpu_small/equal_budget_dpo.yaml: batch 16 pairs / problems, 8 demo-goal samples,
+# lr 5e-5, L_FM on the expert demos, 1 thread) on the 997 rule-era demos with MPiNets' whole rule as the reward.
+# Identical in the three arm files apart from the parent. Training contexts = the first 256 even rows (stride 2,
+# offset 0): the odd rows are the validation problems of the tuning step. The driver sets budget, prefs.samples /
+# prefs.dir (dpo), the tuned setting, seed, base and run_dir of every run.
 extends: ../cpu_small/equal_budget_dpo.yaml
 data: [data/pretrain_v2]
 problems:

@@ -20,18 +20,21 @@ validation:                   # demo rows for the tuning step's validation probl
 tune:                         # at the middle budget, seed 0; the pick: best validation Kx5 success, ties -> 1x1
   budget: 8192
   seed: 0
-  grid:                       # full product of each method's lists; the other settings are the arm file's
+  # grid: the full product of each method's lists, 2-3 values of the one or two settings that set the method's
+  # step strength; the rest is the arm file's, and the lr stays the cpu_small recipe's 5e-5 for every arm so
+  # that the method, not the optimiser, differs (10 tune runs)
+  grid:
     dpo:
-      # beta sets how hard DPO pushes the winner over the loser relative to the reference: the paper's 100 and a
-      # factor 5 either side (beta 20 is near the old sweep's L_FM-only end, 500 near a hard margin)
+      # beta is DPO's one strength knob (how far the winner / loser likelihood gap may move from the reference's
+      # before the loss saturates); the paper's 100 and a factor 5 either side
       dpo.beta: [20.0, 100.0, 500.0]
     rwr:
-      # beta is RWR's only strength knob: the temperature of exp(beta z) on group z-scores (0.3: nearly uniform
-      # weights = flow matching on own samples; 3: close to best-of-group)
+      # beta is RWR's one strength knob, the temperature of exp(beta z) on group z-scores: 0.3 gives weights
+      # within about 0.5-2x for |z| <= 2 (close to flow matching on its own samples), 3 lets the clip (100) pick
+      # nearly only each group's best (close to best-of-group)
       rwr.beta: [0.3, 1.0, 3.0]
     ppo:
       # sigma is the exploration noise of the chain AND the scale of its log-ratio (training samples are noisy,
-      # evaluation deterministic), clip_epsilon the per-update trust region of the per-dimension ratio; the lr is
-      # fixed for all arms (5e-5) so that the budget, not the optimiser, is what differs
+      # evaluation deterministic), clip_epsilon the per-update trust region of the per-dimension ratio
       ppo.sigma: [0.05, 0.1]
       ppo.clip_epsilon: [0.01, 0.03]
