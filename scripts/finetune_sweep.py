@@ -344,7 +344,7 @@ def stats_markdown(stats: dict, sweep: Sweep) -> str:
                   + " |", "|---|" + "---|---|---|" * len(REGIMES),
                   "| base | " + " | ".join(f"{rate_cell(stats['base'][r]['success'])} | – | –" for r in REGIMES)
                   + " |"]
-        lines += [f"| {m} ({e['tag']}, {len(e['seeds'])} seeds) | " + " | ".join(
+        lines += [f"| {m} ({e['tag']}, seeds {e['seeds']}) | " + " | ".join(
             f"{rate_cell(e[r]['success'])} | {delta_cell(e[r]['vs_base'])} | {mcnemar_cell(e[r]['vs_base'])}"
             for r in REGIMES) + " |" for m, e in rows.items()]
         lines += ["", "| arm | " + " | ".join(f"{r} joint-limit % | {r} self-collision %" for r in REGIMES)
@@ -370,23 +370,23 @@ def step_plot(args, sweep: Sweep) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    stats_path = args.out / "stats.json"
-    if not stats_path.exists():
-        fail(f"{stats_path} does not exist: run the stats step first")
-    stats = json.loads(stats_path.read_text())
+    path = args.out / "stats.json"
+    stats = json.loads(path.read_text()) if path.exists() else fail(f"{path} does not exist: run the stats step first")
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     for ax, regime in zip(axes, REGIMES):
         base = stats["base"][regime]["success"]
         ax.axhspan(100 * base[1], 100 * base[2], color="grey", alpha=0.2)
         ax.axhline(100 * base[0], color="grey", lw=1, label="base")
-        for method, by_budget in stats["arms"].items():
+        for k, (method, by_budget) in enumerate(stats["arms"].items()):   # each method a little apart on x
             budgets = sorted(int(b) for b in by_budget)
             s = np.array([by_budget[str(b)][regime]["success"] for b in budgets]) * 100
-            ax.errorbar(budgets, s[:, 0], yerr=[s[:, 0] - s[:, 1], s[:, 2] - s[:, 0]], fmt="o-", capsize=3,
+            ax.errorbar([b * 1.08 ** (k - 1) for b in budgets], s[:, 0], yerr=[s[:, 0] - s[:, 1], s[:, 2] - s[:, 0]], fmt="o-", capsize=3,
                         label=method)
         ax.set(xscale="log", xlabel="reward evaluations (env steps)", ylabel="success %", ylim=(0, 100),
+               xlim=(min(sweep.budgets) / 2, max(sweep.budgets) * 2),
                title=f"{regime} success, {stats['problems']} test problems (95 % bootstrap CI)")
         ax.set_xticks(sweep.budgets, [str(b) for b in sweep.budgets])
+        ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
         ax.legend(fontsize=8)
     largest, curves = max(sweep.budgets), {}
     for method, _, budget, _, run, _ in runs(args, sweep):
