@@ -45,7 +45,8 @@ def world(tmp_path_factory):
 def args(world, *extra) -> list[str]:
     d, _ = world
     return ["--sweep", str(write_sweep(d)), "--out", str(d / "out"), "--split", "mini", "--stride", "20",
-            "--num-problems", "2", "--val-problems", "2", "--figure", str(d / "out" / "budget.png"), *extra]
+            "--num-problems", "2", "--val-problems", "2", "--figure", str(d / "out" / "budget.png"),
+            "--base", str(ROOT / "agents/checkpoints/cpu_small.pt"), *extra]
 
 
 @pytest.fixture(scope="module")
