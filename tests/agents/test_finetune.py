@@ -156,7 +156,9 @@ def test_config_validation_and_refusals(world, tmp_path):
     write_base(tmp_path / "other.pt", seed=1)
     with pytest.raises(ValueError, match="another checkpoint"):
         finetune(config(world, "dpo", "other", base=str(tmp_path / "other.pt")))
-    shipped = sorted((REPO / "configs" / "finetune").rglob("*.yaml"))
+    # every shipped fine-tuning config; configs/finetune/sweep/sweep.yaml is the plan of scripts/finetune_sweep.py
+    # (checked by tests/scripts/test_finetune_sweep.py), not a config of one run
+    shipped = sorted(p for p in (REPO / "configs" / "finetune").rglob("*.yaml") if p.name != "sweep.yaml")
     assert len(shipped) >= 13
     for path in shipped:
         cfg = load_config(path)
