@@ -11,6 +11,7 @@ killed at any moment therefore leaves either the old file or the new one, never 
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -18,7 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["atomic_path", "write_atomic", "write_json_atomic"]
+__all__ = ["atomic_path", "write_atomic", "write_json_atomic", "sha256_file"]
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -66,3 +67,12 @@ def write_atomic(path: str | os.PathLike, data: str | bytes) -> Path:
 def write_json_atomic(path: str | os.PathLike, data, indent: int | None = 1) -> Path:
     """``data`` as JSON (no NaN / inf: strict JSON) through :func:`write_atomic`."""
     return write_atomic(path, json.dumps(data, indent=indent, allow_nan=False) + "\n")
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -10,7 +10,6 @@ commit of the exporting tree. The output is written atomically and loads with ``
 from __future__ import annotations
 
 import argparse
-import hashlib
 import subprocess
 import sys
 from pathlib import Path
@@ -18,17 +17,10 @@ from pathlib import Path
 import torch
 
 from agents.checkpoint import load_checkpoint, load_model, save_checkpoint
+from raft_gym.files import sha256_file
 
 KEEP = ("kind", "model_config", "model", "step", "epoch", "train_config", "metrics", "finetune")
 DTYPES = {"float16": torch.float16, "bfloat16": torch.bfloat16, "float32": torch.float32}
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _commit() -> str:
@@ -43,7 +35,7 @@ def export(source: Path, out: Path, dtype: str = "float16") -> Path:
     ckpt = load_checkpoint(source)
     state = {k: ckpt[k] for k in KEEP if k in ckpt}
     state["model"] = {k: (v.to(DTYPES[dtype]) if v.is_floating_point() else v) for k, v in ckpt["model"].items()}
-    state["export"] = {"source": str(source), "source_sha256": _sha256(source), "weights_dtype": dtype,
+    state["export"] = {"source": str(source), "source_sha256": sha256_file(source), "weights_dtype": dtype,
                        "commit": _commit()}
     save_checkpoint(out, state)
     load_model(out)                                         # the copy must load into the model it describes

@@ -3,13 +3,12 @@ parameter groups, the learning-rate schedule and file hashes (configs: :mod:`age
 from __future__ import annotations
 
 import argparse
-import hashlib
 import math
 import os
 
 import torch
 
-__all__ = ["add_run_arguments", "learning_rate", "resolve_device", "distributed_env", "param_groups", "file_sha256"]
+__all__ = ["add_run_arguments", "learning_rate", "resolve_device", "distributed_env", "param_groups"]
 
 
 # ---------------------------------------------------------------------------------------------- CLI
@@ -72,10 +71,3 @@ def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
 
 
-def file_sha256(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file's bytes (identifies e.g. the base checkpoint of a fine-tuning run)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()

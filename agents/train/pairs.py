@@ -46,11 +46,11 @@ import numpy as np
 import torch
 
 from agents.data import DemoDataset, derive_seed
-from agents.train.common import file_sha256, resolve_device
+from agents.train.common import resolve_device
 from agents.train.config import check_choice, check_float, check_int
 from agents.train.rewards import DatasetProblems, RewardScorer, context_indices, demo_goal_samples, pose7
 from raft_gym import engine
-from raft_gym.files import atomic_path, write_atomic
+from raft_gym.files import atomic_path, sha256_file, write_atomic
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "SOURCES", "MANIFEST", "PrefsConfig", "select_pair", "build_preferences",
            "PreferencePairs"]
@@ -210,7 +210,7 @@ def build_preferences(cfg: PrefsConfig, progress: bool = False) -> dict:
     contexts = context_indices(len(dataset), cfg.stride, cfg.offset, cfg.limit)
     if not len(contexts):
         raise ValueError(f"no contexts: offset {cfg.offset} with {len(dataset)} demos")
-    settings = {**cfg.settings(), "checkpoint_sha256": file_sha256(cfg.checkpoint), "dataset": _dataset_info(dataset)}
+    settings = {**cfg.settings(), "checkpoint_sha256": sha256_file(cfg.checkpoint), "dataset": _dataset_info(dataset)}
     settings_json = json.dumps(settings, sort_keys=True)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -10,7 +10,6 @@ family and problem type: attempts, demos, global_paths, hybrid_paths, failures),
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import subprocess
@@ -21,20 +20,12 @@ import numpy as np
 from raft_gym.data.compact import CompactShard
 from raft_gym.data.hdf5 import SEQUENCE_LENGTH
 from raft_gym.data.hdf5_write import DatasetWriter, DemoRecord
+from raft_gym.files import sha256_file
 
-__all__ = ["MANIFEST_NAME", "sha256_file", "source_commit", "read_manifest", "verified_shards", "merge_run",
+__all__ = ["MANIFEST_NAME", "source_commit", "read_manifest", "verified_shards", "merge_run",
            "regenerate_shard"]
 
 MANIFEST_NAME = "manifest.json"
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    """SHA-256 (hex) of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def source_commit() -> dict:
@@ -85,8 +76,9 @@ def verified_shards(run_dir: str | os.PathLike, complete: bool = False) -> list[
         path = run_dir / entry["file"]
         if not path.is_file():
             raise ValueError(f"{path}: listed as done in {run_dir / MANIFEST_NAME} but missing")
-        if "sha256" in entry and sha256_file(path) != entry["sha256"]:
-            raise ValueError(f"{path}: sha256 {sha256_file(path)[:16]}… does not match {entry['sha256'][:16]}… "
+        digest = sha256_file(path) if "sha256" in entry else None
+        if digest is not None and digest != entry["sha256"]:
+            raise ValueError(f"{path}: sha256 {digest[:16]}… does not match {entry['sha256'][:16]}… "
                              f"in {run_dir / MANIFEST_NAME}: the shard was modified or corrupted; restore it or "
                              f"regenerate it (raft_gym.data.demo_set.regenerate_shard)")
         out.append(path)

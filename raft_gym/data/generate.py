@@ -57,12 +57,12 @@ from pathlib import Path
 import torch
 
 from raft_gym import __version__
-from raft_gym.data.demo_set import MANIFEST_NAME, sha256_file, source_commit
+from raft_gym.data.demo_set import MANIFEST_NAME, source_commit
 from raft_gym.data.shards import (GENERATOR_VERSION, ShardTask, empty_stats, init_worker, read_shard_summary, run_shard,
                                   shard_path)
 from raft_gym.data.workers import worker_pool
 from raft_gym.experts.ompl_tools import PLANNERS
-from raft_gym.files import write_atomic, write_json_atomic
+from raft_gym.files import sha256_file, write_atomic, write_json_atomic
 from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.scene.scenes import SCENE_TYPES
 from raft_gym.validate import check_choice, check_int, check_positive

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from agents.checkpoint import load_checkpoint, load_model
-from agents.train.common import file_sha256
+from raft_gym.files import sha256_file
 from agents.train.finetune import LOSS_TERMS, METHODS, TAGS, FinetuneConfig, finetune, load_config, main
 from agents.train.methods.online import ROLLOUT_TAGS
 from agents.train.methods.pretrain import TAGS as PRETRAIN_TAGS
@@ -54,7 +54,7 @@ def runs(world):
 
 
 def test_equal_budget_counts_and_fixed_tags(world, runs):
-    base_sha = file_sha256(world["dir"] / "base.pt")
+    base_sha = sha256_file(world["dir"] / "base.pt")
     base = load_checkpoint(world["dir"] / "base.pt")["model"]
     monitor0 = set()
     for method, summary in runs.items():

@@ -27,7 +27,7 @@ import torch
 
 from agents.checkpoint import load_model
 from agents.data import DemoDataset, derive_seed
-from agents.train.common import file_sha256
+from raft_gym.files import sha256_file
 from agents.train.config import check_mapping, fail
 from agents.train.rewards import DatasetProblems, RewardScorer, context_indices, demo_goal_samples
 from raft_gym import engine
@@ -59,7 +59,7 @@ class FineTuning:
 
     def __init__(self, cfg, device: torch.device):
         self.cfg, self.device = cfg, device
-        self.base_sha256 = file_sha256(cfg.base)
+        self.base_sha256 = sha256_file(cfg.base)
         self.policy, base_ckpt = load_model(cfg.base, device)   # eval mode: dropout off (module docstring)
         self.model = self.policy
         self.model_config = dict(base_ckpt["model_config"])
