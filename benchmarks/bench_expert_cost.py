@@ -21,9 +21,10 @@ falls on all of them alike) and the CPU and demos are summed.
     problem seeds; an attempt is the tree's ``sample_problem(scene type, problem type, seed)`` and
     ``GlobalExpert(time_limit=…).plan(problem, seed=seed)`` (what a shard does per attempt, without the file
     writing), the first verified plan fills the slot; unsolvable and rejected problems count. CPU s per demo
-    = CPU / demos. ``--extra-settings TL[:RANGE] …`` adds the current tree's (b) at other OMPL time limits
-    (generate's own ``--time-limit``) and RRT-Connect ranges (``GlobalExpert(planner_range=…)``): settings that
-    change which problems are solved, not the experts' defaults.
+    = CPU / demos. ``--extra-settings TL[:RANGE[:CLOCK]] …`` adds the current tree's (b) at other OMPL time
+    limits, RRT-Connect ranges (``GlobalExpert(planner_range=…)``, ``0``: OMPL's) and time-limit clocks
+    (``wall`` / ``cpu``): generate's own settings (``--time-limit``, ``--planner-range``, ``--clock``; its
+    defaults 2:1:cpu), which change which problems are solved, not the global expert's defaults.
 Then a cProfile pass (process-time clock) of (a) and (b) per tree: top cumulative entries.
 """
 from __future__ import annotations
@@ -175,6 +176,8 @@ def _stream(args) -> dict:
 
     _warm_up(args.time_limit)
     extra = {} if args.planner_range is None else {"planner_range": args.planner_range}
+    if args.clock is not None:
+        extra["clock"] = args.clock
     with GlobalExpert(time_limit=args.time_limit, **extra) as expert:
         (demos, attempts, failures), cpu, profile = _measured(args, lambda: run(expert))
     return {"demos": demos, "slots": args.slots, "attempts": attempts, "failures": failures, "cpu_s": cpu,
@@ -193,6 +196,7 @@ def _worker(argv: list[str]) -> None:
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--time-limit", type=float, default=3.0)
     p.add_argument("--planner-range", type=float)
+    p.add_argument("--clock", choices=("wall", "cpu"))
     p.add_argument("--profile", action="store_true")
     p.add_argument("--profile-top", type=int, default=25)
     args = p.parse_args(argv)
@@ -247,8 +251,9 @@ def main(argv=None) -> dict:
     p.add_argument("--slots", type=int, default=10, help="slots of the (b) stream")
     p.add_argument("--seed", type=int, default=7, help="(b) stream seed")
     p.add_argument("--time-limit", type=float, default=3.0, help="OMPL time limit (s) of both measurements")
-    p.add_argument("--extra-settings", nargs="*", default=[], metavar="TL[:RANGE]",
-                   help="more (b) runs of the current tree: OMPL time limit [and RRT-Connect range]")
+    p.add_argument("--extra-settings", nargs="*", default=[], metavar="TL[:RANGE[:CLOCK]]",
+                   help="more (b) runs of the current tree: OMPL time limit [, RRT-Connect range (0: OMPL's) "
+                        "[, clock wall / cpu]]")
     p.add_argument("--repeats", type=int, default=1, help="turns of every tree (sums are reported)")
     p.add_argument("--profile-top", type=int, default=25, help="cumulative cProfile entries shown per run (0: none)")
     p.add_argument("--json", help="write the results here")
@@ -258,12 +263,18 @@ def main(argv=None) -> dict:
     check_int("profile_top", args.profile_top, 0)
     extras = []
     for spec in args.extra_settings:
+        parts = spec.split(":")
         try:
-            extras.append(tuple(float(x) for x in spec.split(":")))
+            numbers = tuple(float(x) for x in parts[:2])
         except ValueError:
-            p.error(f"--extra-settings takes TL or TL:RANGE, got {spec!r}")
-    for value in (args.time_limit, *(x for e in extras for x in e)):
-        check_positive("time_limit / planner_range", value)
+            numbers = ()
+        clock = parts[2] if len(parts) == 3 else None
+        if len(numbers) != min(len(parts), 2) or len(parts) > 3 or clock not in (None, "wall", "cpu") or not (
+                numbers[0] > 0 and (len(numbers) < 2 or numbers[1] >= 0)):
+            p.error(f"--extra-settings takes TL, TL:RANGE or TL:RANGE:CLOCK (TL > 0, RANGE >= 0, CLOCK wall / "
+                    f"cpu), got {spec!r}")
+        extras.append((*numbers, *([clock] if clock else [])))
+    check_positive("time_limit", args.time_limit)
     common = ["--time-limit", str(args.time_limit), "--profile-top", str(max(args.profile_top, 1))]
     tmp = Path(tempfile.mkdtemp(prefix="bench_expert_cost_"))
     trees = {}
@@ -292,8 +303,10 @@ def main(argv=None) -> dict:
                 side["expert"] = _add(side.get("expert"), _run(tree, ["expert", "--problems", str(problems), *common]))
                 side["stream"] = _add(side.get("stream"), _run(tree, [*stream, *common]))
             for extra in extras:
-                key = f"stream {extra[0]:g} s" + (f" r{extra[1]:g}" if len(extra) > 1 else "")
-                more = ["--planner-range", str(extra[1])] if len(extra) > 1 else []
+                key = f"stream {extra[0]:g} s" + "".join(f" {x}" for x in extra[2:]) + (
+                    f" r{extra[1]:g}" if len(extra) > 1 else "")
+                more = ["--planner-range", str(extra[1])] if len(extra) > 1 and extra[1] > 0 else []
+                more += ["--clock", extra[2]] if len(extra) > 2 else []
                 sides[current][key] = _add(sides[current].get(key), _run(trees[current], [
                     *stream, "--time-limit", str(extra[0]), *more, "--profile-top", "1"]))
         if args.profile_top:

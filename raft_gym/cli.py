@@ -75,7 +75,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     cfg = GenerateConfig(out=args.out, num_demos=args.num_demos, scene=args.scene, problem_type=args.problem_type,
                          workers=args.workers, shard_size=args.shard_size, planner=args.planner,
                          time_limit=args.time_limit, seed=args.seed, backend=args.backend,
-                         max_attempts=args.max_attempts, progress=not args.no_progress, expert=args.expert)
+                         max_attempts=args.max_attempts, progress=not args.no_progress, expert=args.expert,
+                         planner_range=args.planner_range, clock=args.clock)
     try:
         manifest = generate(cfg)
     except ImportError as e:  # the ray backend without the ray extra
@@ -98,6 +99,16 @@ def _cmd_merge(args: argparse.Namespace) -> int:
     check_output_file("--out", args.out)
     print(f"wrote {merge_run(args.dir, args.out)}")
     return 0
+
+
+def _planner_range(text: str) -> float | None:
+    """--planner-range: a number of rad (checked by GenerateConfig) or 'ompl' (None: OMPL's default)."""
+    if text == "ompl":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of rad or 'ompl', got {text!r}") from None
 
 
 def _parse_counts(text: str) -> dict[str, int]:
@@ -167,10 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", default=None, help="also write the results to this JSON file")
     bench.set_defaults(func=_reporting_file_errors(_cmd_bench))
 
-    from raft_gym.data.generate import BACKENDS, EXPERTS
+    from raft_gym.data.generate import BACKENDS, EXPERTS, GenerateConfig
     from raft_gym.problems import PROBLEM_TYPES
     from raft_gym.scene.scenes import SCENE_TYPES
-    from raft_gym.experts.ompl_tools import PLANNERS
+    from raft_gym.experts.ompl_tools import CLOCKS, PLANNERS
 
     gen = sub.add_parser("generate", help="expert demos in resumable compact shards (rerun to resume)",
                          description="Sample problems, solve them with the global (or hybrid) expert and write "
@@ -186,7 +197,14 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--workers", type=int, default=1, help="worker processes (one torch thread each)")
     gen.add_argument("--shard-size", type=int, default=100, help="demos per shard")
     gen.add_argument("--planner", default="rrtconnect", choices=PLANNERS)
-    gen.add_argument("--time-limit", type=float, default=5.0, help="OMPL seconds per problem")
+    gen.add_argument("--time-limit", type=float, default=GenerateConfig.time_limit,
+                     help="OMPL seconds per problem (of --clock)")
+    gen.add_argument("--clock", default=GenerateConfig.clock, choices=CLOCKS,
+                     help="the global expert's time limit counts this process's CPU time (default: the same work "
+                          "however loaded the machine is) or wall-clock time (MπNets' semantics)")
+    gen.add_argument("--planner-range", type=_planner_range, default=GenerateConfig.planner_range,
+                     help="the global expert's RRT-Connect extension length in rad (default %(default)s), or "
+                          "'ompl' for OMPL's own (0.2 x the joint space's extent)")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--backend", default="mp", choices=BACKENDS, help="multiprocessing or ray (the ray extra)")
     gen.add_argument("--max-attempts", type=int, default=10, help="problems tried per demo slot")

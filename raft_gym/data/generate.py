@@ -8,7 +8,9 @@ and asks the global expert (``GlobalExpert.plan(problem, seed=problem seed)``, w
 pybullet-verified trajectories); the first verified plan fills the slot, a slot whose attempts all fail stays
 empty (counted in the stats). Shard k's rows are therefore a function of (seed, k, the settings, the generator
 version) alone, whatever the number of workers — except that a plan which runs into ``time_limit`` depends on
-the machine's speed.
+the machine's speed (with the default ``clock="cpu"`` not on its load: the limit counts the worker's own CPU
+time). The global expert plans with generate's ``planner_range`` (1 rad) and a 2 s CPU limit, chosen for the cost
+per demo (docs/DATA.md, "Expert cost"); the split builds keep the expert's own defaults (wall clock).
 
 Experts (``expert``): "global" as above; "hybrid" fills a slot with the first attempt that the hybrid expert
 (:class:`raft_gym.experts.HybridExpert`, an open re-implementation of upstream's task-space plan + geometric
@@ -61,7 +63,7 @@ from raft_gym.data.demo_set import MANIFEST_NAME, source_commit
 from raft_gym.data.shards import (GENERATOR_VERSION, ShardTask, empty_stats, init_worker, read_shard_summary, run_shard,
                                   shard_path)
 from raft_gym.data.workers import worker_pool
-from raft_gym.experts.ompl_tools import PLANNERS
+from raft_gym.experts.ompl_tools import CLOCKS, PLANNERS
 from raft_gym.files import sha256_file, write_atomic, write_json_atomic
 from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.scene.scenes import SCENE_TYPES
@@ -73,13 +75,17 @@ BACKENDS = ("mp", "ray")
 EXPERTS = ("global", "hybrid", "both")
 RAY_MISSING = "backend 'ray' needs the optional ray extra, which is not installed: pip install 'raft-gym[ray]'"
 SHORT = {"tabletop": "tab", "cubby": "cub", "merged_cubby": "mcub", "dresser": "dre"}
+GENERATE_RANGE = 1.0  # rad: RRT-Connect's extension length for generate (OMPL's default is 0.2 x the extent)
 
 
 @dataclass(frozen=True)
 class GenerateConfig:
     """Settings of a generation run (validated; ValueError naming the bad one). ``scene`` / ``problem_type``:
     a type or "mixed"; ``planner`` / ``time_limit`` (s) go to the expert(s); ``expert`` (module docstring,
-    "Experts") which expert fills the slots: "global" (default), "hybrid" or "both"."""
+    "Experts") which expert fills the slots: "global" (default), "hybrid" or "both". The global expert's
+    ``planner_range`` (rad; None: OMPL's default) and the ``clock`` of its ``time_limit`` ("cpu": the same work
+    per problem however loaded the machine is; "wall": MπNets' semantics, the split builds') are generate's
+    own defaults, chosen for cost per demo (docs/DATA.md, "Expert cost")."""
 
     out: str
     num_demos: int
@@ -88,12 +94,14 @@ class GenerateConfig:
     workers: int = 1
     shard_size: int = 100
     planner: str = "rrtconnect"
-    time_limit: float = 5.0
+    time_limit: float = 2.0
     seed: int = 0
     backend: str = "mp"
     max_attempts: int = 10
     progress: bool = True
     expert: str = "global"
+    planner_range: float | None = GENERATE_RANGE
+    clock: str = "cpu"
 
     def __post_init__(self):
         object.__setattr__(self, "out", os.fspath(self.out))
@@ -102,9 +110,11 @@ class GenerateConfig:
         for name, value, allowed in (("scene", self.scene, (*SCENE_TYPES, "mixed")),
                                      ("problem_type", self.problem_type, (*PROBLEM_TYPES, "mixed")),
                                      ("planner", self.planner, PLANNERS), ("backend", self.backend, BACKENDS),
-                                     ("expert", self.expert, EXPERTS)):
+                                     ("expert", self.expert, EXPERTS), ("clock", self.clock, CLOCKS)):
             check_choice(name, value, allowed)
         object.__setattr__(self, "time_limit", check_positive("time_limit", self.time_limit))
+        if self.planner_range is not None:
+            object.__setattr__(self, "planner_range", check_positive("planner_range", self.planner_range))
 
     def fingerprint(self) -> dict:
         """The settings that decide the rows: everything but ``out``, ``workers``, ``backend``, ``progress``,
@@ -126,6 +136,10 @@ def generate_command(settings: dict, out: str) -> str:
     options = [f"--{k.replace('_', '-')} {settings[k]}" for k in
                ("num_demos", "scene", "problem_type", "shard_size", "planner", "time_limit", "seed", "max_attempts",
                 "expert")]
+    # settings of runs before these options existed carry neither: they planned with OMPL's range, wall clock
+    planner_range = settings.get("planner_range")
+    options += [f"--planner-range {'ompl' if planner_range is None else planner_range}",
+                f"--clock {settings.get('clock', 'wall')}"]
     return f"raft-gym generate --out {out} " + " ".join(options)
 
 

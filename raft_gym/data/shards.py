@@ -76,17 +76,20 @@ def init_worker(events=None) -> None:
     _WORKER["events"] = events
 
 
-def _expert(planner: str, time_limit: float, kind: str = "global"):
-    """This process's GlobalExpert (``kind`` "global") or HybridExpert ("hybrid") for (planner, time_limit),
-    created on first use."""
-    key = (os.getpid(), planner, time_limit, kind)
+def _expert(settings: dict, kind: str = "global"):
+    """This process's GlobalExpert (``kind`` "global") or HybridExpert ("hybrid") for a run's settings (planner,
+    time_limit; the global expert's planner_range and clock, absent from runs made before they existed: OMPL's
+    range, wall clock), created on first use."""
+    options = {"planner": settings["planner"], "time_limit": settings["time_limit"]}
+    if kind == "global":
+        options.update(planner_range=settings.get("planner_range"), clock=settings.get("clock", "wall"))
+    key = (os.getpid(), kind, *sorted(options.items()))
     if key not in _WORKER["experts"]:
         from raft_gym.experts.global_expert import GlobalExpert
         from raft_gym.experts.hybrid_expert import HybridExpert
 
         _WORKER["experts"] = {k: v for k, v in _WORKER["experts"].items() if k[0] == os.getpid()}
-        _WORKER["experts"][key] = (GlobalExpert if kind == "global" else HybridExpert)(planner=planner,
-                                                                                        time_limit=time_limit)
+        _WORKER["experts"][key] = (GlobalExpert if kind == "global" else HybridExpert)(**options)
     return _WORKER["experts"][key]
 
 
@@ -147,7 +150,7 @@ def run_shard(task: ShardTask) -> dict:
     s = task.settings
     if s["expert"] != "global":
         return _run_hybrid_shard(task)
-    expert = _expert(s["planner"], s["time_limit"])
+    expert = _expert(s)
     t0 = time.perf_counter()
     stats: dict = {}
     rows = {}
@@ -180,8 +183,8 @@ def _run_hybrid_shard(task: ShardTask) -> dict:
     sampled problem; the hybrid demo's target is FK of its last configuration (hindsight goal revision, spec
     §4.2)."""
     s = task.settings
-    hybrid = _expert(s["planner"], s["time_limit"], "hybrid")
-    glob = _expert(s["planner"], s["time_limit"]) if s["expert"] == "both" else None
+    hybrid = _expert(s, "hybrid")
+    glob = _expert(s) if s["expert"] == "both" else None
     t0 = time.perf_counter()
     stats: dict = {}
     slots = _slots(task)

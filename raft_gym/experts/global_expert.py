@@ -44,7 +44,8 @@ Determinism: ``ompl.util.RNG.setSeed`` is called before any OMPL object of a que
 planner's and simplifier's generators (created per query) replay exactly for a given seed. Caveats: OMPL
 logs an error when the seed is changed after its first use (silenced here; it only concerns generators
 created earlier, and none are reused). The planner stops at its first exact solution, so the result does
-not depend on timing — but whether that solution comes before ``time_limit`` does (machine speed, load).
+not depend on timing — but whether that solution comes before ``time_limit`` does (machine speed; with
+``clock="wall"`` also the machine's load).
 """
 from __future__ import annotations
 
@@ -55,7 +56,7 @@ import numpy as np
 import torch
 
 from raft_gym.experts.config_checker import ConfigChecker
-from raft_gym.experts.ompl_tools import PLANNERS, ompl_modules, seeded_ompl, set_bounds, setup_planner
+from raft_gym.experts.ompl_tools import CLOCKS, PLANNERS, ompl_modules, seeded_ompl, set_bounds, setup_planner
 from raft_gym.experts.timing import time_parametrize
 from raft_gym.problems import PlanningProblem
 from raft_gym.robot import JOINT_LIMITS, solve_ik
@@ -174,15 +175,18 @@ class GlobalExpert(PybulletExpert):
     call per new state); ``max_deviation`` the corner blends of the time parametrisation; ``num_waypoints``
     of the output; ``seed`` the default query seed; ``device`` of the sphere checks; ``planner_range``
     the RRTConnect / AORRTC extension length (rad, L2; None: OMPL's 0.2 × the space's extent);
-    ``checker_kwargs`` go to :class:`ConfigChecker` (bands and margins).
+    ``clock`` of ``time_limit``: "wall" (OMPL's timer, MπNets' semantics) or "cpu" (this process's CPU time: a
+    query gets the same work however loaded the machine is); ``checker_kwargs`` go to :class:`ConfigChecker`
+    (bands and margins).
     """
 
     def __init__(self, planner: str = "rrtconnect", time_limit: float = 2.0, validity_resolution: float = 0.05,
                  band_resolution: float = 0.01, verify_resolution: float = 0.005, shortcut_steps: int = 50,
                  smooth_bspline: bool = False, max_deviation: float = 0.1, num_waypoints: int = 50, seed: int = 0,
-                 device: str | torch.device = "cpu", planner_range: float | None = None,
+                 device: str | torch.device = "cpu", planner_range: float | None = None, clock: str = "wall",
                  checker_kwargs: dict | None = None):
         check_choice("planner", planner, PLANNERS)
+        check_choice("clock", clock, CLOCKS)
         check_positive_numbers({"time_limit": time_limit, "validity_resolution": validity_resolution,
                                 "planner_range": 1.0 if planner_range is None else planner_range})
         for name, value in (("band_resolution", band_resolution), ("verify_resolution", verify_resolution)):
@@ -200,7 +204,7 @@ class GlobalExpert(PybulletExpert):
         self.shortcut_steps, self.smooth_bspline = shortcut_steps, bool(smooth_bspline)
         self.max_deviation, self.num_waypoints = float(max_deviation), num_waypoints
         self.seed, self.device = check_seed(seed), torch.device(device)
-        self.planner_range = None if planner_range is None else float(planner_range)
+        self.planner_range, self.clock = None if planner_range is None else float(planner_range), clock
         self.checker_kwargs = dict(checker_kwargs or {})
         self.last_result: ExpertResult | None = None
 
@@ -266,7 +270,8 @@ class GlobalExpert(PybulletExpert):
                 return
         status = self._ompl_plan(result, checker, q_start, q_goal, seed)
         if result.path is None:
-            result.reason = f"no exact solution within {self.time_limit:g} s ({status})"
+            cpu = " of CPU" if self.clock == "cpu" else ""
+            result.reason = f"no exact solution within {self.time_limit:g} s{cpu} ({status})"
             return
         self._time_and_verify(result, checker, result.path)
 
@@ -294,7 +299,7 @@ class GlobalExpert(PybulletExpert):
             for i in range(7):
                 start[i], goal[i] = float(q_start[i]), float(q_goal[i])
             ss.setStartAndGoalStates(start, goal)
-            ptc = setup_planner(ss, self.planner, self.time_limit, self.planner_range)
+            ptc = setup_planner(ss, self.planner, self.time_limit, self.planner_range, self.clock)
             timings["setup"] = time.perf_counter() - t
             t = time.perf_counter()
             status = ss.solve(ptc).asString()

@@ -1,5 +1,6 @@
 """OMPL helpers shared by the global and the hybrid expert: the planner names, a seeded and silenced OMPL,
-state-space bounds and planner set-up (stopped at ``time_limit`` or the first exact solution).
+state-space bounds and planner set-up (stopped at the first exact solution or ``time_limit`` s of wall-clock or
+CPU time).
 
 OMPL itself is imported on first use (:func:`ompl_modules`), so importing this module (for PLANNERS, say) is
 cheap. Binding quirks (DESIGN.md): ``SimpleSetup.setup()`` before ``setPlanner()`` segfaults; BIT* needs
@@ -8,12 +9,14 @@ cheap. Binding quirks (DESIGN.md): ``SimpleSetup.setup()`` before ``setPlanner()
 from __future__ import annotations
 
 import contextlib
+import time
 
 import numpy as np
 
-__all__ = ["PLANNERS", "ompl_modules", "seeded_ompl", "set_bounds", "setup_planner"]
+__all__ = ["PLANNERS", "CLOCKS", "ompl_modules", "seeded_ompl", "set_bounds", "setup_planner"]
 
 PLANNERS = ("rrtconnect", "bitstar", "aorrtc")
+CLOCKS = ("wall", "cpu")
 
 
 def ompl_modules():
@@ -46,10 +49,11 @@ def set_bounds(space, lo: np.ndarray, hi: np.ndarray) -> None:
     space.setBounds(bounds)
 
 
-def setup_planner(ss, planner: str, time_limit: float, planner_range: float | None = None):
+def setup_planner(ss, planner: str, time_limit: float, planner_range: float | None = None, clock: str = "wall"):
     """Give the OMPL SimpleSetup ``ss`` the planner named in PLANNERS (``planner_range``: the RRTConnect / AORRTC
-    extension length) and set it up; returns the termination condition: ``time_limit`` s or the first exact
-    solution."""
+    extension length) and set it up; returns the termination condition: the first exact solution or
+    ``time_limit`` s on ``clock`` (CLOCKS: "wall", OMPL's timer; "cpu", this process's CPU time from now, polled
+    by OMPL between planner iterations — the same work however loaded the machine is)."""
     ob, og, _ = ompl_modules()
     algorithm = {"rrtconnect": og.RRTConnect, "bitstar": og.BITstar, "aorrtc": og.AORRTC}[planner](
         ss.getSpaceInformation())
@@ -59,6 +63,10 @@ def setup_planner(ss, planner: str, time_limit: float, planner_range: float | No
         algorithm.setRange(planner_range)
     ss.setPlanner(algorithm)  # before setup(): the other order segfaults in these bindings
     ss.setup()
-    return ob.plannerOrTerminationCondition(ob.timedPlannerTerminationCondition(time_limit),
-                                            ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
+    if clock == "wall":
+        timer = ob.timedPlannerTerminationCondition(time_limit)
+    else:
+        deadline = time.process_time() + time_limit
+        timer = ob.PlannerTerminationCondition(lambda: time.process_time() >= deadline)
+    return ob.plannerOrTerminationCondition(timer, ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
 

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from raft_gym.cli import main
+from raft_gym.cli import build_parser, main
 from raft_gym.data.compact import CompactShard
 from raft_gym.data.demo_set import merge_run, verified_shards
-from raft_gym.data.generate import RAY_MISSING, GenerateConfig, generate
+from raft_gym.data.generate import RAY_MISSING, GenerateConfig, generate, generate_command
 from raft_gym.data.hdf5 import DatasetReader
 from raft_gym.data.shards import (GENERATOR_VERSION, PROBLEM_MIX, TRAINING_SEED_OFFSET, draw_problem_seed,
                                   shard_path, slot_rng)
@@ -229,11 +229,28 @@ def test_ray_backend(reference, tmp_path, monkeypatch, capsys):
     assert calls["init"] == {"address": "ray://head.example:10001"}
 
 
+@pytest.mark.parametrize("options", [{}, {"planner_range": None, "clock": "wall"}, {"planner_range": 0.5}])
+def test_the_manifest_command_makes_the_same_settings(options):
+    """The command a manifest records, parsed by the CLI, gives back the run's settings (OMPL's range written
+    'ompl'); settings of runs made before --planner-range / --clock existed read as OMPL's range, wall clock."""
+    cfg = GenerateConfig(out="o", num_demos=5, **options)
+    command = generate_command(cfg.fingerprint(), "o")
+    args = build_parser().parse_args(command.split()[1:])
+    parsed = GenerateConfig(out=args.out, num_demos=args.num_demos, scene=args.scene, problem_type=args.problem_type,
+                            shard_size=args.shard_size, planner=args.planner, time_limit=args.time_limit,
+                            seed=args.seed, max_attempts=args.max_attempts, expert=args.expert,
+                            planner_range=args.planner_range, clock=args.clock)
+    assert parsed.fingerprint() == cfg.fingerprint()
+    old = {k: v for k, v in cfg.fingerprint().items() if k not in ("planner_range", "clock")}
+    assert generate_command(old, "o").endswith("--planner-range ompl --clock wall")
+
+
 def test_config_validation():
     for kwargs, word in (({"num_demos": 0}, "num_demos"), ({"scene": "kitchen"}, "scene"),
                          ({"planner": "rrt"}, "planner"), ({"time_limit": -1}, "time_limit"),
                          ({"backend": "dask"}, "backend"), ({"workers": 0}, "workers"),
-                         ({"problem_type": "x"}, "problem_type"), ({"expert": "lula"}, "expert")):
+                         ({"problem_type": "x"}, "problem_type"), ({"expert": "lula"}, "expert"),
+                         ({"planner_range": -1.0}, "planner_range"), ({"clock": "sundial"}, "clock")):
         with pytest.raises(ValueError, match=word):
             GenerateConfig(**{"out": "x", "num_demos": 1, **kwargs})
 
@@ -245,7 +262,8 @@ def test_every_bad_argument_is_one_line(tmp_path, capsys):
                                  ("--seed", "-1", "seed must be an int >= 0"),
                                  ("--max-attempts", "0", "max_attempts must be an int >= 1"),
                                  ("--time-limit", "-2", "time_limit must be a positive number"),
-                                 ("--time-limit", "nan", "time_limit must be a positive number")):
+                                 ("--time-limit", "nan", "time_limit must be a positive number"),
+                                 ("--planner-range", "0", "planner_range must be a positive number")):
         argv = ["generate", "--out", str(tmp_path / "o"), "--num-demos", "1", option, value, "--no-progress"]
         assert main(argv) == 2, option
         err = capsys.readouterr().err.strip()
@@ -255,7 +273,7 @@ def test_every_bad_argument_is_one_line(tmp_path, capsys):
 
 def test_cli_help_lists_the_options(capsys):
     for command, options in (("generate", ["--num-demos", "--workers", "--shard-size", "--planner", "--time-limit",
-                                           "--backend", "--seed", "--expert"]),
+                                           "--backend", "--seed", "--expert", "--clock", "--planner-range"]),
                              ("merge", ["--out", "MπNets"]), ("make-split", ["--counts", "--work-dir", "--version"])):
         with pytest.raises(SystemExit) as exc:
             main([command, "--help"])

@@ -2,6 +2,7 @@
 failures reported (never returned as successes), determinism, every planner, and the batched checker."""
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -95,6 +96,27 @@ def test_impossible_time_limit_is_reported(problems):
         assert ex.plan(problems[("cubby", "task_oriented", 0)]) is None
         assert ex.last_result.reason.startswith("no exact solution within 1e-06 s")
         assert ex.last_result.raw_path is None and ex.last_result.trajectory is None
+
+
+@pytest.mark.parametrize("clock", ["wall", "cpu"])
+def test_the_time_limit_counts_the_clock_it_names(problems, monkeypatch, clock):
+    """Every motion check sleeps 2 ms and fails (unsolvable, almost no CPU): a 0.02 s limit on the wall clock
+    stops after about 0.02 s, one on the CPU clock only after the ~hundreds of checks that spend 0.02 s of CPU."""
+    def sleepy_invalid(self, path, include_start=False):
+        time.sleep(0.002)
+        return False
+
+    monkeypatch.setattr(ConfigChecker, "path_valid", sleepy_invalid)
+    with GlobalExpert(time_limit=0.02, clock=clock) as ex:
+        cpu = time.process_time()
+        assert ex.plan(problems[("cubby", "task_oriented", 0)]) is None
+        cpu = time.process_time() - cpu
+        result = ex.last_result
+    assert result.reason.startswith("no exact solution within 0.02 s" + (" of CPU" if clock == "cpu" else " ("))
+    if clock == "wall":
+        assert result.planning_time < 0.5
+    else:
+        assert result.planning_time > 0.1 and cpu >= 0.02
 
 
 def test_same_seed_same_trajectory(expert, problems):
@@ -211,6 +233,8 @@ def test_bad_input_raises(expert):
         GlobalExpert(validity_resolution=0.05, verify_resolution=0.05)
     with pytest.raises(ValueError, match="time_limit"):
         GlobalExpert(time_limit=0)
+    with pytest.raises(ValueError, match="clock"):
+        GlobalExpert(clock="sundial")
     with pytest.raises(ValueError, match="seed"):
         GlobalExpert(seed=-1)
     with pytest.raises(ValueError, match="query"):
