@@ -48,13 +48,18 @@ def make_global_expert(settings: dict):
 
 def global_settings(expert) -> dict:
     """The constructor settings of a GlobalExpert (every ``__init__`` parameter but ``seed`` / ``device`` that it
-    keeps as an attribute of the same name), or of the one a dict of settings makes (defaults filled in)."""
+    keeps as an attribute of the same name), or of the one a dict of settings makes (defaults filled in). A
+    wall ``clock`` is left out: every expert before that option had one, so the work logs and registry records of
+    earlier builds keep their settings (and tags)."""
     from raft_gym.experts.global_expert import GlobalExpert
 
     if isinstance(expert, Mapping):
         expert = make_global_expert(dict(expert))
     names = [n for n in inspect.signature(GlobalExpert.__init__).parameters if n not in ("self", "seed", "device")]
-    return json.loads(json.dumps({n: getattr(expert, n) for n in names if hasattr(expert, n)}))
+    out = {n: getattr(expert, n) for n in names if hasattr(expert, n)}
+    if out.get("clock") == "wall":
+        del out["clock"]
+    return json.loads(json.dumps(out))
 
 
 def hybrid_settings(hybrid) -> dict:
