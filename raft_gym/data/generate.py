@@ -9,8 +9,9 @@ pybullet-verified trajectories); the first verified plan fills the slot, a slot 
 empty (counted in the stats). Shard k's rows are therefore a function of (seed, k, the settings, the generator
 version) alone, whatever the number of workers — except that a plan which runs into ``time_limit`` depends on
 the machine's speed (with the default ``clock="cpu"`` not on its load: the limit counts the worker's own CPU
-time). The global expert plans with generate's ``planner_range`` (1 rad) and a 2 s CPU limit, chosen for the cost
-per demo (docs/DATA.md, "Expert cost"); the split builds keep the expert's own defaults (wall clock).
+time). The global expert plans with generate's ``planner_range`` (1 rad) and a 2 s CPU limit, chosen for the
+cost per demo (docs/RESULTS.md, "The global expert's cost"); the split builds keep the expert's own defaults
+(wall clock).
 
 Experts (``expert``): "global" as above; "hybrid" fills a slot with the first attempt that the hybrid expert
 (:class:`raft_gym.experts.HybridExpert`, an open re-implementation of upstream's task-space plan + geometric
@@ -85,7 +86,7 @@ class GenerateConfig:
     "Experts") which expert fills the slots: "global" (default), "hybrid" or "both". The global expert's
     ``planner_range`` (rad; None: OMPL's default) and the ``clock`` of its ``time_limit`` ("cpu": the same work
     per problem however loaded the machine is; "wall": MπNets' semantics, the split builds') are generate's
-    own defaults, chosen for cost per demo (docs/DATA.md, "Expert cost")."""
+    own defaults, chosen for cost per demo (docs/RESULTS.md, "The global expert's cost")."""
 
     out: str
     num_demos: int
