@@ -137,14 +137,17 @@ def _pad(x: torch.Tensor, width: int, fill: float | bool) -> torch.Tensor:
 
 
 class DemoDataset:
-    """All demonstrations of ``paths`` (files or directories of shards) with ``expert``'s trajectories, as
-    in-memory tensors on ``device`` (module docstring). ``batch(indices, generator)`` → TensorDict;
+    """All demonstrations of ``paths`` (files or directories of shards) with ``expert``'s trajectories — or the
+    first ``limit`` of them in file order (nested subsets: a data-scaling study's sizes), the files past it not
+    read — as in-memory tensors on ``device`` (module docstring). ``batch(indices, generator)`` → TensorDict;
     ``problem(index)`` the row's stored problem."""
 
     def __init__(self, paths, num_anchors: int = 8, expert: str = "global", num_robot_points: int = 2048,
                  num_obstacle_points: int = 4096, target_points: bool = False, num_target_points: int = 128,
-                 device: torch.device | str = "cpu", block_rows: int = 4096):
+                 device: torch.device | str = "cpu", block_rows: int = 4096, limit: int | None = None):
         check_choice("expert", expert, sorted(EXPERT_KEYS))
+        if limit is not None:
+            check_int("limit", limit, 1)
         for name, v, lo in (("num_anchors", num_anchors, 2), ("num_robot_points", num_robot_points, 1),
                             ("num_obstacle_points", num_obstacle_points, 1), ("num_target_points", num_target_points, 1),
                             ("block_rows", block_rows, 1)):
@@ -155,20 +158,28 @@ class DemoDataset:
         self.target_points, self.num_target_points = bool(target_points), int(num_target_points)
         self.device = torch.device(device)
         parts, self.file_rows, self._rows = [], [], []
-        for path in self.paths:
+        left = np.iinfo(np.int64).max if limit is None else limit
+        for k, path in enumerate(self.paths):
+            if not left:
+                self.paths = self.paths[:k]
+                break
             if is_compact_shard(path):
                 shard = CompactShard(path)
                 rows, trajectories = shard.paths(expert)
+                rows, trajectories = rows[:left], trajectories[:left]
                 self._rows.append(rows)
                 self.file_rows.append(len(rows))
                 if len(rows):
                     parts.append(self._load_compact(shard, rows, trajectories))
+                left -= len(rows)
                 continue
             with DatasetReader(path, expert=expert, block_rows=block_rows) as reader:
-                self.file_rows.append(len(reader))
-                self._rows.append(np.arange(len(reader)))
-                for lo in range(0, len(reader), block_rows):
-                    parts.append(self._load_block(reader, np.arange(lo, min(lo + block_rows, len(reader)))))
+                n = int(min(len(reader), left))
+                self.file_rows.append(n)
+                self._rows.append(np.arange(n))
+                for lo in range(0, n, block_rows):
+                    parts.append(self._load_block(reader, np.arange(lo, min(lo + block_rows, n))))
+                left -= n
         if not parts:
             raise ValueError(f"no {expert!r} demonstrations in {[str(p) for p in self.paths]}")
         widths = {"cuboid": max(p["cuboid_mask"].shape[1] for p in parts),

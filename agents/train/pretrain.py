@@ -4,7 +4,9 @@ Config. :class:`PretrainConfig` is read from YAML (:func:`load_config`): a file 
 (relative to itself), whose dict it deep-merges over; ``--set a.b=value`` overrides (value parsed as YAML) are
 applied last. Unknown keys and bad values raise ValueError naming the key. ``model`` is ``{preset: paper |
 cpu_small, <FlowModelConfig field>: value, ...}``; N (``model.num_anchors``) and the point counts of the
-dataset come from it. Relative paths (``data``, ``run_dir``) are relative to the working directory.
+dataset come from it. Relative paths (``data``, ``run_dir``) are relative to the working directory;
+``data_limit`` N trains on the first N demos of ``data`` in file order (None: all; the data-scaling study's
+nested subsets).
 
 Choices where the paper is silent (it gives AdamW, lr 1e-4, batch 128, 10 epochs):
 
@@ -65,6 +67,7 @@ class PretrainConfig(DictConfig):
     RUNTIME_KEYS = ("max_steps", "epochs", "device", "num_threads", "log_every", "checkpoint_every", "keep_every")
 
     data: list = field(default_factory=lambda: ["data/demos"])
+    data_limit: int | None = None
     run_dir: str = "runs/pretrain/default"
     expert: str = "global"
     model: dict = field(default_factory=lambda: {"preset": "paper"})
@@ -92,6 +95,7 @@ class PretrainConfig(DictConfig):
 
     def __post_init__(self):
         self.data = check_paths("data", self.data)
+        check_int("data_limit", self.data_limit, 1, none=True)
         if not isinstance(self.run_dir, str) or not self.run_dir:
             fail("run_dir", f"must be a non-empty path, got {self.run_dir!r}")
         check_choice("expert", self.expert, ("global", "hybrid"))

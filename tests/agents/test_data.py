@@ -40,6 +40,17 @@ def test_paths_and_sizes(demo_dir, dataset):
     assert len(both) == 3 and both.batch([0]).get("scene_type").item() == SCENE_TYPES.index("dresser")
 
 
+@pytest.mark.parametrize("limit, rows", [(1, [1]), (3, [3]), (4, [3, 1]), (5, [3, 2]), (50, [3, 2])])
+def test_a_limit_keeps_the_first_rows_in_file_order(demo_dir, dataset, limit, rows):
+    """DemoDataset(limit=N): the first N rows of the files in order (nested subsets), later files not read."""
+    head = DemoDataset([demo_dir], num_anchors=8, num_robot_points=64, num_obstacle_points=128, limit=limit)
+    assert head.file_rows == rows and len(head.paths) == len(rows) and len(head) == sum(rows)
+    for key in ("anchors", "q_start", "scene_type"):
+        assert torch.equal(head._data[key], dataset._data[key][:len(head)]), key
+    with pytest.raises(ValueError, match="limit"):
+        DemoDataset([demo_dir], limit=0)
+
+
 def test_anchors_are_arc_length_subsamples(demo_dir, dataset):
     from raft_gym.data import DatasetReader
 

@@ -60,6 +60,13 @@ def test_anchors_scenes_and_problems(demo_set):
     assert torch.equal(hybrid.batch([0, 1])["anchors"], subsample_arc_length(expected, 6).float())
 
 
+def test_a_limit_takes_the_first_compact_rows(demo_set):
+    d, rows = demo_set
+    head = DemoDataset([d], num_anchors=6, num_robot_points=32, num_obstacle_points=64, limit=4)
+    assert head.file_rows == [3, 1] and [head.problem(i) for i in range(4)] == [r.problem for r in rows[:4]]
+    assert DemoDataset([d], num_anchors=6, expert="hybrid", limit=1).file_rows == [1]
+
+
 def test_compact_and_hdf5_files_load_together(demo_set, tmp_path):
     d, rows = demo_set
     write_shard(tmp_path / "mpinets.h5", demo_records("dresser", [9], np.random.default_rng(1)))

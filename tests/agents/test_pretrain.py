@@ -90,6 +90,13 @@ def test_tensorboard_tags_and_values(demo_dir, tmp_path):
     np.testing.assert_allclose([v for _, v in got["charts/epoch"]], np.arange(1, 7) / 2, rtol=1e-6)  # 10 // 4 steps
 
 
+def test_data_limit_trains_on_the_first_demos(demo_dir, tmp_path):
+    """data_limit N: the summary, the checkpoint's data record and the resolved config count N demos."""
+    summary = pretrain(tiny(demo_dir, tmp_path / "r", data_limit=7, max_steps=2))
+    assert summary["num_demos"] == 7
+    assert yaml.safe_load((tmp_path / "r" / "config.yaml").read_text())["data_limit"] == 7
+
+
 def test_checkpoint_loads_as_model(demo_dir, tmp_path):
     pretrain(tiny(demo_dir, tmp_path / "m", use_kin=False), max_steps=2)
     model, ckpt = load_model(tmp_path / "m" / "last.pt")
@@ -158,7 +165,8 @@ def test_config_errors(tmp_path, demo_dir):
              ({"model": {**TINY_MODEL, "d_model": 15}}, "divisible"),
              ({"device": "tpu"}, "'device'"),
              ({"time_distribution": "beta"}, "'time_distribution'"),
-             ({"data": []}, "'data'")]
+             ({"data": []}, "'data'"),
+             ({"data_limit": 0}, "'data_limit'")]
     for change, match in cases:
         with pytest.raises(ValueError, match=match):
             PretrainConfig.from_dict({**ok, **change})

@@ -46,7 +46,7 @@ class FlowPretraining:
         self.model_config = cfg.model_config()
         mc = self.model_config
         self.dataset = DemoDataset(cfg.data, mc.num_anchors, cfg.expert, mc.num_robot_points, mc.num_obstacle_points,
-                                   cfg.target_points, device=device)
+                                   cfg.target_points, device=device, limit=cfg.data_limit)
         self.data_info = {"num_items": len(self.dataset), "files": [str(p) for p in self.dataset.paths],
                           "file_rows": self.dataset.file_rows}
         self.schedule = BatchSchedule(len(self.dataset), cfg.batch_size, cfg.seed)
