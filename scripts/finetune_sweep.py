@@ -29,10 +29,8 @@ line. One driver per ``--out`` at a time.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import itertools
 import json
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,12 +38,11 @@ import numpy as np
 import yaml
 
 from agents.eval_stats import bootstrap_rate, compare_runs, delta_cell, mcnemar_cell, rate_cell
+from agents.studies import REGIMES, VIOLATIONS, StudyError, evaluate, outcomes, scalar_curve, timed
 from raft_gym.files import write_atomic, write_json_atomic
 
 SWEEP = "configs/finetune/sweep/sweep.yaml"
-REGIMES = ("1x1", "Kx5")
 STEPS = ("tune", "run", "eval", "stats", "plot")
-VIOLATIONS = ("joint_limit_violation", "self_collision")
 SWEEP_KEYS = {"methods", "budgets", "evals_per_grad_step", "seeds", "validation", "tune"}
 
 
@@ -145,17 +142,6 @@ def run_dir(out: Path, sweep: Sweep, method: str, point: dict, budget: int, seed
 
 
 # ---------------------------------------------------------------------------------------------- children
-def timed(fn, *args) -> dict:
-    """Wall and CPU seconds (``time.process_time``: this process, every thread) of ``fn(*args)``; a ValueError
-    of the library (a bad config, refused pairs) becomes one line."""
-    wall, cpu = time.perf_counter(), time.process_time()
-    try:
-        fn(*args)
-    except (ValueError, FileNotFoundError) as e:
-        fail(f"{fn.__name__}: {e}")
-    return {"wall_s": time.perf_counter() - wall, "cpu_s": time.process_time() - cpu}
-
-
 def train(cfg) -> None:
     """The pairs pass (dpo; shared by the runs of one budget and seed) and the training of one run, skipped when
     the run's timing.json exists."""
@@ -174,25 +160,6 @@ def train(cfg) -> None:
         timing["prefs"] = json.loads(prefs_timing.read_text())
     timing["finetune"] = timed(finetune, cfg)
     write_json_atomic(run / "timing.json", timing)
-
-
-def evaluate(checkpoint: Path | str, out: Path, split: str, stride: int, num_problems: int | None) -> None:
-    """``raft-gym evaluate`` at 1x1 and Kx5 into ``out`` unless it exists (in this process; its report to a log)."""
-    from agents.evaluate import main
-
-    if out.exists():
-        return
-    argv = ["--checkpoint", str(checkpoint), "--split", split, "--stride", str(stride), "--regimes", ",".join(REGIMES),
-            "--references", "none", "--threads", "1", "--quiet", "--json", str(out)]
-    argv += ["--num-problems", str(num_problems)] if num_problems else []
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with open(out.with_suffix(".log"), "a") as f, contextlib.redirect_stdout(f):
-        try:
-            code = main(argv)
-        except SystemExit as e:   # its argument errors
-            code = e.code
-    if code:
-        fail(f"raft-gym evaluate {' '.join(argv)} failed (exit {code})")
 
 
 # ---------------------------------------------------------------------------------------------- steps
@@ -261,31 +228,9 @@ def step_eval(args, sweep: Sweep) -> None:
         evaluate(run / "last.pt", result, args.split, args.stride, args.num_problems)
 
 
-def outcomes(path: Path, args=None) -> dict:
-    """regime → {problem_index, success, joint_limit_violation, self_collision} arrays (by problem) of one JSON;
-    with ``args``, checked to be an evaluation of the requested test problems."""
-    if not path.exists():
-        fail(f"{path} does not exist: run the eval step first")
-    doc = json.loads(path.read_text())
-    s = doc["settings"]
-    if args and (s["split"], s["stride"], s["num_problems"]) != (args.split, args.stride, args.num_problems):
-        fail(f"{path} evaluates split {s['split']} stride {s['stride']} num_problems {s['num_problems']}, not the "
-             "requested test problems: give the same --split / --stride / --num-problems or a new --out")
-    out = {}
-    for regime in REGIMES:
-        recs = sorted(doc["agents"][f"neurraft_{regime}"]["records"], key=lambda r: r["problem_index"])
-        out[regime] = {k: np.array([r[k] for r in recs], dtype=int if k == "problem_index" else float)
-                       for k in ("problem_index", "success", *VIOLATIONS)}
-    return out
-
-
-def scalar_curve(run: Path, tag_name: str) -> list[tuple[int, float]]:
-    """(step, value) of a TensorBoard tag of a run dir (empty when the run never logged it)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(str(run), size_guidance={"scalars": 0})
-    acc.Reload()
-    return [(e.step, e.value) for e in acc.Scalars(tag_name)] if tag_name in acc.Tags()["scalars"] else []
+def test_problems(args) -> tuple:
+    """(split, stride, num_problems) of the requested test problems."""
+    return args.split, args.stride, args.num_problems
 
 
 def arm_tables(args, sweep: Sweep) -> dict:
@@ -295,14 +240,14 @@ def arm_tables(args, sweep: Sweep) -> dict:
         arm = arms.setdefault((method, budget), {"tag": tag(point), "seeds": [], "runs": []})
         arm["seeds"].append(seed)
         arm["runs"].append(run)
-        for regime, values in outcomes(result, args).items():
+        for regime, values in outcomes(result, test_problems(args)).items():
             for key, v in values.items():
                 arm.setdefault(regime, {}).setdefault(key, []).append(v)
     return {k: {**a, **{r: {key: np.stack(v) for key, v in a[r].items()} for r in REGIMES}} for k, a in arms.items()}
 
 
 def step_stats(args, sweep: Sweep) -> dict:
-    base = outcomes(args.out / "eval" / "base.json", args)
+    base = outcomes(args.out / "eval" / "base.json", test_problems(args))
     base = {r: {k: v[None] for k, v in base[r].items()} for r in REGIMES}
     stats = {"split": args.split, "stride": args.stride, "problems": int(base["1x1"]["success"].shape[1]),
              "base": {r: {"success": bootstrap_rate(b["success"]), **{k: float(b[k].mean()) for k in VIOLATIONS}}
@@ -443,7 +388,10 @@ def main(argv: list[str] | None = None) -> dict:
                 arm_config(sweep, method, budget, sweep.tune["seed"], point, args.out / "check", args.out, args.base)
     args.out.mkdir(parents=True, exist_ok=True)
     handlers = {"tune": step_tune, "run": step_run, "eval": step_eval, "stats": step_stats, "plot": step_plot}
-    return {step: handlers[step](args, sweep) for step in steps}
+    try:
+        return {step: handlers[step](args, sweep) for step in steps}
+    except StudyError as e:
+        fail(str(e))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import numpy as np
 
 from raft_gym.data.compact import CompactShard
 from raft_gym.data.splits import available_splits, load_split
+from raft_gym.formats import read_problem_file
 from raft_gym.problems import PlanningProblem
 from raft_gym.scene.primitives import Cuboid
 
@@ -55,13 +56,14 @@ def _shard_paths(shards) -> list[Path]:
 
 def check_disjoint(shards, splits: Sequence[str] | None = None, root: str | os.PathLike | None = None) -> dict:
     """ValueError, one line naming the shard row, the split problem and the shared key, if any row of
-    ``shards`` (compact shard files or directories of them) leaks a problem of ``splits`` (names in ``root``;
-    default every available split); else {"rows": checked rows, "split_problems": their problems, "splits"}."""
-    names = available_splits(root) if splits is None else list(splits)
+    ``shards`` (compact shard files or directories of them) leaks a problem of ``splits`` (split names in
+    ``root``, or paths of problem files such as a study's validation problems; default every available split);
+    else {"rows": checked rows, "split_problems": their problems, "splits"}."""
+    names = available_splits(root) if splits is None else [os.fspath(n) for n in splits]
     seen: dict[str, dict] = {"seed": {}, "scene": {}, "start_goal": {}}
     split_problems = 0
     for name in names:
-        problems = load_split(name, root)
+        problems = read_problem_file(name) if Path(name).is_file() else load_split(name, root)
         split_problems += len(problems)
         for j, problem in enumerate(problems):
             for kind, key in problem_keys(problem).items():

@@ -16,6 +16,7 @@ from raft_gym.data.generate import GenerateConfig, generate
 from raft_gym.data.leakage import check_disjoint
 from raft_gym.data.shards import SCENE_MIX, TRAINING_SEED_OFFSET, shard_path
 from raft_gym.data.splits import available_splits, load_split
+from raft_gym.formats import write_problem_file
 from raft_gym.problems import PROBLEM_TYPES, sample_problem
 from raft_gym.scene.primitives import Primitives
 from raft_gym.sim.verifier import BulletVerifier
@@ -236,3 +237,6 @@ def test_a_leaked_scene_or_start_goal_is_named(tmp_path):
         with pytest.raises(ValueError, match=f"shares its {kind} with problem 3 of split 'mini'"):
             check_disjoint(tmp_path / "shard_00000.npz", ["mini"])
     assert json.loads(json.dumps(check_disjoint(tmp_path, [])))["rows"] == 1
+    problems_file = write_problem_file(tmp_path / "validation.json", [load_split("mini")[0], test_problem])
+    with pytest.raises(ValueError, match=r"shares its start/goal with problem 1 of split '.*validation.json'"):
+        check_disjoint(tmp_path / "shard_00000.npz", [problems_file])

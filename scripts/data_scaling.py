@@ -1,0 +1,315 @@
+"""Issue 17 item 1: the data-scaling study — flow pretraining on nested subsets of one demo set (its first N
+demos) at several training budgets (samples seen), every point evaluated on validation problems of its own seeds.
+
+    python scripts/data_scaling.py all      # validation, train, eval, stats, plot (CPU hours); or one step by name
+
+The plan is ``--plan`` (configs/pretrain/scaling/scaling.yaml): ``recipe`` (the pretrain config every point
+extends), ``data`` (compact demo set directories), ``sizes`` (demos; ``all`` = the whole set), ``samples``
+(samples seen = steps × the recipe's batch size), ``seed``, ``validation`` {``data``: a demo set generated with
+its own seed, ``num_problems``}. Steps and outputs under ``--out``:
+
+1. validation: ``validation_problems.json``, the first ``num_problems`` rows of ``validation.data`` as problems
+   (the training distribution, never a bundled split), refused if one shares a problem seed, scene or start /
+   goal with any row of the training data (:func:`raft_gym.data.leakage.check_disjoint`).
+2. train: ``runs/n<N>_s<samples>/``: ``raft-gym pretrain`` of the recipe with ``data``, ``data_limit`` N,
+   ``max_steps`` = samples / batch size (the recipe's schedule over those steps), ``seed``; a killed run resumes
+   from its ``last.pt``. ``timing.json`` lists each finished invocation's wall / CPU s and the steps it ran.
+3. eval: ``eval/n<N>_s<samples>.json``: ``raft-gym evaluate`` of the last checkpoint on the validation problems
+   at 1x1 and Kx5 (:mod:`agents.studies`).
+4. stats: ``stats.json`` / ``stats.md``: per point success with a 95 % bootstrap interval over the problems, CPU
+   hours (CPU s per step of the recorded invocations × the point's steps), and paired comparisons on the same
+   problems (bootstrap Δ, exact McNemar) of each point against the same size at the next smaller budget and
+   against the next smaller size at the same budget.
+5. plot: ``--figure``: success vs samples seen per data size, and vs data size per budget, at 1x1 and Kx5.
+
+Resumable: a finished step's output is kept and the step skipped. Every error is one line. One driver per
+``--out`` at a time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from agents.eval_stats import bootstrap_rate, compare_runs, delta_cell, mcnemar_cell, rate_cell
+from agents.studies import REGIMES, StudyError, evaluate, outcomes, timed
+from raft_gym.files import write_atomic, write_json_atomic
+
+PLAN = "configs/pretrain/scaling/scaling.yaml"
+STEPS = ("validation", "train", "eval", "stats", "plot")
+PLAN_KEYS = {"recipe", "data", "sizes", "samples", "seed", "validation"}
+
+
+def fail(message: str):
+    raise SystemExit(f"data_scaling: error: {message}")
+
+
+# ---------------------------------------------------------------------------------------------- the plan
+@dataclass
+class Plan:
+    """The plan file, checked: recipe path, data dirs, sizes (ints or "all"), samples seen, seed, validation."""
+
+    recipe: Path
+    data: list
+    sizes: list
+    samples: list
+    seed: int
+    validation: dict
+    batch_size: int = 0
+
+    def steps(self, samples: int) -> int:
+        return samples // self.batch_size
+
+    def points(self) -> list[tuple[int | str, int]]:
+        """(size, samples) of every point, sizes outer, both in the plan's order."""
+        return [(n, s) for n in self.sizes for s in self.samples]
+
+
+def load_plan(path: Path) -> Plan:
+    """The checked plan; one line naming the key otherwise (``recipe`` relative to the plan file, the data
+    directories to the working directory, as in pretrain configs)."""
+    from agents.train.pretrain import load_config
+
+    def need(ok, what: str) -> None:
+        if not ok:
+            raise StudyError(f"--plan {path}: {what}")
+
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise StudyError(f"--plan {path}: cannot read it ({e})") from None
+    need(isinstance(raw, dict) and set(raw) == PLAN_KEYS, f"needs exactly the keys {sorted(PLAN_KEYS)}")
+    p = Plan(**raw)
+    p.recipe = (path.parent / str(p.recipe)).resolve()
+    need(p.recipe.is_file(), f"recipe {p.recipe} does not exist")
+    need(isinstance(p.data, list) and p.data and all(isinstance(d, str) for d in p.data),
+         "'data' must be a non-empty list of demo set directories")
+    listed = isinstance(p.sizes, list) and bool(p.sizes)
+    ints = p.sizes[:-1] if listed and p.sizes[-1] == "all" else p.sizes
+    need(listed and all(type(n) is int and n >= 1 for n in ints) and ints == sorted(set(ints)),
+         "'sizes' must be increasing ints >= 1, optionally ending in 'all'")
+    need(isinstance(p.samples, list) and p.samples and all(type(s) is int and s >= 1 for s in p.samples)
+         and p.samples == sorted(set(p.samples)), "'samples' must be increasing ints >= 1")
+    need(isinstance(p.seed, int) and p.seed >= 0, "'seed' must be an int >= 0")
+    v = p.validation
+    need(isinstance(v, dict) and set(v) == {"data", "num_problems"} and isinstance(v["data"], str)
+         and isinstance(v["num_problems"], int) and v["num_problems"] >= 1,
+         "'validation' needs exactly data (a demo set directory) and num_problems (an int >= 1)")
+    try:
+        p.batch_size = load_config(p.recipe).batch_size
+    except ValueError as e:
+        raise StudyError(f"recipe {p.recipe}: {e}") from None
+    short = [s for s in p.samples if s < p.batch_size]
+    need(not short, f"samples {short} are below one batch ({p.batch_size})")
+    return p
+
+
+def tag(size, samples: int) -> str:
+    """A point's directory name: ``n4000_s640000``, ``nall_s160000``."""
+    return f"n{size}_s{samples}"
+
+
+def point_config(plan: Plan, size, samples: int, out: Path):
+    """The checked PretrainConfig of one point."""
+    from agents.train.pretrain import load_config
+
+    overrides = [f"data={json.dumps(plan.data)}", f"data_limit={'null' if size == 'all' else size}",
+                 f"max_steps={plan.steps(samples)}", "epochs=null", f"seed={plan.seed}",
+                 f"run_dir={out / 'runs' / tag(size, samples)}"]
+    try:
+        return load_config(plan.recipe, overrides)
+    except ValueError as e:
+        raise StudyError(f"{tag(size, samples)}: {e}") from None
+
+
+# ---------------------------------------------------------------------------------------------- steps
+def step_validation(args, plan: Plan) -> Path:
+    from agents.data import DemoDataset
+    from agents.train.rewards import DatasetProblems
+    from raft_gym.data.leakage import check_disjoint
+    from raft_gym.formats import write_problem_file
+
+    path = args.out / "validation_problems.json"
+    if path.exists():
+        return path
+    n = plan.validation["num_problems"]
+    try:
+        dataset = DemoDataset(plan.validation["data"], limit=n)
+    except ValueError as e:
+        raise StudyError(f"validation.data: {e}") from None
+    if len(dataset) < n:
+        raise StudyError(f"validation.data holds {len(dataset)} demos, the plan asks for {n} validation problems")
+    tmp = args.out / "validation_problems.check.json"
+    write_problem_file(tmp, DatasetProblems(dataset).get(np.arange(n)))
+    try:
+        check_disjoint(plan.data, [tmp])
+    except ValueError as e:
+        raise StudyError(f"validation problems vs training data: {e}") from None
+    tmp.replace(path)
+    return path
+
+
+def train(cfg) -> None:
+    """Pretrain one point unless its run finished (``last.pt`` at the final step); append this invocation's
+    timing (wall / CPU s, steps from → to) to its timing.json."""
+    from agents.train.pretrain import pretrain
+
+    run = Path(cfg.run_dir)
+    timing_path = run / "timing.json"
+    runs = json.loads(timing_path.read_text()) if timing_path.exists() else []
+    if runs and runs[-1]["to_step"] == cfg.max_steps:
+        return
+    summary = {}
+
+    def fit(c):
+        summary.update(pretrain(c))
+
+    t = timed(fit, cfg)
+    start = summary["resumed_from"] or 0
+    write_json_atomic(timing_path, [*runs, {**t, "from_step": start, "to_step": summary["step"],
+                                            "num_demos": summary["num_demos"]}])
+
+
+def step_train(args, plan: Plan) -> None:
+    for size, samples in plan.points():
+        train(point_config(plan, size, samples, args.out))
+
+
+def step_eval(args, plan: Plan) -> None:
+    problems = str(args.out / "validation_problems.json")
+    if not Path(problems).exists():
+        raise StudyError(f"{problems} does not exist: run the validation step first")
+    for size, samples in plan.points():
+        run = args.out / "runs" / tag(size, samples)
+        if not (run / "timing.json").exists():
+            raise StudyError(f"{run} has not finished training: run the train step first")
+        evaluate(run / "last.pt", args.out / "eval" / f"{tag(size, samples)}.json", problems)
+
+
+def cpu_hours(run: Path, steps: int) -> float:
+    """CPU s per step of the recorded invocations × the point's steps, in hours."""
+    runs = json.loads((run / "timing.json").read_text())
+    done = sum(r["to_step"] - r["from_step"] for r in runs)
+    return sum(r["cpu_s"] for r in runs) / max(done, 1) * steps / 3600
+
+
+def step_stats(args, plan: Plan) -> dict:
+    points, success = {}, {}
+    for size, samples in plan.points():
+        key = tag(size, samples)
+        result = outcomes(args.out / "eval" / f"{key}.json")
+        run = args.out / "runs" / key
+        demos = json.loads((run / "timing.json").read_text())[-1]["num_demos"]
+        success[key] = {r: result[r]["success"][None] for r in REGIMES}
+        points[key] = {"size": size, "demos": demos, "samples": samples, "steps": plan.steps(samples),
+                       "epochs": plan.steps(samples) * plan.batch_size / demos, "cpu_h": cpu_hours(run, plan.steps(samples)),
+                       **{r: {"success": bootstrap_rate(success[key][r])} for r in REGIMES}}
+    for i, size in enumerate(plan.sizes):
+        for j, samples in enumerate(plan.samples):
+            entry = points[tag(size, samples)]
+            for name, other in (("vs_fewer_samples", (size, plan.samples[j - 1]) if j else None),
+                                ("vs_fewer_demos", (plan.sizes[i - 1], samples) if i else None)):
+                if other:
+                    for r in REGIMES:
+                        entry[r][name] = compare_runs(success[tag(size, samples)][r], success[tag(*other)][r])
+    problems = len(next(iter(success.values()))["1x1"][0])
+    stats = {"problems": problems, "batch_size": plan.batch_size, "points": points}
+    write_json_atomic(args.out / "stats.json", stats)
+    markdown = stats_markdown(stats)
+    write_atomic(args.out / "stats.md", markdown)
+    print(markdown)
+    return stats
+
+
+def stats_markdown(stats: dict) -> str:
+    lines = [f"# Data scaling: {stats['problems']} validation problems", "",
+             "Success % with a 95 % bootstrap interval over the problems; Δ in points vs the same data at the next "
+             "smaller budget (samples) and vs the next smaller data size at the same budget: paired bootstrap over "
+             "the same problems, exact McNemar (problems gained / lost, p). CPU h: CPU s per step × steps.", "",
+             "| demos | samples seen | epochs | CPU h | " + " | ".join(
+                 f"{r} success % | {r} Δ vs fewer samples | {r} Δ vs fewer demos" for r in REGIMES) + " |",
+             "|---|---|---|---|" + "---|---|---|" * len(REGIMES)]
+    for e in stats["points"].values():
+        cells = []
+        for r in REGIMES:
+            cells.append(rate_cell(e[r]["success"]))
+            for name in ("vs_fewer_samples", "vs_fewer_demos"):
+                c = e[r].get(name)
+                cells.append("–" if c is None else f"{delta_cell(c)}; {mcnemar_cell(c)}")
+        lines.append(f"| {e['demos']} | {e['samples']:,} | {e['epochs']:.1f} | {e['cpu_h']:.2f} | " + " | ".join(cells)
+                     + " |")
+    return "\n".join(lines) + "\n"
+
+
+def step_plot(args, plan: Plan) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = args.out / "stats.json"
+    if not path.exists():
+        raise StudyError(f"{path} does not exist: run the stats step first")
+    points = json.loads(path.read_text())["points"]
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
+    for row, regime in enumerate(REGIMES):
+        for size in plan.sizes:
+            e = [points[tag(size, s)] for s in plan.samples]
+            _curve(axes[row, 0], [x["samples"] for x in e], e, regime, f"{e[0]['demos']} demos")
+        for samples in plan.samples:
+            e = [points[tag(n, samples)] for n in plan.sizes]
+            _curve(axes[row, 1], [x["demos"] for x in e], e, regime, f"{samples:,} samples")
+        axes[row, 0].set(xlabel="samples seen (log)", title=f"{regime}: success vs training budget, per data size")
+        axes[row, 1].set(xlabel="demos (log)", title=f"{regime}: success vs data size, per training budget")
+    fig.tight_layout()
+    args.figure.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.figure, dpi=110)
+    plt.close(fig)
+    return args.figure
+
+
+def _curve(ax, x, entries, regime: str, label: str) -> None:
+    s = np.array([e[regime]["success"] for e in entries]) * 100
+    ax.errorbar(x, s[:, 0], yerr=[s[:, 0] - s[:, 1], s[:, 2] - s[:, 0]], fmt="o-", capsize=3, label=label)
+    ax.set(xscale="log", ylabel="validation success % (95 % CI)", ylim=(0, 100))
+    ax.legend(fontsize=8)
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+class Parser(argparse.ArgumentParser):
+    def error(self, message):   # one line, not argparse's usage block
+        fail(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = Parser(prog="data_scaling.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("step", choices=(*STEPS, "all"))
+    p.add_argument("--plan", type=Path, default=Path(PLAN), help="the plan file (recipe, data, sizes, samples)")
+    p.add_argument("--out", type=Path, default=Path("runs/data_scaling"))
+    p.add_argument("--figure", type=Path, default=Path("docs/figures/data_scaling.png"))
+    return p
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the requested step(s); returns what each step returned, by step name."""
+    args = build_parser().parse_args(argv)
+    steps = STEPS if args.step == "all" else (args.step,)
+    handlers = {"validation": step_validation, "train": step_train, "eval": step_eval, "stats": step_stats,
+                "plot": step_plot}
+    try:
+        plan = load_plan(args.plan)
+        if "train" in steps:   # every point's config checked before hours of work
+            for size, samples in plan.points():
+                point_config(plan, size, samples, args.out)
+        args.out.mkdir(parents=True, exist_ok=True)
+        return {step: handlers[step](args, plan) for step in steps}
+    except StudyError as e:
+        fail(str(e))
+
+
+if __name__ == "__main__":
+    main()
