@@ -20,6 +20,12 @@ What is measured:
   candidate in path-length order, so a trained model's typical filter cost lies between "checked = 1 chunk"
   and "filter (all)".
 
+* FLOP bound (CPU only): the dense-math FLOPs of one plan call (matmuls, convolutions, attention, counted by
+  ``torch.utils.flop_counter.FlopCounterMode`` on the first problem) ÷ this CPU's float32 matmul rate at the
+  same threads (1024 × 1024 ``torch.mm``, best of three rounds) — the time the plan would take if every FLOP ran
+  at matmul speed; the table gives the network's (encoder + flow) and the whole plan's wall latency as multiples
+  of it.
+
 Timings depend on the machine's load (the header records platform, torch threads and device); on a shared CPU use
 ``--threads 1`` and compare rows of one run only.
 """
@@ -103,6 +109,54 @@ def time_preset(preset: str, obs: list[dict], regime: str, repeats: int, device:
     return list(rows.values())
 
 
+def matmul_gflops(seconds: float = 0.5, n: int = 1024) -> float:
+    """This CPU's dense float32 matmul rate (GFLOP/s) at the current torch threads: (n × n) @ (n × n) repeated for
+    about ``seconds``, best of three rounds."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    best = 0.0
+    for _ in range(3):
+        reps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds / 3:
+            torch.mm(a, b)
+            reps += 1
+        best = max(best, 2 * n ** 3 * reps / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
+def plan_flops(preset: str, obs: dict, regime: str, device: str, seed: int) -> float:
+    """Dense-math FLOPs (matmuls, convolutions, attention: torch's FlopCounterMode) of one plan call."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    planner = NeurRAFTPlanner(random_model(preset, seed, device), PlannerConfig(regime=regime), device, seed)
+    with FlopCounterMode(display=False) as counter:
+        planner.plan(obs)
+    return float(counter.get_total_flops())
+
+
+def flop_bound_rows(rows: list[dict], obs: list[dict], regime: str, device: str, seed: int) -> list[dict]:
+    """Per preset: FLOPs of one plan (first problem), the matmul rate, the bound = FLOPs / rate, and the wall
+    clock's network (encoder + flow) and total latency as multiples of it."""
+    rate = matmul_gflops()
+    out = []
+    for r in rows:
+        if r["clock"] != "wall":
+            continue
+        gflop = plan_flops(r["preset"], obs[0], regime, device, seed) / 1e9
+        bound = gflop / rate * 1e3
+        out.append({"preset": r["preset"], "gflop": gflop, "matmul_gflops": rate, "bound_ms": bound,
+                    "network_x": (r["encoder_ms"] + r["flow_ms"]) / bound, "total_x": r["total_ms"] / bound})
+    return out
+
+
+def flop_table(rows: list[dict]) -> str:
+    lines = ["| preset | GFLOP per plan | matmul GFLOP/s | FLOP bound ms | encoder + flow / bound | total / bound |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {r['preset']} | {r['gflop']:.2f} | {r['matmul_gflops']:.0f} | {r['bound_ms']:.1f} | "
+              f"{r['network_x']:.2f}× | {r['total_x']:.2f}× |" for r in rows]
+    return "\n".join(lines)
+
+
 def table(rows: list[dict], header: str) -> str:
     cols = ["preset", "clock", *STAGES, "total", "filter (all)", "total (all)", "M", "checked", "goal"]
     lines = [header, "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -136,13 +190,18 @@ def main(argv=None) -> dict:
         presets = PRESETS if args.preset == "both" else (args.preset,)
         rows = [row for p in presets for row in time_preset(p, obs, args.regime, args.repeats, args.device,
                                                                    args.seed)]
+        bounds = flop_bound_rows(rows, obs, args.regime, args.device, args.seed) if args.device == "cpu" else []
     finally:
         torch.set_num_threads(previous)
     header = (f"NeurRAFT plan latency per problem, regime {args.regime}, ms (median of {args.num_problems} problems "
               f"× {args.repeats}); {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
               f"torch {torch.__version__}, {args.threads} thread(s), device {args.device}")
     print(table(rows, header))
-    result = {"header": header, "regime": args.regime, "threads": args.threads, "device": args.device, "rows": rows}
+    if bounds:
+        print("\nFLOP bound (CPU): dense-math FLOPs of one plan ÷ this CPU's float32 matmul rate at these threads\n")
+        print(flop_table(bounds))
+    result = {"header": header, "regime": args.regime, "threads": args.threads, "device": args.device, "rows": rows,
+              "flop_bound": bounds}
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))
