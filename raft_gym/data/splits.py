@@ -69,8 +69,8 @@ def _recipe(counts, definition, version, seed, description):
 
 
 #: the paper splits: definition, seed (one per split, so they share no sampled problem), version of the next build
-PAPER_SPLITS = {"global_solvable": ("global", 1, 3), "hybrid_solvable": ("hybrid", 2, 2),
-                "both_solvable": ("both", 0, 2)}
+PAPER_SPLITS = {"global_solvable": ("global", 1, 3), "hybrid_solvable": ("hybrid", 2, 3),
+                "both_solvable": ("both", 0, 3)}
 #: the named splits: counts, definition, version of the next build, seed, description, problems tried per slot
 #: (default experts)
 RECIPES = {
