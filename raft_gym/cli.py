@@ -76,7 +76,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
                          workers=args.workers, shard_size=args.shard_size, planner=args.planner,
                          time_limit=args.time_limit, seed=args.seed, backend=args.backend,
                          max_attempts=args.max_attempts, progress=not args.no_progress, expert=args.expert,
-                         planner_range=args.planner_range, clock=args.clock)
+                         planner_range=args.planner_range, clock=args.clock, type_mix=args.type_mix)
     try:
         manifest = generate(cfg)
     except ImportError as e:  # the ray backend without the ray extra
@@ -179,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(func=_reporting_file_errors(_cmd_bench))
 
     from raft_gym.data.generate import BACKENDS, EXPERTS, GenerateConfig
+    from raft_gym.data.shards import TYPE_MIXES
     from raft_gym.problems import PROBLEM_TYPES
     from raft_gym.scene.scenes import SCENE_TYPES
     from raft_gym.experts.ompl_tools import CLOCKS, PLANNERS
@@ -211,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--expert", default="global", choices=EXPERTS,
                      help="global: OMPL joint-space demos (default); hybrid: task-space plan + reactive controller "
                           "demos in hybrid_solutions; both: global-solved problems with their hybrid demo too")
+    gen.add_argument("--type-mix", default=GenerateConfig.type_mix, choices=tuple(TYPE_MIXES),
+                     help="problem types of a mixed run: upstream's (task-oriented 1/2, neutral 1/4 + 1/4) or the "
+                          "test splits' thirds")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
     gen.set_defaults(func=_reporting_file_errors(_cmd_generate))
 

@@ -20,8 +20,9 @@ solves (upstream's rule) plus the hybrid expert's path of that problem when it p
 shard run in rounds, batched through the controller.
 
 Mix ("mixed", the final set of upstream, benchmark spec §3.3): scene types tabletop 1/3, cubby 1/6, merged
-cubby 1/6, dresser 1/3; problem types task-oriented 1/2, neutral start 1/4, neutral goal 1/4 (neutral pairs are
-planned both ways upstream, so start / goal are equally frequent).
+cubby 1/6, dresser 1/3; problem types (``type_mix`` "upstream") task-oriented 1/2, neutral start 1/4, neutral
+goal 1/4 (neutral pairs are planned both ways upstream, so start / goal are equally frequent), or ("splits")
+thirds, the bundled test splits' mix.
 
 Files in ``out``. Shard k is written once its slots are done, as the compact shard ``shard_{k:05d}.npz``
 (:mod:`raft_gym.data.compact`: seeds, the scene by seed, the global expert's simplified path, hybrid paths dense,
@@ -61,8 +62,8 @@ import torch
 
 from raft_gym import __version__
 from raft_gym.data.demo_set import MANIFEST_NAME, source_commit
-from raft_gym.data.shards import (GENERATOR_VERSION, ShardTask, empty_stats, init_worker, read_shard_summary, run_shard,
-                                  shard_path)
+from raft_gym.data.shards import (GENERATOR_VERSION, TYPE_MIXES, ShardTask, empty_stats, init_worker, read_shard_summary,
+                                  run_shard, shard_path)
 from raft_gym.data.workers import worker_pool
 from raft_gym.experts.ompl_tools import CLOCKS, PLANNERS
 from raft_gym.files import sha256_file, write_atomic, write_json_atomic
@@ -86,7 +87,9 @@ class GenerateConfig:
     "Experts") which expert fills the slots: "global" (default), "hybrid" or "both". The global expert's
     ``planner_range`` (rad; None: OMPL's default) and the ``clock`` of its ``time_limit`` ("cpu": the same work
     per problem however loaded the machine is; "wall": MπNets' semantics, the split builds') are generate's
-    own defaults, chosen for cost per demo (docs/RESULTS.md, "The global expert's cost")."""
+    own defaults, chosen for cost per demo (docs/RESULTS.md, "The global expert's cost"). ``type_mix`` of a
+    "mixed" ``problem_type``: "upstream" (task-oriented 1/2, neutral start / goal 1/4 each) or "splits" (thirds,
+    the bundled test splits' mix)."""
 
     out: str
     num_demos: int
@@ -103,6 +106,7 @@ class GenerateConfig:
     expert: str = "global"
     planner_range: float | None = GENERATE_RANGE
     clock: str = "cpu"
+    type_mix: str = "upstream"
 
     def __post_init__(self):
         object.__setattr__(self, "out", os.fspath(self.out))
@@ -111,7 +115,8 @@ class GenerateConfig:
         for name, value, allowed in (("scene", self.scene, (*SCENE_TYPES, "mixed")),
                                      ("problem_type", self.problem_type, (*PROBLEM_TYPES, "mixed")),
                                      ("planner", self.planner, PLANNERS), ("backend", self.backend, BACKENDS),
-                                     ("expert", self.expert, EXPERTS), ("clock", self.clock, CLOCKS)):
+                                     ("expert", self.expert, EXPERTS), ("clock", self.clock, CLOCKS),
+                                     ("type_mix", self.type_mix, tuple(TYPE_MIXES))):
             check_choice(name, value, allowed)
         object.__setattr__(self, "time_limit", check_positive("time_limit", self.time_limit))
         if self.planner_range is not None:
@@ -140,7 +145,7 @@ def generate_command(settings: dict, out: str) -> str:
     # settings of runs before these options existed carry neither: they planned with OMPL's range, wall clock
     planner_range = settings.get("planner_range")
     options += [f"--planner-range {'ompl' if planner_range is None else planner_range}",
-                f"--clock {settings.get('clock', 'wall')}"]
+                f"--clock {settings.get('clock', 'wall')}", f"--type-mix {settings.get('type_mix', 'upstream')}"]
     return f"raft-gym generate --out {out} " + " ".join(options)
 
 

@@ -23,7 +23,7 @@ import torch
 from raft_gym.data.compact import CompactShard, DemoRow, write_compact_shard
 from raft_gym.problems import sample_problem
 
-__all__ = ["GENERATOR_VERSION", "TRAINING_DOMAIN", "TRAINING_SEED_OFFSET", "SCENE_MIX", "PROBLEM_MIX", "ShardTask",
+__all__ = ["GENERATOR_VERSION", "TRAINING_DOMAIN", "TRAINING_SEED_OFFSET", "SCENE_MIX", "PROBLEM_MIX", "TYPE_MIXES", "ShardTask",
            "shard_path", "slot_rng", "draw_problem_seed", "init_worker", "run_shard", "read_shard_summary",
            "empty_stats"]
 
@@ -35,6 +35,9 @@ TRAINING_DOMAIN = 0x72616674_67656E31  # "raftgen1"
 TRAINING_SEED_OFFSET = 2**62
 SCENE_MIX = {"tabletop": 1 / 3, "cubby": 1 / 6, "merged_cubby": 1 / 6, "dresser": 1 / 3}
 PROBLEM_MIX = {"task_oriented": 1 / 2, "neutral_start": 1 / 4, "neutral_goal": 1 / 4}
+#: problem-type mixes of a "mixed" run (``type_mix``): upstream's (it plans neutral pairs both ways, so half are
+#: task-oriented) and the bundled test splits' thirds
+TYPE_MIXES = {"upstream": PROBLEM_MIX, "splits": {t: 1 / 3 for t in PROBLEM_MIX}}
 
 
 @dataclass(frozen=True)
@@ -140,7 +143,8 @@ def _slots(task: ShardTask) -> list[tuple[str, str, np.random.Generator]]:
     out = []
     for j in range(task.num_slots):
         rng = slot_rng(s["seed"], task.index, j)
-        out.append((_draw(rng, s["scene"], SCENE_MIX), _draw(rng, s["problem_type"], PROBLEM_MIX), rng))
+        mix = TYPE_MIXES[s.get("type_mix", "upstream")]   # runs made before type_mix existed: upstream's
+        out.append((_draw(rng, s["scene"], SCENE_MIX), _draw(rng, s["problem_type"], mix), rng))
     return out
 
 

@@ -1,6 +1,7 @@
 """raft-gym generate / merge: compact shards, seed derivation, 1 vs 2 workers, SIGKILL + resume, the HDF5
 export, the ray backend, the CLI."""
 import json
+from collections import Counter
 import os
 import signal
 import subprocess
@@ -18,7 +19,8 @@ from raft_gym.data.compact import CompactShard
 from raft_gym.data.demo_set import merge_run, verified_shards
 from raft_gym.data.generate import RAY_MISSING, GenerateConfig, generate, generate_command
 from raft_gym.data.hdf5 import DatasetReader
-from raft_gym.data.shards import (GENERATOR_VERSION, PROBLEM_MIX, TRAINING_SEED_OFFSET, draw_problem_seed,
+from raft_gym.data import shards
+from raft_gym.data.shards import (GENERATOR_VERSION, PROBLEM_MIX, TRAINING_SEED_OFFSET, ShardTask, draw_problem_seed,
                                   shard_path, slot_rng)
 from raft_gym.problems import PROBLEM_TYPES
 from raft_gym.robot import fk
@@ -229,7 +231,8 @@ def test_ray_backend(reference, tmp_path, monkeypatch, capsys):
     assert calls["init"] == {"address": "ray://head.example:10001"}
 
 
-@pytest.mark.parametrize("options", [{}, {"planner_range": None, "clock": "wall"}, {"planner_range": 0.5}])
+@pytest.mark.parametrize("options", [{}, {"planner_range": None, "clock": "wall"}, {"planner_range": 0.5},
+                                     {"type_mix": "splits"}])
 def test_the_manifest_command_makes_the_same_settings(options):
     """The command a manifest records, parsed by the CLI, gives back the run's settings (OMPL's range written
     'ompl'); settings of runs made before --planner-range / --clock existed read as OMPL's range, wall clock."""
@@ -239,10 +242,22 @@ def test_the_manifest_command_makes_the_same_settings(options):
     parsed = GenerateConfig(out=args.out, num_demos=args.num_demos, scene=args.scene, problem_type=args.problem_type,
                             shard_size=args.shard_size, planner=args.planner, time_limit=args.time_limit,
                             seed=args.seed, max_attempts=args.max_attempts, expert=args.expert,
-                            planner_range=args.planner_range, clock=args.clock)
+                            planner_range=args.planner_range, clock=args.clock, type_mix=args.type_mix)
     assert parsed.fingerprint() == cfg.fingerprint()
-    old = {k: v for k, v in cfg.fingerprint().items() if k not in ("planner_range", "clock")}
-    assert generate_command(old, "o").endswith("--planner-range ompl --clock wall")
+    old = {k: v for k, v in cfg.fingerprint().items() if k not in ("planner_range", "clock", "type_mix")}
+    assert generate_command(old, "o").endswith("--planner-range ompl --clock wall --type-mix upstream")
+
+
+def test_the_splits_type_mix_draws_thirds():
+    """type_mix "splits": the problem types of a mixed run's slots in thirds (3,000 slots); older settings
+    without the key draw upstream's mix, the rows of runs made before it unchanged."""
+    def types(**settings):
+        task = ShardTask(0, 3000, "x", {"seed": 3, "scene": "mixed", "problem_type": "mixed", **settings}, None)
+        return Counter(kind for _, kind, _ in shards._slots(task))
+
+    thirds, upstream = types(type_mix="splits"), types()
+    assert all(920 <= thirds[t] <= 1080 for t in PROBLEM_TYPES[:3]), thirds   # 1,000 ± 3 sd
+    assert upstream == types(type_mix="upstream") and 1420 <= upstream["task_oriented"] <= 1580
 
 
 def test_config_validation():
@@ -250,7 +265,8 @@ def test_config_validation():
                          ({"planner": "rrt"}, "planner"), ({"time_limit": -1}, "time_limit"),
                          ({"backend": "dask"}, "backend"), ({"workers": 0}, "workers"),
                          ({"problem_type": "x"}, "problem_type"), ({"expert": "lula"}, "expert"),
-                         ({"planner_range": -1.0}, "planner_range"), ({"clock": "sundial"}, "clock")):
+                         ({"planner_range": -1.0}, "planner_range"), ({"clock": "sundial"}, "clock"),
+                         ({"type_mix": "even"}, "type_mix")):
         with pytest.raises(ValueError, match=word):
             GenerateConfig(**{"out": "x", "num_demos": 1, **kwargs})
 
