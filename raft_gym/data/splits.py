@@ -213,38 +213,42 @@ def split_info(name: str, root: str | os.PathLike | None = None) -> dict:
 _VERIFIED: dict = {}
 
 
-def _verified_load(name: str, root) -> tuple[Path, list[PlanningProblem] | None]:
-    """(path, problems or None when verified earlier): the file's checksum is checked once per process and
-    file state (size, mtime)."""
+def _verified_load(name: str, root) -> Path:
+    """The path of split ``name`` after checking its checksum against the registry (once per process and file
+    state: size, mtime). Only the stored dicts are read and hashed: a file that matches its registered sha256 is
+    the file that was validated when it was written, so no problem is constructed here."""
     entry = split_info(name, root)
     path = _root(root) / entry["file"]
     st = path.stat()
     key = (str(path.resolve()), st.st_size, st.st_mtime_ns, entry["sha256"])
     if key in _VERIFIED:
-        return path, None
-    problems = load_problems(path)  # validates the file
-    digest = checksum(_stored_dicts(path))
+        return path
+    try:
+        stored = _stored_dicts(path)
+    except (OSError, EOFError, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"split {name!r} ({path}) is not a readable problems file ({type(e).__name__}: {e}): "
+                         f"restore it or rebuild it with raft-gym make-split {name}") from None
+    digest = checksum(stored)
     if digest != entry["sha256"]:
         raise ValueError(f"split {name!r} ({path}) fails its checksum: sha256 {digest}, the registry "
                          f"{_root(root) / INDEX_NAME} records {entry['sha256']} (version {entry['version']}); the "
                          f"file was modified or corrupted: restore it or rebuild it with raft-gym make-split {name}")
-    if len(problems) != entry["num_problems"]:
-        raise ValueError(f"split {name!r} ({path}) holds {len(problems)} problems, the registry says "
+    if len(stored) != entry["num_problems"]:
+        raise ValueError(f"split {name!r} ({path}) holds {len(stored)} problems, the registry says "
                          f"{entry['num_problems']}")
     _VERIFIED[key] = True
-    return path, problems
+    return path
 
 
 def split_path(name: str, root: str | os.PathLike | None = None) -> Path:
     """Path of the registered split ``name`` after checking its checksum (ValueError on a mismatch)."""
-    return _verified_load(name, root)[0]
+    return _verified_load(name, root)
 
 
 def load_split(name: str, root: str | os.PathLike | None = None) -> list[PlanningProblem]:
     """The problems of split ``name``, checksum verified; ValueError for an unknown name (listing the
     available ones) or a file that does not match its registered checksum."""
-    path, problems = _verified_load(name, root)
-    return problems if problems is not None else load_problems(path)
+    return load_problems(_verified_load(name, root))
 
 
 class BundledSplits(Mapping):

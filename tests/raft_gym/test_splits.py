@@ -102,6 +102,15 @@ def test_tampered_split_fails_the_checksum(tmp_path):
         load_split("mini", root=root)
 
 
+def test_a_truncated_split_file_is_one_clear_error(tmp_path):
+    root = _copy_registry(tmp_path)
+    raw = (root / "mini.json.gz").read_bytes()
+    (root / "mini.json.gz").write_bytes(raw[:len(raw) // 2])
+    with pytest.raises(ValueError, match=r"^split 'mini' \(.*\) is not a readable problems file \(EOFError: .*\): "
+                                         r"restore it or rebuild it with raft-gym make-split mini$"):
+        load_split("mini", root=root)
+
+
 def test_unknown_names_list_the_valid_ones(tmp_path):
     with pytest.raises(ValueError, match=r"unknown split 'nope'; available splits: \[.*'mini'.*\]"):
         load_split("nope")
