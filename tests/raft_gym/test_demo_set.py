@@ -4,6 +4,7 @@ what regenerates them (hash-checked), the rule on loaded paths, and no leakage o
 import io
 import json
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import torch
 
 from raft_gym.data.compact import (META, VERSION_2_MEMBERS, CompactShard, DemoRow, rebuild_global_path, rows_to_columns,
                                    shard_bytes, write_compact_shard)
-from raft_gym.data.demo_set import regenerate_shard
+from raft_gym.data.demo_set import regenerate_shard, verified_shards
 from raft_gym.data.generate import GenerateConfig, generate
 from raft_gym.data.leakage import check_disjoint
 from raft_gym.data.shards import SCENE_MIX, TRAINING_SEED_OFFSET, shard_path
@@ -240,3 +241,20 @@ def test_a_leaked_scene_or_start_goal_is_named(tmp_path):
     problems_file = write_problem_file(tmp_path / "validation.json", [load_split("mini")[0], test_problem])
     with pytest.raises(ValueError, match=r"shares its start/goal with problem 1 of split '.*validation.json'"):
         check_disjoint(tmp_path / "shard_00000.npz", [problems_file])
+
+
+COMMITTED_SETS = sorted(p.parent for p in (Path(__file__).resolve().parents[2] / "demos").glob("*/manifest.json"))
+
+
+@pytest.mark.parametrize("demo_dir", COMMITTED_SETS, ids=lambda p: p.name)
+def test_a_committed_demo_set_passes_its_checksums_and_leaks_no_split_problem(demo_dir):
+    """Every committed set under demos/: its finished shards match their manifest sha256, hold the demos the
+    manifest counts, and none of their rows shares a problem seed, scene or start / goal with a bundled split."""
+    manifest = json.loads((demo_dir / "manifest.json").read_text())
+    shards = verified_shards(demo_dir)
+    done = [s for s in manifest["shards"] if s.get("status") == "done"]
+    if not done:
+        pytest.skip(f"{demo_dir.name}: no finished shard yet")
+    assert [demo_dir / s["file"] for s in done] == shards
+    assert sum(len(CompactShard(p)) for p in shards) == sum(s["demos"] for s in done)
+    assert check_disjoint(shards)["rows"] == sum(s["demos"] for s in done)
