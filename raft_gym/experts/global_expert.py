@@ -334,12 +334,16 @@ class GlobalExpert(PybulletExpert):
         for attempt, deviation in enumerate(deviations):
             t = time.perf_counter()
             timed = time_parametrize(path, max_deviation=deviation).aligned(self.num_waypoints - 1)
+            result.stats["retime_attempts"] = attempt + 1
+            if not np.isfinite(timed.duration):   # a rare degenerate profile (see TimedPath): this retry fails
+                timings["retime"] += time.perf_counter() - t
+                reason = f"time parametrisation failed (non-finite duration at max_deviation {deviation:g})"
+                continue
             traj, times = timed.resample(self.num_waypoints)
             timings["retime"] += time.perf_counter() - t
             t = time.perf_counter()
             reason = self._verify(checker, traj)
             timings["verify"] += time.perf_counter() - t
-            result.stats["retime_attempts"] = attempt + 1
             if reason is None:
                 result.trajectory, result.times, result.duration = traj, times, float(times[-1])
                 result.max_deviation = deviation

@@ -11,7 +11,7 @@ import torch
 from raft_gym.data.compact import rebuild_global_path
 from raft_gym.experts import ConfigChecker, GlobalExpert
 from raft_gym.experts.config_checker import SceneAndSelfSpheres
-from raft_gym.experts.global_expert import BatchedMotionValidator
+from raft_gym.experts.global_expert import BatchedMotionValidator, ExpertResult
 from raft_gym.experts.ompl_tools import ompl_modules
 from raft_gym.geometry.clearance import config_clearance
 from raft_gym.geometry.sdf import prepare_scene
@@ -117,6 +117,28 @@ def test_the_time_limit_counts_the_clock_it_names(problems, monkeypatch, clock):
         assert result.planning_time < 0.5
     else:
         assert result.planning_time > 0.1 and cpu >= 0.02
+
+
+# a simplified path of `generate --seed 1 --type-mix splits` (shard 0, slot 218, cubby) whose sharp-corner
+# retiming has a non-finite duration: its 0.0099 rad segment between two stops is one grid stage at rest at both ends
+DEGENERATE_PATH = [
+    [1.8642, 0.7647, -1.3918, -2.1804, -2.3072, 2.6, -2.2846], [1.8745, 0.7566, -1.3607, -2.1409, -2.3305, 2.6069, -2.2827],
+    [1.9045, 0.733, -1.2702, -2.0256, -2.3987, 2.6271, -2.2773], [1.9192, 0.7126, -1.2256, -1.951, -2.4463, 2.6494, -2.2742],
+    [1.9201, 0.7101, -1.223, -1.9439, -2.4512, 2.6525, -2.2739], [1.9292, 0.6199, -1.1941, -1.7393, -2.6046, 2.7741, -2.2683],
+    [1.9287, 0.5355, -1.1941, -1.5681, -2.7391, 2.8915, -2.2643], [1.9264, 0.5159, -1.2007, -1.5333, -2.768, 2.9196, -2.2637],
+    [1.9062, 0.4889, -1.2609, -1.5233, -2.7908, 2.9657, -2.2654], [1.8399, 0.4353, -1.4587, -1.5619, -2.8095, 3.0676, -2.2724],
+    [1.8003, 0.4081, -1.5771, -1.5949, -2.8128, 3.1219, -2.2768]]
+
+
+def test_a_retiming_without_a_finite_duration_is_a_failed_retry_not_an_error(monkeypatch):
+    """Every verification refused (monkeypatched), the sharp-corner retry of DEGENERATE_PATH (non-finite
+    duration) ends the query as a failure with its reason instead of raising out of a generate run."""
+    monkeypatch.setattr(GlobalExpert, "_verify", lambda self, checker, traj: "verification failed: refused")
+    with GlobalExpert() as ex:
+        result = ExpertResult(success=False, planner="rrtconnect")
+        ex._time_and_verify(result, None, np.array(DEGENERATE_PATH))
+    assert not result.success and result.stats["retime_attempts"] == 3
+    assert result.reason == "time parametrisation failed (non-finite duration at max_deviation 0)"
 
 
 def test_same_seed_same_trajectory(expert, problems):
