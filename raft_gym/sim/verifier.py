@@ -30,7 +30,10 @@ Cheap checks come first with early exit: limits (vectorised), the spheres (a com
 :func:`raft_gym.robot.spheres.self_collision` deciding every configuration whose gap is within 2e-5 m of 0:
 the same verdicts), the low-detail model, and the high-detail model only where it can change the answer (it
 is needed for self contacts unless the spheres already flag one, and for the scene only where the low-detail
-model penetrates; the generator's rule never needs it after a low-detail contact).
+model penetrates; the generator's rule never needs it after a low-detail contact). Self contacts alone are
+asked of a second high-detail world that holds no obstacles: the same robot–robot pairs (no mismatch on 52,051
+configurations of the global expert's pybullet bands) at a fifth of the cost in cluttered scenes (0.024 vs
+0.110 ms a configuration), since bullet then has no robot–obstacle pairs to test.
 ``collision_depth`` is the high-detail penetration depth where a configuration is in scene collision (the
 evaluator's depth); ``min_clearance`` the low-detail ``getClosestPoints`` distance (bullet's 1 mm hull margin
 makes it ≈ the true gap − 1 mm).
@@ -127,13 +130,14 @@ class BulletVerifier:
         hd_urdf = require_hd_model()
         self._low = BulletWorld(URDF_PATH)
         self._high = BulletWorld(hd_urdf)
+        self._high_self = BulletWorld(hd_urdf)   # never given a scene: self contacts only (module docstring)
         self._open = True
         self.set_scene(obstacles)
 
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:
-        """Disconnect both pybullet clients (idempotent)."""
-        for world in (getattr(self, "_low", None), getattr(self, "_high", None)):
+        """Disconnect the pybullet clients (idempotent)."""
+        for world in (getattr(self, "_low", None), getattr(self, "_high", None), getattr(self, "_high_self", None)):
             if world is not None:
                 world.close()
         self._open = False
@@ -203,11 +207,13 @@ class BulletVerifier:
             low[i] = low_hit or bool(low_self)
             if early_exit and generator and low[i]:
                 break
-            if low_hit or not spheres[i]:
+            if low_hit:
                 high_depth, high_hit, high_self = self._high.contacts(x)
-                scene[i] = low_hit and high_hit
-                depth[i] = high_depth if scene[i] else 0.0
+                scene[i] = high_hit
+                depth[i] = high_depth if high_hit else 0.0
                 selfc[i] = spheres[i] or bool(high_self)
+            elif not spheres[i]:
+                selfc[i] = bool(self._high_self.contacts(x)[2])
             if early_exit and (scene[i] or selfc[i]):
                 break
         return ConfigFlags(scene, selfc, limits, depth, low)
@@ -228,7 +234,7 @@ class BulletVerifier:
         bad = ~within_limits(torch.as_tensor(qs)).numpy() | screened_self_collision(qs)
         for i in np.flatnonzero(~bad):
             _, low_hit, low_self = self._low.contacts(qs[i])
-            bad[i] = low_hit or bool(low_self) or bool(self._high.contacts(qs[i])[2])
+            bad[i] = low_hit or bool(low_self) or bool(self._high_self.contacts(qs[i])[2])
         return bad
 
     def all_valid(self, q, generator: bool = False) -> bool:

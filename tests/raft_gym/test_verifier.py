@@ -289,3 +289,25 @@ def test_primitive_sdf_hand_values():
     assert primitive_sdf(cyl, [0.3, 0, 0]) == pytest.approx(0.2)
     assert primitive_sdf(cyl, [0.4, 0, 0.5]) == pytest.approx(math.hypot(0.3, 0.3))
     assert primitive_sdf(cyl, [0.0, 0.0, 0.15]) == pytest.approx(-0.05)
+
+
+def test_self_contacts_come_from_an_obstacle_free_high_detail_world():
+    """The rule asks self contacts of a high-detail world without obstacles (cheaper): on configurations near a
+    dresser's obstacles, including self-colliding ones, its filtered pairs equal those of the world holding the
+    scene, and the rule's verdicts equal the verdicts computed with the scene world alone."""
+    from raft_gym.problems import sample_problem
+
+    problem = sample_problem("dresser", "task_oriented", 3)
+    rng = np.random.default_rng(0)
+    lo, hi = JOINT_LIMITS[:, 0].numpy(), JOINT_LIMITS[:, 1].numpy()
+    qs = np.concatenate([problem.q_start + rng.normal(0, 0.4, (150, 7)), rng.uniform(lo, hi, (150, 7))])
+    with BulletVerifier(problem.obstacles) as verifier:
+        assert verifier._high_self.obstacles == [] and verifier._high.obstacles
+        pairs = [(verifier._high.contacts(q)[2], verifier._high_self.contacts(q)[2]) for q in qs]
+        assert all(a == b for a, b in pairs) and sum(bool(a) for a, _ in pairs) >= 10
+        flags = verifier.config_flags(qs)
+        spheres = self_collision(torch.as_tensor(qs)).numpy()
+        for i, q in enumerate(qs):
+            low = verifier._low.contacts(q)
+            depth, hit, high_self = verifier._high.contacts(q)
+            assert flags.scene[i] == (low[1] and hit) and flags.self[i] == (spheres[i] or bool(high_self)), i
