@@ -130,6 +130,7 @@ DEGENERATE_PATH = [
     [1.8003, 0.4081, -1.5771, -1.5949, -2.8128, 3.1219, -2.2768]]
 
 
+@pytest.mark.filterwarnings("ignore:divide by zero:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
 def test_a_retiming_without_a_finite_duration_is_a_failed_retry_not_an_error(monkeypatch):
     """Every verification refused (monkeypatched), the sharp-corner retry of DEGENERATE_PATH (non-finite
     duration) ends the query as a failure with its reason instead of raising out of a generate run."""
