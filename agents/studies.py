@@ -7,6 +7,7 @@ failure is a :class:`StudyError` with a one-line message, which a driver prints 
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import time
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["REGIMES", "VIOLATIONS", "StudyError", "timed", "evaluate", "outcomes", "scalar_curve"]
+__all__ = ["REGIMES", "VIOLATIONS", "StudyError", "OneLineParser", "timed", "evaluate", "outcomes", "scalar_curve"]
 
 #: the planner regimes every study evaluates
 REGIMES = ("1x1", "Kx5")
@@ -24,6 +25,14 @@ VIOLATIONS = ("joint_limit_violation", "self_collision")
 
 class StudyError(ValueError):
     """A study step cannot go on (its message is one line)."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose argument errors end the driver with one line, ``<prog without .py>: error: …``
+    (the drivers' own error format), instead of argparse's usage block."""
+
+    def error(self, message):
+        raise SystemExit(f"{self.prog.removesuffix('.py')}: error: {message}")
 
 
 def timed(fn, *args) -> dict:

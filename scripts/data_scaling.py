@@ -36,7 +36,7 @@ import numpy as np
 import yaml
 
 from agents.eval_stats import bootstrap_rate, compare_runs, delta_cell, mcnemar_cell, rate_cell
-from agents.studies import REGIMES, StudyError, evaluate, outcomes, timed
+from agents.studies import REGIMES, OneLineParser, StudyError, evaluate, outcomes, timed
 from raft_gym.files import write_atomic, write_json_atomic
 
 PLAN = "configs/pretrain/scaling/scaling.yaml"
@@ -190,9 +190,8 @@ def step_eval(args, plan: Plan) -> None:
         evaluate(run / "last.pt", args.out / "eval" / f"{tag(size, samples)}.json", problems)
 
 
-def cpu_hours(run: Path, steps: int) -> float:
-    """CPU s per step of the recorded invocations × the point's steps, in hours."""
-    runs = json.loads((run / "timing.json").read_text())
+def cpu_hours(runs: list[dict], steps: int) -> float:
+    """CPU s per step of the recorded invocations (a timing.json) × the point's steps, in hours."""
     done = sum(r["to_step"] - r["from_step"] for r in runs)
     return sum(r["cpu_s"] for r in runs) / max(done, 1) * steps / 3600
 
@@ -202,11 +201,12 @@ def step_stats(args, plan: Plan) -> dict:
     for size, samples in plan.points():
         key = tag(size, samples)
         result = outcomes(args.out / "eval" / f"{key}.json")
-        run = args.out / "runs" / key
-        demos = json.loads((run / "timing.json").read_text())[-1]["num_demos"]
+        runs = json.loads((args.out / "runs" / key / "timing.json").read_text())
+        demos = runs[-1]["num_demos"]
         success[key] = {r: result[r]["success"][None] for r in REGIMES}
         points[key] = {"size": size, "demos": demos, "samples": samples, "steps": plan.steps(samples),
-                       "epochs": plan.steps(samples) * plan.batch_size / demos, "cpu_h": cpu_hours(run, plan.steps(samples)),
+                       "epochs": plan.steps(samples) * plan.batch_size / demos,
+                       "cpu_h": cpu_hours(runs, plan.steps(samples)),
                        **{r: {"success": bootstrap_rate(success[key][r])} for r in REGIMES}}
     for i, size in enumerate(plan.sizes):
         for j, samples in enumerate(plan.samples):
@@ -280,13 +280,8 @@ def _curve(ax, x, entries, regime: str, label: str) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- CLI
-class Parser(argparse.ArgumentParser):
-    def error(self, message):   # one line, not argparse's usage block
-        fail(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = Parser(prog="data_scaling.py", description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog="data_scaling.py", description=__doc__.split("\n\n")[0])
     p.add_argument("step", choices=(*STEPS, "all"))
     p.add_argument("--plan", type=Path, default=Path(PLAN), help="the plan file (recipe, data, sizes, samples)")
     p.add_argument("--out", type=Path, default=Path("runs/data_scaling"))

@@ -38,7 +38,7 @@ import numpy as np
 import yaml
 
 from agents.eval_stats import bootstrap_rate, compare_runs, delta_cell, mcnemar_cell, rate_cell
-from agents.studies import REGIMES, VIOLATIONS, StudyError, evaluate, outcomes, scalar_curve, timed
+from agents.studies import REGIMES, VIOLATIONS, OneLineParser, StudyError, evaluate, outcomes, scalar_curve, timed
 from raft_gym.files import write_atomic, write_json_atomic
 
 SWEEP = "configs/finetune/sweep/sweep.yaml"
@@ -353,13 +353,8 @@ def step_plot(args, sweep: Sweep) -> Path:
 
 
 # ---------------------------------------------------------------------------------------------- CLI
-class Parser(argparse.ArgumentParser):
-    def error(self, message):   # one line, not argparse's usage block
-        fail(message)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = Parser(prog="finetune_sweep.py", description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog="finetune_sweep.py", description=__doc__.split("\n\n")[0])
     p.add_argument("step", choices=(*STEPS, "all"))
     p.add_argument("--sweep", type=Path, default=Path(SWEEP), help="the sweep file (arms, budgets, seeds, grid)")
     p.add_argument("--out", type=Path, default=Path("runs/finetune_sweep"))
