@@ -361,42 +361,70 @@ class CompactShard:
         """The columns that decide the rows (everything but the timings)."""
         return {k: v for k, v in self.columns.items() if k not in TIMING_COLUMNS}
 
+    def rebuilt_scene_seed(self, i: int) -> int | None:
+        """The seed whose ``generate_scene(scene_type, ·)`` is row ``i``'s scene; None where its primitives are
+        stored."""
+        c = self.columns
+        rejected = int(c["rejected_scenes"][i])
+        if rejected < 0:
+            return None
+        return scene_seed(SCENE_TYPES[c["scene_type"][i]], int(c["problem_seed"][i]), rejected)
+
+    def start_goal(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Row ``i``'s q_start, q_goal (NaN: none): stored, or the neutral draw of its scene seed (no scene is
+        built)."""
+        c = self.columns
+        q_start, q_goal = c["q_start"][i].copy(), c["q_goal"][i].copy()
+        if c["neutral_draw"][i] >= 0:
+            scene_type = SCENE_TYPES[c["scene_type"][i]]
+            q = neutral_draws(scene_type, self.rebuilt_scene_seed(i))[c["neutral_draw"][i]]
+            {"q_start": q_start, "q_goal": q_goal}[NEUTRAL_COLUMN[PROBLEM_TYPES[c["problem_type"][i]]]][:] = q
+        return q_start, q_goal
+
+    def obstacle_table(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(kinds, values) of row ``i``'s obstacles (``primitive_kind`` / ``primitives`` rows): stored or rebuilt."""
+        kinds, values, _, _ = self._row(i)
+        n = int(self.columns["num_obstacles"][i])
+        return kinds[:n], values[:n]
+
     def _row(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(kinds, values) of row ``i``'s obstacles, target, negatives; q_start, q_goal: stored or rebuilt (hash-checked)."""
         if i in self._tables:
             return self._tables[i]
         c = self.columns
-        rejected, q_start, q_goal = int(c["rejected_scenes"][i]), c["q_start"][i].copy(), c["q_goal"][i].copy()
-        if rejected < 0:
+        q_start, q_goal = self.start_goal(i)
+        seed = self.rebuilt_scene_seed(i)
+        if seed is None:
             lo, hi = self._offsets["primitives"][i:i + 2]
             return c["primitive_kind"][lo:hi], c["primitives"][lo:hi], q_start, q_goal
-        scene_type, seed = SCENE_TYPES[c["scene_type"][i]], int(c["problem_seed"][i])
-        scene = generate_scene(scene_type, scene_seed(scene_type, seed, rejected))
-        if c["neutral_draw"][i] >= 0:
-            q = neutral_draws(scene_type, scene.seed)[c["neutral_draw"][i]]
-            {"q_start": q_start, "q_goal": q_goal}[NEUTRAL_COLUMN[PROBLEM_TYPES[c["problem_type"][i]]]][:] = q
+        scene_type = SCENE_TYPES[c["scene_type"][i]]
+        scene = generate_scene(scene_type, seed)
         candidates = _volume_candidates(scene, np.vstack([c["goal_pose"][i], [0.0, 0.0, 0.0, 1.0]]))
         lo, hi = self._offsets["volumes"][i:i + 2]
         table = _table([*scene.obstacles, *(candidates[k] for k in c["volume_codes"][lo:hi] if k < len(candidates))])
         if len(table[0]) != c["num_obstacles"][i] + hi - lo or digest(*table, q_start, q_goal) != c["scene_hash"][i]:
-            raise ValueError(f"{self.path}: row {i}: the {scene_type} scene rebuilt from problem seed {seed} (after "
-                             f"{rejected} rejected scenes) does not match its stored hash: this numpy / raft_gym "
-                             f"build generates other scenes than the writer's; regenerate the shard with it")
+            raise ValueError(f"{self.path}: row {i}: the {scene_type} scene rebuilt from problem seed "
+                             f"{int(c['problem_seed'][i])} (after {int(c['rejected_scenes'][i])} rejected scenes) "
+                             f"does not match its stored hash: this numpy / raft_gym build generates other scenes "
+                             f"than the writer's; regenerate the shard with it")
         self._tables[i] = (*table, q_start, q_goal)
         return self._tables[i]
 
     def problem(self, i: int) -> PlanningProblem:
         """Row ``i``'s problem: its obstacles, start, goal pose, target / negative volumes, q_goal and seed as
-        sampled (``scene`` and ``info`` are not stored: ``sample_problem`` with the row's seed has them)."""
+        sampled, and in ``info`` the ``scene_seed`` of a rebuilt scene (``scene`` and the rest of ``info`` are not
+        stored: ``sample_problem`` with the row's seed has them)."""
         if not 0 <= i < len(self):
             raise IndexError(f"{self.path}: row {i} out of range for {len(self)} rows")
         c, (kinds, values, q_start, q_goal) = self.columns, self._row(i)
         prims, n_obs = [_primitive(int(k), v) for k, v in zip(kinds, values)], int(c["num_obstacles"][i])
+        seed = self.rebuilt_scene_seed(i)
         return PlanningProblem(scene_type=SCENE_TYPES[c["scene_type"][i]], problem_type=PROBLEM_TYPES[c["problem_type"][i]],
                                seed=int(c["problem_seed"][i]), obstacles=prims[:n_obs], q_start=q_start,
                                goal_pose=np.vstack([c["goal_pose"][i], [0.0, 0.0, 0.0, 1.0]]),
                                target_volume=prims[n_obs], negative_volumes=prims[n_obs + 1:],
-                               q_goal=None if np.isnan(q_goal).any() else q_goal)
+                               q_goal=None if np.isnan(q_goal).any() else q_goal,
+                               info={} if seed is None else {"scene_seed": seed})
 
     def paths(self, expert: str) -> tuple[np.ndarray, np.ndarray]:
         """(rows with an ``expert`` ("global" | "hybrid") path, their (n, T, 7) float32 paths); sparse global

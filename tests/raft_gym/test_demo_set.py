@@ -14,7 +14,7 @@ from raft_gym.data.compact import (META, VERSION_2_MEMBERS, CompactShard, DemoRo
                                    shard_bytes, write_compact_shard)
 from raft_gym.data.demo_set import regenerate_shard, verified_shards
 from raft_gym.data.generate import GenerateConfig, generate
-from raft_gym.data.leakage import check_disjoint
+from raft_gym.data.leakage import check_disjoint, problem_keys, row_keys
 from raft_gym.data.shards import SCENE_MIX, TRAINING_SEED_OFFSET, shard_path
 from raft_gym.data.splits import available_splits, load_split
 from raft_gym.formats import write_problem_file
@@ -158,7 +158,9 @@ def test_generated_rows_store_what_regenerates_them(run, tmp_path):
     assert len(c["global_paths"]) == 0 and len(c["global_vertices"]) == c["global_vertex_counts"].sum()
     for i in range(len(shard)):
         sampled = sample_problem("tabletop", PROBLEM_TYPES[c["problem_type"][i]], int(c["problem_seed"][i]))
-        assert shard.problem(i).to_dict() == {**sampled.to_dict(), "scene": None, "info": {}}
+        assert shard.problem(i).to_dict() == {**sampled.to_dict(), "scene": None,
+                                              "info": {"scene_seed": sampled.info["scene_seed"]}}
+        assert shard.rebuilt_scene_seed(i) == sampled.scene.seed
     for key, call in (("scene_hash", lambda s: s.problem(1)), ("global_hash", lambda s: s.paths("global"))):
         cols = {k: v.copy() for k, v in c.items()}
         cols[key][-1] ^= 1
@@ -178,8 +180,8 @@ def test_neutral_configurations_rebuild_from_the_scene_seed(tmp_path):
     c = shard.columns
     assert c["neutral_draw"][0] == -1 and (c["neutral_draw"][1:] >= 0).all() and (c["rejected_scenes"] >= 0).all()
     assert not c["q_start"][1].any() and not c["q_goal"][2].any()  # stored as zeros, rebuilt at load
-    assert [shard.problem(i).to_dict() for i in range(3)] == [{**r.problem.to_dict(), "scene": None, "info": {}}
-                                                               for r in rows]
+    assert [shard.problem(i).to_dict() for i in range(3)] == [
+        {**r.problem.to_dict(), "scene": None, "info": {"scene_seed": r.problem.info["scene_seed"]}} for r in rows]
     cols = {k: v.copy() for k, v in c.items()}
     cols["neutral_draw"][2] += 1
     (tmp_path / "bad.npz").write_bytes(shard_bytes(cols, {}))
@@ -243,13 +245,38 @@ def test_a_leaked_scene_or_start_goal_is_named(tmp_path):
         check_disjoint(tmp_path / "shard_00000.npz", [problems_file])
 
 
+def test_a_rebuilt_scene_is_compared_by_its_seed_or_its_obstacles(run, tmp_path):
+    """Rows whose scene the shard rebuilds: keyed by their scene seed where every split problem records one
+    (no scene built), by the rebuilt obstacles otherwise; both keys agree with the row's problem."""
+    shard = CompactShard(shard_path(run, 0))
+    for i in range(len(shard)):
+        problem, fast, exact = shard.problem(i), row_keys(shard, i), row_keys(shard, i, rebuild_scene=True)
+        keys = problem_keys(problem)
+        assert fast == {k: keys[k] for k in ("seed", "start_goal", "scene_seed")}
+        assert exact == {k: keys[k] for k in ("seed", "start_goal", "scene")}
+    assert check_disjoint(run, ["mini"])["rebuilt_scenes"] == 0  # split problems record their scene seeds
+    assert check_disjoint(run, ["mini"], rebuild_scenes=True)["rebuilt_scenes"] == len(shard)
+    # a split problem with the row's scene seed (and nothing else in common) is a leaked scene
+    d = load_split("mini")[7].to_dict()
+    d["info"] = {"scene_seed": shard.rebuilt_scene_seed(1)}
+    d["scene_type"] = "tabletop"
+    seeded = write_problem_file(tmp_path / "seeded.json", [type(shard.problem(1)).from_dict(d)])
+    with pytest.raises(ValueError, match=r"row 1 shares its scene \(its seed\) with problem 0 of split .*seeded.json"):
+        check_disjoint(shard_path(run, 0), [seeded])
+    # problems without a recorded seed (another tool's file): the rows' scenes are rebuilt and compared
+    d["info"], d["obstacles"] = {}, shard.problem(1).to_dict()["obstacles"]
+    unseeded = write_problem_file(tmp_path / "unseeded.json", [type(shard.problem(1)).from_dict(d)])
+    with pytest.raises(ValueError, match=r"row 1 shares its scene with problem 0 of split .*unseeded.json"):
+        check_disjoint(shard_path(run, 0), [unseeded])
+
+
 COMMITTED_SETS = sorted(p.parent for p in (Path(__file__).resolve().parents[2] / "demos").glob("*/manifest.json"))
 
 
 @pytest.mark.parametrize("demo_dir", COMMITTED_SETS, ids=lambda p: p.name)
-def test_a_committed_demo_set_passes_its_checksums_and_leaks_no_split_problem(demo_dir):
-    """Every committed set under demos/: its finished shards match their manifest sha256, hold the demos the
-    manifest counts, and none of their rows shares a problem seed, scene or start / goal with a bundled split."""
+def test_a_committed_demo_set_passes_its_checksums(demo_dir):
+    """Every committed set under demos/: its finished shards match their manifest sha256 and hold the demos the
+    manifest counts."""
     manifest = json.loads((demo_dir / "manifest.json").read_text())
     shards = verified_shards(demo_dir)
     done = [s for s in manifest["shards"] if s.get("status") == "done"]
@@ -257,4 +284,13 @@ def test_a_committed_demo_set_passes_its_checksums_and_leaks_no_split_problem(de
         pytest.skip(f"{demo_dir.name}: no finished shard yet")
     assert [demo_dir / s["file"] for s in done] == shards
     assert sum(len(CompactShard(p)) for p in shards) == sum(s["demos"] for s in done)
-    assert check_disjoint(shards)["rows"] == sum(s["demos"] for s in done)
+
+
+def test_the_committed_demo_sets_leak_no_split_problem():
+    """No row of any committed set shares a problem seed, scene or start / goal with a bundled split (one pass:
+    the splits' keys are built once; rebuilt scenes compared by their seeds)."""
+    shards = [p for d in COMMITTED_SETS for p in verified_shards(d)]
+    if not shards:
+        pytest.skip("no committed demo set has a finished shard")
+    report = check_disjoint(shards)
+    assert report["rows"] == sum(len(CompactShard(p)) for p in shards) and report["rebuilt_scenes"] == 0

@@ -185,6 +185,8 @@ def test_bundled_paper_splits_follow_their_definitions_and_are_disjoint():
         for p in problems[::max(1, len(problems) // 60)]:  # replaying 60 problems per split is enough
             sampled = sample_problem(p.scene_type, p.problem_type, p.seed)
             np.testing.assert_array_equal(p.q_start, sampled.q_start)
+            # the scene is generate_scene of the seed it records (raft_gym.data.leakage compares scenes by it)
+            assert p.to_dict()["obstacles"] == sampled.to_dict()["obstacles"] and p.info["scene_seed"] == sampled.scene.seed
             if definition == "global":
                 assert p == sampled
             else:
