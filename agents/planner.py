@@ -50,7 +50,8 @@ import torch
 
 from agents.baselines import goal_matrices
 from agents.flow import sample_anchors
-from raft_gym.geometry.reconstruct import BACKENDS, PointCloudGeometry, configuration_clearance, trajectory_collision
+from raft_gym.geometry.reconstruct import (BACKENDS, PointCloudGeometry, configuration_clearance, endpoint_floor,
+                                          trajectory_collision)
 from raft_gym.geometry.spline import interpolate
 from raft_gym.robot import JOINT_LIMITS, NEUTRAL, fk, link_poses, within_limits
 from raft_gym.robot.ik import solve_ik
@@ -397,9 +398,8 @@ class NeurRAFTPlanner:
         while start < m:
             idx = order[start:start + chunk]
             start, chunk = start + len(idx), 2 * chunk
-            ends = configuration_clearance(geo, traj32[idx][:, [0, -1]]).amin(-1)      # the given start / goal
             res = trajectory_collision(geo, traj32[idx], densify=cfg.densify, max_clearance=cfg.max_clearance,
-                                       floor=ends.clamp(max=0))
+                                       floor=endpoint_floor(geo, traj32[idx]))
             checked[idx] = True
             collision[idx] = res.collides.cpu().numpy()
             depth[idx], clearance[idx] = res.depth.cpu().numpy(), res.min_clearance.cpu().numpy()

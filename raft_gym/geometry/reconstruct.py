@@ -57,7 +57,7 @@ from raft_gym.robot.spheres import SphereModel, load_collision_spheres
 from raft_gym.scene.pointcloud import LABEL_OBSTACLE, LABEL_ROBOT, LABEL_TARGET
 from raft_gym.validate import check_choice, check_int, check_number
 
-__all__ = ["BACKENDS", "PointCloudGeometry", "TrajectoryCollision", "configuration_clearance",
+__all__ = ["BACKENDS", "PointCloudGeometry", "TrajectoryCollision", "configuration_clearance", "endpoint_floor",
            "trajectory_collision", "densify_trajectories"]
 
 BACKENDS = ("auto", "kdtree", "cdist")
@@ -218,6 +218,15 @@ def configuration_clearance(geometry: PointCloudGeometry, q: torch.Tensor, spher
     centers = model.centers(q, include_base=False)                            # (..., S, 3)
     radii = model.radii_like(q, include_base=False).expand(centers.shape[:-1])
     return geometry._clearance(centers, radii, _check_distance("max_clearance", max_clearance)).amin(-1)
+
+
+def endpoint_floor(geometry: PointCloudGeometry, trajectories: torch.Tensor) -> torch.Tensor:
+    """(M,) min(0, cloud clearance of each trajectory's first and last configuration) for trajectories (M, H, 7):
+    the ``floor`` of :func:`trajectory_collision` for paths whose given start and goal are declared free. Only
+    clearances below 0 are resolved (a bounded search), once per distinct endpoint (a planner's candidates share
+    their start and, per goal, their goal)."""
+    ends, inverse = torch.unique(trajectories[:, [0, -1]].reshape(-1, 7), dim=0, return_inverse=True)
+    return configuration_clearance(geometry, ends, max_clearance=0.0)[inverse].reshape(-1, 2).amin(-1)
 
 
 def trajectory_collision(geometry: PointCloudGeometry, trajectories: torch.Tensor,

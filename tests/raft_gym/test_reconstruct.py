@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from raft_gym.geometry.clearance import config_clearance
-from raft_gym.geometry.reconstruct import (PointCloudGeometry, configuration_clearance, densify_trajectories,
+from raft_gym.geometry.reconstruct import (PointCloudGeometry, configuration_clearance, densify_trajectories, endpoint_floor,
                                            trajectory_collision)
 from raft_gym.robot import JOINT_LIMITS, NEUTRAL
 from raft_gym.scene.pointcloud import surface_points
@@ -190,3 +190,19 @@ def test_floor_tolerates_the_start_reading_but_not_a_deeper_dip():
     assert not tolerant.collides[0] and float(tolerant.depth[0]) == 0
     with pytest.raises(ValueError, match="floor"):
         trajectory_collision(geo, sweep, floor=torch.tensor([0.01], dtype=torch.float64))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_endpoint_floor_is_min_of_zero_and_the_endpoints_exact_clearance(backend):
+    """endpoint_floor (bounded search, distinct endpoints once) = min(0, unbounded clearance at both ends), bit
+    for bit, for candidates that share a start and, in groups, a goal — some endpoints in contact, some free."""
+    geo = PointCloudGeometry(dense_cloud(SCENE, 400), backend=backend)
+    rng = np.random.default_rng(3)
+    lo, hi = JOINT_LIMITS[:, 0].double(), JOINT_LIMITS[:, 1].double()
+    goals = lo + (hi - lo) * torch.as_tensor(rng.uniform(0.2, 0.8, (6, 7)))
+    traj = (lo + (hi - lo) * torch.as_tensor(rng.uniform(0.2, 0.8, (30, 9, 7)))).float()
+    traj[:, 0] = traj[0, 0]
+    traj[:, -1] = goals.float().repeat_interleave(5, 0)
+    exact = configuration_clearance(geo, traj[:, [0, -1]]).amin(-1)
+    assert (exact < 0).any() and (exact > 0).any()
+    assert torch.equal(endpoint_floor(geo, traj), exact.clamp(max=0))
