@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_planner.py [--preset paper|cpu_small|both] [--regime Kx5] [--threads 1]
                                                  [--num-problems 3] [--repeats 2] [--device cpu] [--json out.json]
+                                                 [--checkpoint agents/checkpoints/cpu_small.pt ...]
 
 What is measured:
 
@@ -10,7 +11,9 @@ What is measured:
   2048 robot + 4096 obstacle points);
 * model: :class:`agents.models.anchor_flow.AnchorFlowModel` of the preset with random weights (latency does not
   depend on training). A fresh DiT init has zero output / adaLN layers (x̂₁ ≡ 0, every candidate identical), so
-  every weight is redrawn N(0, 0.02²) to give candidates the spread of a real model;
+  every weight is redrawn N(0, 0.02²) to give candidates the spread of a real model; with ``--checkpoint`` the
+  trained models of those files instead (rows named by the file), whose feasible candidates let the filter's
+  early exit act as it does in use;
 * one problem per ``plan`` call (batch 1: its latency), ``--repeats`` calls per problem after one warm-up call;
   each stage is the median over problems × repeats of ``PlanResult.timings`` (row "wall") and
   ``PlanResult.cpu_timings`` (row "cpu": process CPU time, ≈ wall time on an idle machine with one thread and far
@@ -78,11 +81,11 @@ def random_model(preset: str, seed: int, device: str) -> AnchorFlowModel:
     return model.to(device).eval()
 
 
-def time_preset(preset: str, obs: list[dict], regime: str, repeats: int, device: str, seed: int) -> list[dict]:
+def time_model(label: str, model: AnchorFlowModel, obs: list[dict], regime: str, repeats: int, device: str,
+               seed: int) -> list[dict]:
     """Two rows (wall clock, process CPU) of median stage times (ms) over problems × repeats, with and without
     early exit."""
-    model = random_model(preset, seed, device)
-    rows = {clock: {"preset": preset, "clock": clock} for clock in ("wall", "cpu")}
+    rows = {clock: {"preset": label, "clock": clock} for clock in ("wall", "cpu")}
     for early in (True, False):
         planner = NeurRAFTPlanner(model, PlannerConfig(regime=regime, early_exit=early), device, seed)
         planner.plan(obs[0])                                                  # warm-up
@@ -124,25 +127,26 @@ def matmul_gflops(seconds: float = 0.5, n: int = 1024) -> float:
     return best
 
 
-def plan_flops(preset: str, obs: dict, regime: str, device: str, seed: int) -> float:
+def plan_flops(model: AnchorFlowModel, obs: dict, regime: str, device: str, seed: int) -> float:
     """Dense-math FLOPs (matmuls, convolutions, attention: torch's FlopCounterMode) of one plan call."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    planner = NeurRAFTPlanner(random_model(preset, seed, device), PlannerConfig(regime=regime), device, seed)
+    planner = NeurRAFTPlanner(model, PlannerConfig(regime=regime), device, seed)
     with FlopCounterMode(display=False) as counter:
         planner.plan(obs)
     return float(counter.get_total_flops())
 
 
-def flop_bound_rows(rows: list[dict], obs: list[dict], regime: str, device: str, seed: int) -> list[dict]:
-    """Per preset: FLOPs of one plan (first problem), the matmul rate, the bound = FLOPs / rate, and the wall
-    clock's network (encoder + flow) and total latency as multiples of it."""
+def flop_bound_rows(rows: list[dict], models: dict, obs: list[dict], regime: str, device: str, seed: int
+                    ) -> list[dict]:
+    """Per model (label → model): FLOPs of one plan (first problem), the matmul rate, the bound = FLOPs / rate,
+    and the wall clock's network (encoder + flow) and total latency as multiples of it."""
     rate = matmul_gflops()
     out = []
     for r in rows:
         if r["clock"] != "wall":
             continue
-        gflop = plan_flops(r["preset"], obs[0], regime, device, seed) / 1e9
+        gflop = plan_flops(models[r["preset"]], obs[0], regime, device, seed) / 1e9
         bound = gflop / rate * 1e3
         out.append({"preset": r["preset"], "gflop": gflop, "matmul_gflops": rate, "bound_ms": bound,
                     "network_x": (r["encoder_ms"] + r["flow_ms"]) / bound, "total_x": r["total_ms"] / bound})
@@ -180,17 +184,26 @@ def main(argv=None) -> dict:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, help="write the rows and the header as JSON here")
+    ap.add_argument("--checkpoint", type=Path, nargs="+", help="time these trained checkpoints instead of the "
+                    "random-weight presets")
     args = ap.parse_args(argv)
     if args.threads < 1 or args.num_problems < 1 or args.repeats < 1:
         ap.error("--threads, --num-problems and --repeats must be >= 1")
+    for path in args.checkpoint or ():
+        if not path.is_file():
+            ap.error(f"--checkpoint {path}: no such file")
     previous = torch.get_num_threads()
     torch.set_num_threads(args.threads)
     try:
         obs = observations(make_problems(args.num_problems, args.seed), args.seed)
-        presets = PRESETS if args.preset == "both" else (args.preset,)
-        rows = [row for p in presets for row in time_preset(p, obs, args.regime, args.repeats, args.device,
-                                                                   args.seed)]
-        bounds = flop_bound_rows(rows, obs, args.regime, args.device, args.seed) if args.device == "cpu" else []
+        if args.checkpoint:
+            models = {p.stem: NeurRAFTPlanner.from_checkpoint(p, args.device).model.eval() for p in args.checkpoint}
+        else:
+            models = {p: random_model(p, args.seed, args.device)
+                      for p in (PRESETS if args.preset == "both" else (args.preset,))}
+        rows = [row for label, model in models.items()
+                for row in time_model(label, model, obs, args.regime, args.repeats, args.device, args.seed)]
+        bounds = flop_bound_rows(rows, models, obs, args.regime, args.device, args.seed) if args.device == "cpu" else []
     finally:
         torch.set_num_threads(previous)
     header = (f"NeurRAFT plan latency per problem, regime {args.regime}, ms (median of {args.num_problems} problems "

@@ -3,6 +3,7 @@ stage times that add up to at most the whole plan call, candidate counts that fi
 table; the problems cycle through the scene families and problem types."""
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -66,3 +67,13 @@ def test_problems_cycle_families_and_types(bench):
 def test_bad_sizes_rejected(bench):
     with pytest.raises(SystemExit):
         bench.main(["--num-problems", "0"])
+
+
+def test_a_trained_checkpoint_is_timed_under_its_file_name(bench, capsys):
+    checkpoint = Path(__file__).resolve().parents[2] / "agents" / "checkpoints" / "cpu_small.pt"
+    rows = bench.main(["--checkpoint", str(checkpoint), "--num-problems", "1", "--repeats", "1"])
+    check_rows(rows["rows"], "cpu_small")
+    assert [b["preset"] for b in rows["flop_bound"]] == ["cpu_small"]
+    with pytest.raises(SystemExit):
+        bench.main(["--checkpoint", "no/such.pt"])
+    assert "--checkpoint no/such.pt: no such file" in capsys.readouterr().err
