@@ -3,38 +3,7 @@ regenerates it; point clouds are never stored (they are sampled at load time), n
 
 A shard is a zip of ``.npy`` arrays (no object dtype: ``numpy.load(path, allow_pickle=False)`` opens it too)
 plus ``meta.json``, written with fixed member order and timestamps, so the same content gives the same bytes.
-Columns, N rows in slot order, T = 50:
-
-=========================  ===============  ====================================================================
-member                     shape, dtype     meaning
-=========================  ===============  ====================================================================
-``slot``                   (N,) uint32      slot j of the shard the row fills
-``attempt``                (N,) uint16      which of the slot's problem seeds filled it (0 = the first)
-``problem_seed``           (N,) int64       ``sample_problem(scene_type, problem_type, ·)``'s and the experts'
-``scene_type``             (N,) uint8       index into ``meta["labels"]["scene_type"]`` (SCENE_TYPES)
-``problem_type``           (N,) uint8       index into ``meta["labels"]["problem_type"]`` (PROBLEM_TYPES)
-``q_start`` / ``q_goal``   (N, 7) float64   the start / sampled goal configuration (q_goal NaN: none)
-``goal_pose``              (N, 3, 4) f8     top three rows of the goal pose of ``right_gripper``
-``num_obstacles``          (N,) uint16      obstacles of the row (upstream order, zero-volume boards kept)
-``num_negative_volumes``   (N,) uint8       negative volumes of the row
-``rejected_scenes``        (N,) int16       ≥ 0: the scene is ``generate_scene(scene_type, scene_seed(...))``
-                                            (sample_problem's redraw rule; no IK); −1: primitives stored
-``neutral_draw``           (N,) int8        ≥ 0: the neutral q_start / q_goal (stored as zeros) is that row of
-                                            :func:`neutral_draws` of the scene; −1: stored
-``scene_hash``             (N,) uint32      :func:`digest` of the rebuilt primitive table, q_start, q_goal
-``volume_codes``           (K,) uint8       target, negatives: indices into [the TARGET_CUBE cube at the goal
-                                            pose, *support_volumes, *metadata["merged_volumes"]]
-``primitive_kind``         (M,) uint8       stored rows: 0 cuboid, 1 cylinder
-``primitives``             (M, 10) f8       centre xyz, size (cuboid: full dims; cylinder: radius, height, 0),
-                                            quaternion wxyz; per stored row: obstacles, target, negatives
-``has_global_path``        (N,) bool        whether the row has a global (OMPL) path
-``global_sparse``          (N,) bool        as the expert's simplified path: ``global_vertex_counts`` (S,) u2,
-                                            interior ``global_vertices`` (V, 7) f8, ``global_deviation`` (S,)
-                                            f8 (max_deviation), ``global_hash`` (S,) u4 of the float64 path
-``global_paths``           (G, T, 7) f4     the other global paths, dense
-``has_hybrid_path``        (N,) bool        the same for the hybrid expert, ``hybrid_paths`` (H, T, 7) float32
-``planning_time``          (N,) float32     seconds (machine dependent: left out of row identity)
-=========================  ===============  ====================================================================
+The member table (columns, N rows in slot order) is in ``docs/DATA.md`` § A shard.
 
 ``meta.json``: ``format`` = FORMAT_NAME, ``version``, ``labels``, ``sequence_length``, ``num_rows``, the writer's
 ``summary``. The writer rebuilds a row's scene from its seed (and neutral draw) and its global path from its

@@ -32,7 +32,6 @@ they also read the original MπNets files (MπNets keys only; no cylinder keys �
 as upstream's loader).
 """
 from __future__ import annotations
-from __future__ import annotations
 
 import json
 import os
