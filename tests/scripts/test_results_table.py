@@ -1,0 +1,33 @@
+"""scripts/results_table.py --paired on hand-made evaluate JSONs: counts, gained / lost and the exact McNemar p
+worked by hand, violation counts, and runs over different problems refused in one line."""
+import json
+from pathlib import Path
+
+import pytest
+
+
+def write_run(path: Path, success: list[bool], limits: list[bool]) -> str:
+    records = [{"problem_index": 10 * i, "success": s, "joint_limit_violation": j, "self_collision": False}
+               for i, (s, j) in enumerate(zip(success, limits))]
+    path.write_text(json.dumps({"agents": {"neurraft_1x1": {"records": records}}}))
+    return str(path)
+
+
+def test_paired_comparison_hand_worked(script, tmp_path, capsys):
+    # 6 problems: treated gains problems 0, 1, 2 and loses none -> b = 3, c = 0, p = 2 · 0.5³ = 0.25
+    treated = write_run(tmp_path / "t.json", [1, 1, 1, 1, 0, 0], [0, 0, 0, 0, 1, 0])
+    control = write_run(tmp_path / "c.json", [0, 0, 0, 1, 0, 0], [1, 1, 0, 0, 0, 0])
+    assert script.main(["--paired", treated, control]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line == ("neurraft_1x1: n = 6, solved 4 vs 1 (+50.0 points), +3 / -0, exact McNemar p = 0.250; "
+                    "joint-limit violations 1 vs 2, self collisions 0 vs 0")
+
+
+def test_paired_runs_must_share_their_problems(script, tmp_path, capsys):
+    a = write_run(tmp_path / "a.json", [1, 0], [0, 0])
+    b = write_run(tmp_path / "b.json", [1, 0, 1], [0, 0, 0])
+    assert script.main(["--paired", a, b]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "results_table: agent 'neurraft_1x1': the two files do not hold the same problems"
+    with pytest.raises(SystemExit):
+        script.main(["--paired", a])
