@@ -104,12 +104,12 @@ def check_disjoint(shards, splits: Sequence[str] | None = None, root: str | os.P
             for kind, key in keys.items():
                 seen[kind].setdefault(key, (name, j))
     rows = rebuilt = 0
+    rebuild = rebuild_scenes or not seeded
     for path in _shard_paths(shards):
         shard = CompactShard(path)
+        rebuilt += int((shard.columns["rejected_scenes"] >= 0).sum()) if rebuild else 0
         for i in range(len(shard)):
-            keys = row_keys(shard, i, rebuild_scene=rebuild_scenes or not seeded)
-            rebuilt += "scene" in keys and shard.rebuilt_scene_seed(i) is not None
-            for kind, key in keys.items():
+            for kind, key in row_keys(shard, i, rebuild_scene=rebuild).items():
                 if key in seen[kind]:
                     name, j = seen[kind][key]
                     raise ValueError(f"{path}: row {i} shares its {LABELS[kind]} with problem {j} of split "
