@@ -4,8 +4,8 @@
 (:class:`raft_gym.data.compact.CompactShard`; a directory with a ``manifest.json`` is a demo set whose shards are
 checked against their sha256 first, :func:`raft_gym.data.demo_set.verified_shards`) or HDF5 files in MπNets'
 layout (users' MπNets files, older HDF5 shards; :class:`raft_gym.data.hdf5.DatasetReader`, in blocks) — and
-keeps per row, as tensors on ``device`` (format 2 compact shards rebuild their scenes and global paths once, here:
-≈ 10 ms of CPU a demo, docs/DATA.md):
+keeps per row, as tensors on ``device`` (format 2 compact shards rebuild their scenes and global paths: ≈ 12 ms
+of CPU a demo the first time, then from the local cache of :mod:`raft_gym.data.shard_cache`, docs/DATA.md):
 
 - ``anchors`` (N, 7) float32: :func:`raft_gym.geometry.spline.subsample_arc_length` of the expert trajectory to
   N = ``num_anchors`` configurations at uniform joint-space arc length (computed in float64, then cast), so
@@ -42,6 +42,7 @@ from tensordict import TensorDict
 from raft_gym.data.compact import CompactShard, is_compact_shard
 from raft_gym.data.demo_set import MANIFEST_NAME, verified_shards
 from raft_gym.data.hdf5 import EXPERT_KEYS, PRIMITIVE_FIELDS, DatasetReader
+from raft_gym.data.shard_cache import open_shard
 from raft_gym.problems import PlanningProblem
 from raft_gym.geometry.spline import subsample_arc_length
 from raft_gym.problems import PROBLEM_TYPES
@@ -164,7 +165,7 @@ class DemoDataset:
                 self.paths = self.paths[:k]
                 break
             if is_compact_shard(path):
-                shard = CompactShard(path)
+                shard = open_shard(path)
                 rows, trajectories = shard.paths(expert)
                 rows, trajectories = rows[:left], trajectories[:left]
                 self._rows.append(rows)

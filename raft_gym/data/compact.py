@@ -6,32 +6,30 @@ plus ``meta.json``, written with fixed member order and timestamps, so the same 
 The member table (columns, N rows in slot order) is in ``docs/DATA.md`` § A shard.
 
 ``meta.json``: ``format`` = FORMAT_NAME, ``version``, ``labels``, ``sequence_length``, ``num_rows``, the writer's
-``summary``. The writer rebuilds a row's scene from its seed (and neutral draw) and its global path from its
-vertices, and stores them that way only when they are bit for bit the given ones. Rebuilt rows are checked
-against their hashes (one ValueError line: e.g. another numpy build) and kept; format 1 shards are read.
+``summary``. The writer (:mod:`raft_gym.data.compact_write`) stores a row's scene as its seed (and neutral
+draw) and its global path as its vertices only when they rebuild bit for bit. Rebuilt rows are checked against
+their hashes (one ValueError line: e.g. another numpy build) and kept; ``rebuilt()`` / ``restore()`` hand them
+to and take them from a cache (:mod:`raft_gym.data.shard_cache`), hash-checked again; format 1 shards are read.
 """
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import zipfile
-from dataclasses import dataclass
 
 import numpy as np
 
 from raft_gym.experts.timing import time_parametrize
-from raft_gym.files import write_atomic
 from raft_gym.problems import PROBLEM_TYPES, TARGET_CUBE, PlanningProblem, matrix_to_quat
 from raft_gym.problems.sampling import NEUTRAL_RANGE, NEUTRAL_TRIES
 from raft_gym.robot import NEUTRAL
 from raft_gym.scene.primitives import Cuboid, Cylinder
 from raft_gym.scene.scenes import SCENE_TYPES, generate_scene
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "META", "SEQUENCE_LENGTH", "TIMING_COLUMNS", "DemoRow", "digest",
-           "scene_seed", "neutral_draws", "rebuild_global_path", "rows_to_columns", "shard_bytes", "write_compact_shard",
-           "is_compact_shard", "CompactShard"]
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "META", "SEQUENCE_LENGTH", "TIMING_COLUMNS", "digest", "scene_seed",
+           "neutral_draws", "rebuild_global_path", "primitive_table", "volume_candidates", "is_compact_shard",
+           "CompactShard"]
 
 FORMAT_NAME = "raft_gym.compact_demos"
 FORMAT_VERSION = 2  # 1: every row's primitives and dense paths stored (still read)
@@ -54,22 +52,6 @@ VERSION_2_MEMBERS = ("rejected_scenes", "neutral_draw", "scene_hash", "global_sp
                      "global_vertex_counts", "global_vertices", "global_deviation", "global_hash")
 NEUTRAL_COLUMN = {"neutral_start": "q_start", "neutral_goal": "q_goal"}  # where a problem type's neutral q is
 EXPERT_PATHS = {"global": ("has_global_path", "global_paths"), "hybrid": ("has_hybrid_path", "hybrid_paths")}
-
-
-@dataclass(frozen=True)
-class DemoRow:
-    """One demo to write: slot j of its shard, the attempt that filled it, the sampled problem and the
-    experts' paths ((T, 7), None = that expert has no demo of it); ``global_vertices`` / ``global_deviation``
-    (ExpertResult.path / .max_deviation) store the global path as what rebuilds it."""
-
-    slot: int
-    attempt: int
-    problem: PlanningProblem
-    global_path: np.ndarray | None
-    hybrid_path: np.ndarray | None
-    planning_time: float
-    global_vertices: np.ndarray | None = None
-    global_deviation: float | None = None
 
 
 def digest(*arrays: np.ndarray) -> int:
@@ -102,8 +84,8 @@ def rebuild_global_path(vertices: np.ndarray, deviation: float) -> np.ndarray:
     return time_parametrize(vertices, max_deviation=deviation).aligned(SEQUENCE_LENGTH - 1).resample(SEQUENCE_LENGTH)[0]
 
 
-def _table(prims) -> tuple[np.ndarray, np.ndarray]:
-    """(kinds (n,) uint8, values (n, 10) float64) of Cuboids / Cylinders."""
+def primitive_table(prims) -> tuple[np.ndarray, np.ndarray]:
+    """(kinds (n,) uint8, values (n, 10) float64) of Cuboids / Cylinders (a shard's primitive rows)."""
     rows = [np.concatenate([p.center, p.dims, p.quat]) if isinstance(p, Cuboid) else
             np.concatenate([p.center, [p.radius, p.height, 0.0], p.quat]) for p in prims]
     return (np.array([0 if isinstance(p, Cuboid) else 1 for p in prims], np.uint8),
@@ -114,125 +96,10 @@ def _primitive(kind: int, v: np.ndarray) -> Cuboid | Cylinder:
     return Cuboid(v[:3], v[3:6], v[6:]) if kind == 0 else Cylinder(v[:3], v[3], v[4], v[6:])
 
 
-def _volume_candidates(scene, goal_pose: np.ndarray) -> list:
+def volume_candidates(scene, goal_pose: np.ndarray) -> list:
+    """The volumes a rebuilt row's ``volume_codes`` index: the target cube at ``goal_pose``, then the scene's."""
     cube = Cuboid(goal_pose[:3, 3], [TARGET_CUBE] * 3, matrix_to_quat(goal_pose[:3, :3]))
     return [cube, *scene.support_volumes, *scene.metadata.get("merged_volumes", [])]
-
-
-def _scene_from_seed(p: PlanningProblem) -> tuple[int, int, list[int], tuple] | None:
-    """(rejected scenes, scene seed, volume codes, primitive table) when the row's scene rebuilds from its seed
-    (module docstring), else None."""
-    rejected = p.info.get("rejected_scenes")
-    if p.scene is None or not isinstance(rejected, int) or not 0 <= rejected < 2**15:
-        return None
-    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(_table(a), _table(b)))  # noqa: E731
-    seed = scene_seed(p.scene_type, p.seed, rejected)
-    scene = generate_scene(p.scene_type, seed)
-    if not same(scene.obstacles, p.obstacles):
-        return None
-    candidates = _volume_candidates(scene, p.goal_pose)
-    codes = [next((j for j, c in enumerate(candidates) if same([c], [v])), None)
-             for v in (p.target_volume, *p.negative_volumes)]
-    if None in codes:
-        return None
-    kinds, values = _table(scene.obstacles)
-    candidates = [_table([c]) for c in candidates]
-    return rejected, seed, codes, (np.concatenate([kinds, *(candidates[c][0] for c in codes)]),
-                                   np.concatenate([values, *(candidates[c][1] for c in codes)]))
-
-
-def _path(x, what: str, dtype=np.float32) -> np.ndarray:
-    x = np.asarray(x, dtype=dtype)
-    if x.shape != (SEQUENCE_LENGTH, 7) or not np.isfinite(x).all():
-        raise ValueError(f"{what} must be a finite ({SEQUENCE_LENGTH}, 7) path, got shape {x.shape} (or NaN / inf)")
-    return x
-
-
-def _sparse_global(i: int, r: DemoRow) -> tuple[np.ndarray, float, int]:
-    """(interior vertices, deviation, hash) of row ``i``'s global path; ValueError unless they rebuild it."""
-    path = _path(r.global_path, f"row {i}: global path", np.float64)
-    v = np.asarray(r.global_vertices, dtype=np.float64)
-    ends = np.stack([r.problem.q_start, np.full(7, np.nan) if r.problem.q_goal is None else r.problem.q_goal])
-    if v.ndim != 2 or v.shape[1:] != (7,) or len(v) < 2 or not np.array_equal(v[[0, -1]], ends):
-        raise ValueError(f"row {i}: global_vertices must be (M ≥ 2, 7) from the problem's q_start to its q_goal")
-    deviation = float(r.global_deviation)
-    if digest(rebuild_global_path(v, deviation)) != digest(path):
-        raise ValueError(f"row {i}: the global path is not the retiming of its global_vertices with max_deviation "
-                         f"{deviation!r} (raft_gym.data.compact.rebuild_global_path)")
-    return v[1:-1], deviation, digest(path)
-
-
-def rows_to_columns(rows: list[DemoRow]) -> dict[str, np.ndarray]:
-    """Demo rows → the shard's columns (module docstring)."""
-    cols = {k: np.zeros((len(rows), *shape), dtype) for k, (shape, dtype) in ROW_COLUMNS.items()}
-    other = {k: [] for k in OTHER_COLUMNS}
-    for i, r in enumerate(rows):
-        p = r.problem
-        cols["slot"][i], cols["attempt"][i], cols["problem_seed"][i] = r.slot, r.attempt, p.seed
-        cols["scene_type"][i], cols["problem_type"][i] = SCENE_TYPES.index(p.scene_type), \
-            PROBLEM_TYPES.index(p.problem_type)
-        cols["q_start"][i] = p.q_start
-        cols["q_goal"][i] = np.nan if p.q_goal is None else p.q_goal
-        cols["goal_pose"][i] = p.goal_pose[:3]
-        cols["num_obstacles"][i], cols["num_negative_volumes"][i] = len(p.obstacles), len(p.negative_volumes)
-        rebuilt = _scene_from_seed(p)
-        if rebuilt is None:
-            cols["rejected_scenes"][i] = cols["neutral_draw"][i] = -1
-            kinds, values = _table([*p.obstacles, p.target_volume, *p.negative_volumes])
-            other["primitive_kind"] += list(kinds)
-            other["primitives"] += list(values)
-        else:
-            cols["rejected_scenes"][i], seed, codes, table = rebuilt
-            other["volume_codes"] += codes
-            cols["scene_hash"][i] = digest(*table, cols["q_start"][i], cols["q_goal"][i])
-            key = NEUTRAL_COLUMN.get(p.problem_type)
-            k = next(iter(np.flatnonzero((neutral_draws(p.scene_type, seed) == cols[key][i]).all(1))), -1) if key else -1
-            cols["neutral_draw"][i] = k
-            if k >= 0:
-                cols[key][i] = 0.0
-        if r.global_path is not None and r.global_vertices is not None:
-            interior, deviation, h = _sparse_global(i, r)
-            cols["global_sparse"][i], other["global_vertices"] = True, other["global_vertices"] + list(interior)
-            for key, value in (("global_vertex_counts", len(interior)), ("global_deviation", deviation),
-                               ("global_hash", h)):
-                other[key].append(value)
-        elif r.global_path is not None:
-            other["global_paths"].append(_path(r.global_path, f"row {i}: global path"))
-        if r.hybrid_path is not None:
-            other["hybrid_paths"].append(_path(r.hybrid_path, f"row {i}: hybrid path"))
-        cols["has_global_path"][i], cols["has_hybrid_path"][i] = r.global_path is not None, r.hybrid_path is not None
-        cols["planning_time"][i] = r.planning_time
-    for key, (shape, dtype) in OTHER_COLUMNS.items():
-        cols[key] = np.array(other[key], dtype).reshape(-1, *shape)
-    return cols
-
-
-def shard_bytes(columns: dict[str, np.ndarray], summary: dict) -> bytes:
-    """The shard file's bytes: deflated ``.npy`` members in column order, then ``meta.json`` (fixed times)."""
-    meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "sequence_length": SEQUENCE_LENGTH,
-            "labels": {"scene_type": list(SCENE_TYPES), "problem_type": list(PROBLEM_TYPES)},
-            "num_rows": len(columns["slot"]), "summary": summary}
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w") as zf:
-        members = [(f"{k}.npy", columns[k]) for k in (*ROW_COLUMNS, *OTHER_COLUMNS)]
-        for name, value in [*members, (META, None)]:
-            info = zipfile.ZipInfo(name, date_time=ZIP_TIME)
-            info.compress_type, info.external_attr = zipfile.ZIP_DEFLATED, 0o644 << 16
-            if value is None:
-                data = json.dumps(meta, allow_nan=False, sort_keys=True).encode("utf-8")
-            else:
-                array = io.BytesIO()
-                np.lib.format.write_array(array, np.ascontiguousarray(value), allow_pickle=False)
-                data = array.getvalue()
-            zf.writestr(info, data, compresslevel=9)
-    return buffer.getvalue()
-
-
-def write_compact_shard(path: str | os.PathLike, rows: list[DemoRow], summary: dict) -> bytes:
-    """Write ``rows`` (+ ``summary`` in meta.json) to ``path`` atomically; returns the bytes written."""
-    data = shard_bytes(rows_to_columns(rows), summary)
-    write_atomic(path, data)
-    return data
 
 
 def is_compact_shard(path: str | os.PathLike) -> bool:
@@ -276,7 +143,8 @@ class CompactShard:
         self._offsets = {"primitives": np.concatenate([[0], np.cumsum(np.where(stored, c["num_obstacles"] + volumes, 0))]),
                          "volumes": np.concatenate([[0], np.cumsum(np.where(stored, 0, volumes))]),
                          "vertices": np.concatenate([[0], np.cumsum(c["global_vertex_counts"].astype(np.int64))])}
-        self._tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._tables: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._sparse: np.ndarray | None = None
         self._paths: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
     def _validate(self) -> None:
@@ -366,18 +234,69 @@ class CompactShard:
         if seed is None:
             lo, hi = self._offsets["primitives"][i:i + 2]
             return c["primitive_kind"][lo:hi], c["primitives"][lo:hi], q_start, q_goal
-        scene_type = SCENE_TYPES[c["scene_type"][i]]
-        scene = generate_scene(scene_type, seed)
-        candidates = _volume_candidates(scene, np.vstack([c["goal_pose"][i], [0.0, 0.0, 0.0, 1.0]]))
+        scene = generate_scene(SCENE_TYPES[c["scene_type"][i]], seed)
+        candidates = volume_candidates(scene, np.vstack([c["goal_pose"][i], [0.0, 0.0, 0.0, 1.0]]))
         lo, hi = self._offsets["volumes"][i:i + 2]
-        table = _table([*scene.obstacles, *(candidates[k] for k in c["volume_codes"][lo:hi] if k < len(candidates))])
-        if len(table[0]) != c["num_obstacles"][i] + hi - lo or digest(*table, q_start, q_goal) != c["scene_hash"][i]:
-            raise ValueError(f"{self.path}: row {i}: the {scene_type} scene rebuilt from problem seed "
-                             f"{int(c['problem_seed'][i])} (after {int(c['rejected_scenes'][i])} rejected scenes) "
+        table = primitive_table([*scene.obstacles, *(candidates[k] for k in c["volume_codes"][lo:hi]
+                                 if k < len(candidates))])
+        if not self._table_matches(i, (*table, q_start, q_goal)):
+            raise ValueError(f"{self.path}: row {i}: the {SCENE_TYPES[c['scene_type'][i]]} scene rebuilt from problem "
+                             f"seed {int(c['problem_seed'][i])} (after {int(c['rejected_scenes'][i])} rejected scenes) "
                              f"does not match its stored hash: this numpy / raft_gym build generates other scenes "
                              f"than the writer's; regenerate the shard with it")
         self._tables[i] = (*table, q_start, q_goal)
         return self._tables[i]
+
+    def _table_matches(self, i: int, row: tuple) -> bool:
+        lo, hi = self._offsets["volumes"][i:i + 2]
+        return len(row[0]) == self.columns["num_obstacles"][i] + hi - lo and digest(*row) == self.columns["scene_hash"][i]
+
+    def _sparse_paths(self) -> np.ndarray:
+        """(S, T, 7) float64: the ``global_sparse`` rows' paths rebuilt from their vertices (hash-checked, kept)."""
+        if self._sparse is None:
+            c, rows = self.columns, np.flatnonzero(self.columns["global_sparse"])
+            paths = np.zeros((len(rows), SEQUENCE_LENGTH, 7))
+            for k, i in enumerate(rows):
+                lo, hi = self._offsets["vertices"][k:k + 2]
+                q_start, q_goal = self._row(i)[2:]
+                paths[k] = rebuild_global_path(np.concatenate([q_start[None], c["global_vertices"][lo:hi], q_goal[None]]),
+                                               float(c["global_deviation"][k]))
+                if digest(paths[k]) != c["global_hash"][k]:
+                    raise ValueError(f"{self.path}: row {i}: the global path rebuilt from its vertices does not "
+                                     f"match its stored hash: this numpy / raft_gym build retimes differently "
+                                     f"from the writer's; regenerate the shard with it")
+            self._sparse = paths
+        return self._sparse
+
+    def rebuilt(self) -> dict[str, np.ndarray]:
+        """What the rows rebuild, as flat arrays for :meth:`restore` (:mod:`raft_gym.data.shard_cache`): ``rows``
+        with a rebuilt scene, their table sizes ``counts``, ``kinds`` / ``values``, ``q_start`` / ``q_goal``;
+        ``sparse_paths`` (S, T, 7) float64."""
+        rows = np.flatnonzero(self.columns["rejected_scenes"] >= 0)
+        tables = [self._row(int(i)) for i in rows]
+        return {"rows": rows, "counts": np.array([len(t[0]) for t in tables], np.int64),
+                "kinds": np.concatenate([np.zeros(0, np.uint8), *(t[0] for t in tables)]),
+                "values": np.concatenate([np.zeros((0, 10)), *(t[1] for t in tables)]),
+                "q_start": np.array([t[2] for t in tables]).reshape(-1, 7),
+                "q_goal": np.array([t[3] for t in tables]).reshape(-1, 7), "sparse_paths": self._sparse_paths()}
+
+    def restore(self, arrays) -> None:
+        """Take :meth:`rebuilt`'s ``arrays`` in place of rebuilding; ValueError (nothing taken) unless every row
+        matches the shard's own hashes."""
+        rows, counts = np.asarray(arrays["rows"]), np.asarray(arrays["counts"], np.int64)
+        ends, paths = np.cumsum(counts), np.asarray(arrays["sparse_paths"], np.float64)
+        shapes = {"counts": (len(rows),), "kinds": (int(counts.sum()),), "values": (int(counts.sum()), 10),
+                  "q_start": (len(rows), 7), "q_goal": (len(rows), 7),
+                  "sparse_paths": (int(self.columns["global_sparse"].sum()), SEQUENCE_LENGTH, 7)}
+        if not np.array_equal(rows, np.flatnonzero(self.columns["rejected_scenes"] >= 0)) or \
+                any(np.shape(arrays[k]) != shape for k, shape in shapes.items()):
+            raise ValueError(f"{self.path}: the rebuilt arrays are not this shard's")
+        tables = {int(i): (arrays["kinds"][e - n:e], arrays["values"][e - n:e], arrays["q_start"][k], arrays["q_goal"][k])
+                  for k, (i, n, e) in enumerate(zip(rows, counts, ends))}
+        if not all(self._table_matches(i, row) for i, row in tables.items()) or \
+                any(digest(p) != h for p, h in zip(paths, self.columns["global_hash"])):
+            raise ValueError(f"{self.path}: the rebuilt arrays do not match the shard's hashes")
+        self._tables, self._sparse, self._paths = tables, paths, {}
 
     def problem(self, i: int) -> PlanningProblem:
         """Row ``i``'s problem: its obstacles, start, goal pose, target / negative volumes, q_goal and seed as
@@ -406,15 +325,7 @@ class CompactShard:
             if expert == "global":
                 sparse = c["global_sparse"][rows]
                 out[~sparse] = c["global_paths"]
-                for k, (i, j) in enumerate(zip(rows[sparse], np.flatnonzero(sparse))):
-                    lo, hi = self._offsets["vertices"][k:k + 2]
-                    vertices = np.concatenate([self._row(i)[2][None], c["global_vertices"][lo:hi], self._row(i)[3][None]])
-                    path = rebuild_global_path(vertices, float(c["global_deviation"][k]))
-                    if digest(path) != c["global_hash"][k]:
-                        raise ValueError(f"{self.path}: row {i}: the global path rebuilt from its vertices does not "
-                                         f"match its stored hash: this numpy / raft_gym build retimes differently "
-                                         f"from the writer's; regenerate the shard with it")
-                    out[j] = path
+                out[sparse] = self._sparse_paths()
             self._paths[expert] = rows, out
         return self._paths[expert]
 

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from raft_gym.data.compact import CompactShard, DemoRow, write_compact_shard
+from raft_gym.data.compact import CompactShard
+from raft_gym.data.compact_write import DemoRow, write_compact_shard
 from raft_gym.problems import sample_problem
 
 __all__ = ["GENERATOR_VERSION", "TRAINING_DOMAIN", "TRAINING_SEED_OFFSET", "SCENE_MIX", "PROBLEM_MIX", "TYPE_MIXES", "ShardTask",

@@ -9,7 +9,8 @@ import torch
 
 from agents.data import DemoDataset, resolve_paths
 from raft_gym.data import write_shard
-from raft_gym.data.compact import CompactShard, DemoRow, write_compact_shard
+from raft_gym.data.compact import CompactShard
+from raft_gym.data.compact_write import DemoRow, write_compact_shard
 from raft_gym.files import sha256_file
 from raft_gym.geometry.spline import subsample_arc_length
 from raft_gym.scene.scenes import SCENE_TYPES

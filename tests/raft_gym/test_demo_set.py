@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from raft_gym.data.compact import (META, VERSION_2_MEMBERS, CompactShard, DemoRow, rebuild_global_path, rows_to_columns,
-                                   shard_bytes, write_compact_shard)
+from raft_gym.data.compact import META, VERSION_2_MEMBERS, CompactShard, rebuild_global_path
+from raft_gym.data.compact_write import DemoRow, rows_to_columns, shard_bytes, write_compact_shard
 from raft_gym.data.demo_set import regenerate_shard, verified_shards
 from raft_gym.data.generate import GenerateConfig, generate
 from raft_gym.data.leakage import check_disjoint, problem_keys, row_keys

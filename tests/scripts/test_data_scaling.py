@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from agents.eval_stats import bootstrap_rate, compare_runs
-from raft_gym.data.compact import DemoRow, write_compact_shard
+from raft_gym.data.compact_write import DemoRow, write_compact_shard
 from raft_gym.formats import read_problem_file
 
 from demo_data import demo_problem, smooth_path  # tests/ is on the path (its conftest.py lives there)
