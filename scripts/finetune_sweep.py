@@ -99,8 +99,8 @@ def load_sweep(path: Path) -> Sweep:
     need(ints(s.budgets, 1) and ints([s.evals_per_grad_step], 1) and not any(b % s.evals_per_grad_step
                                                                             for b in s.budgets),
          "'budgets' must be positive multiples of the int evals_per_grad_step")
-    need(isinstance(s.validation, dict) and set(s.validation) == {"stride", "offset"},
-         "'validation' needs exactly stride and offset")
+    need(isinstance(s.validation, dict) and {"stride", "offset"} <= set(s.validation) <= {"stride", "offset", "limit"}
+         and ints([s.validation.get("limit", 1)], 1), "'validation' needs stride and offset (and may have a limit >= 1)")
     need(isinstance(s.tune, dict) and set(s.tune) == {"budget", "seed", "grid"} and isinstance(s.tune["grid"], dict),
          "'tune' needs exactly budget, seed and grid (a mapping)")
     need(s.tune["budget"] in s.budgets and s.tune["seed"] in s.seeds, "the tune budget and seed must be among the "
@@ -187,7 +187,7 @@ def validation_problems(sweep: Sweep, out: Path, limit: int | None) -> Path:
 
 
 def step_tune(args, sweep: Sweep) -> dict:
-    problems = validation_problems(sweep, args.out, args.val_problems)
+    problems = validation_problems(sweep, args.out, args.val_problems or sweep.validation.get("limit"))
     tuned = {}
     for method in sweep.methods:
         scores = {}
@@ -362,7 +362,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="global_solvable", help="test problems: bundled split or problems file")
     p.add_argument("--stride", type=int, default=3, help="every K-th test problem")
     p.add_argument("--num-problems", type=int, help="the first N of those (default all)")
-    p.add_argument("--val-problems", type=int, help="the first N validation rows (default all)")
+    p.add_argument("--val-problems", type=int, help="the first N validation rows (default the sweep's "
+                   "validation.limit, else all)")
     p.add_argument("--figure", type=Path, default=Path("docs/figures/finetune_budget.png"))
     return p
 

@@ -2,8 +2,8 @@
 # (python scripts/finetune_sweep.py all; scripts/finetune_sweep.py's docstring says what each step writes).
 #
 # Budgets are reward evaluations R (= env steps; the equal-budget mode of agents/train/finetune.py). Every arm of
-# a budget trains on the same 256 contexts (the arm files' problems.limit: the largest power of two <= the 499
-# even demo rows, so it divides every budget): rwr / ppo run R / (16 x 8) iterations; dpo spends R on its pairs
+# a budget trains on the same 256 contexts (the arm files' problems.limit, the first even rows of demos/v1: a power
+# of two, so it divides every budget): rwr / ppo run R / (16 x 8) iterations; dpo spends R on its pairs
 # pass, 256 contexts x R / 256 demo-goal samples each (8 / 32 / 128: best vs worst of more candidates, one pair
 # per context). Gradient steps S = R / 32 for every arm (the ratio of configs/finetune/equal_budget/: 4 steps per
 # online iteration), so S = 64 / 256 / 1024.
@@ -17,6 +17,7 @@ seeds: [0, 1, 2]
 validation:                   # demo rows for the tuning step's validation problems: the odd rows, never contexts
   stride: 2
   offset: 1
+  limit: 512                  # the first 512 of them (rows 1, 3, ..., 1023)
 tune:                         # at the middle budget, seed 0; the pick: best validation Kx5 success, ties -> 1x1
   budget: 8192
   seed: 0
