@@ -15,9 +15,13 @@ import sys
 FAMILIES = ("tabletop", "cubby", "merged_cubby", "dresser")
 
 
-def rows(path: str) -> list[str]:
+def _read(path: str) -> dict:
     with open(path) as f:
-        data = json.load(f)
+        return json.load(f)
+
+
+def rows(path: str) -> list[str]:
+    data = _read(path)
     out = []
     for agent, entry in data["agents"].items():
         groups = entry["table"]["groups"]
@@ -38,7 +42,7 @@ def paired_rows(treated_path: str, control_path: str) -> list[str]:
     from agents.eval_stats import mcnemar_exact
 
     treated, control = ({agent: {r["problem_index"]: r for r in entry["records"]}
-                         for agent, entry in json.load(open(p))["agents"].items()} for p in (treated_path, control_path))
+                         for agent, entry in _read(p)["agents"].items()} for p in (treated_path, control_path))
     out = []
     for agent in treated:
         if agent not in control or sorted(treated[agent]) != sorted(control[agent]):
