@@ -42,7 +42,10 @@ the true q_start) and the scored ``trajectory`` (50, 7). Feasibility (the paper:
 * a planner plan without any IK goal (``ik_found`` False: its candidates loop back to q_start) counts as one
   infeasible candidate, with ``plan_found`` False;
 * a dense reference plan is its own one candidate (feasible ⇔ a plan was found and has no violation);
-* otherwise :func:`raft_gym.metrics.summarize` counts the record as one candidate.
+* otherwise — and for every plan with ``--candidates skip`` (``candidates=False``: the studies, which read
+  success and violations only; 1×1 + K×5 on every 30th global_solvable problem: 32.9 s of CPU in
+  place of 41.4, start-up included) — :func:`raft_gym.metrics.summarize` counts
+  the record as one candidate.
 
 **Reports** (:mod:`agents.eval_report`): the Markdown tables, the JSON document and the HDF5 rows of the
 records.
@@ -157,18 +160,19 @@ def _act(agent, obs: dict, env: PlanningVectorEnv) -> tuple[np.ndarray, list | N
 
 
 def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, verifier, device,
-                 num_waypoints: int) -> dict:
-    """Candidate counts, plan_found, chosen index and timings of one plan (module doc)."""
+                 num_waypoints: int, candidates: bool = True) -> dict:
+    """Candidate counts, plan_found, chosen index and timings of one plan (module doc); without ``candidates``
+    a planner plan's candidates are not scored (no candidate fields)."""
     out = {}
     timings = getattr(plan, "timings", None) or {}
     out.update({f"time_{k}": float(v) for k, v in timings.items() if k != "total"})
     if "total" in timings:
         out["time"] = float(timings["total"])
-    candidates = getattr(plan, "candidates", None)
+    check, candidates = candidates, getattr(plan, "candidates", None)
     if candidates is not None and getattr(plan, "ik_found", True) is False:
         # no IK goal: the planner's candidates loop back to q_start; the problem counts as one infeasible candidate
         out.update(plan_found=False, num_candidates=1, num_feasible_candidates=0)
-    elif candidates is not None:
+    elif candidates is not None and check:
         feasible = score_candidates(_numpy(candidates), problem, verify, verifier, num_waypoints, device)
         out.update(num_candidates=len(feasible), num_feasible_candidates=int(feasible.sum()))
         chosen = getattr(plan, "chosen", None)
@@ -176,7 +180,7 @@ def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, v
             out.update(chosen=int(chosen), chosen_feasible=bool(feasible[int(chosen)]))
             if getattr(plan, "feasible", None) is not None:   # the planner's own (observed-cloud) verdict
                 out["chosen_filter_feasible"] = bool(_numpy(plan.feasible)[int(chosen)])
-    elif hasattr(plan, "found"):
+    elif candidates is None and hasattr(plan, "found"):
         out.update(plan_found=bool(plan.found), num_candidates=1,
                    num_feasible_candidates=int(bool(plan.found) and not violation))
     return out
@@ -185,11 +189,12 @@ def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, v
 def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", num_envs: int = 8,
              device: str | torch.device = "cpu", seed: int = 0, verify: str = "bullet", num_anchors: int = 8,
              progress: bool = True, num_problems: int | None = None, num_waypoints: int = DENSE_WAYPOINTS,
-             stride: int = 1) -> list[dict]:
+             stride: int = 1, candidates: bool = True) -> list[dict]:
     """Records (module doc) of every agent on the split's problems that :func:`select_problems` picks
     (``problem_index``: the index in the split), agents in the mapping's order. ``num_anchors`` is the env's for agents that do not tell theirs (``agent.num_anchors`` or
     their model's config); ``num_waypoints`` of the env's spline (and of the candidates' scoring; dense paths
-    are reproduced exactly only with their own 50)."""
+    are reproduced exactly only with their own 50). ``candidates=False`` skips scoring every candidate of a
+    planner plan (no ``num_candidates`` fields: feasibility then counts the executed plan; success is the same)."""
     from tqdm import tqdm
 
     if not agents:
@@ -230,7 +235,7 @@ def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", nu
                             violation = record["collision"] or record["self_collision"] or \
                                 record["joint_limit_violation"]
                             record.update(_plan_fields(plans[k], problem, violation, verify, verifier, device,
-                                                       num_waypoints))
+                                                       num_waypoints, candidates))
                         anchors = actions[k].astype(np.float64)
                         anchors[0] = problem.q_start                          # as the env pinned it
                         record["arrays"] = {"anchors": anchors, "trajectory": trajectories[k]}
@@ -266,6 +271,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--num-envs", type=int, default=8, help="problems per batch")
     parser.add_argument("--verify", default="bullet", choices=engine.VERIFY_MODES,
                         help="the env's success check (and the candidates' feasibility check)")
+    parser.add_argument("--candidates", default="verify", choices=("verify", "skip"),
+                        help="verify: check every candidate of a planner plan (the feasibility column, the "
+                             "paper's); skip: do not (feasibility then counts each executed plan once; success "
+                             "is the same; faster at K x 5)")
     parser.add_argument("--time-limit", type=float, default=1.0, help="pointcloud_ompl: OMPL seconds per problem")
     parser.add_argument("--expert-time-limit", type=float, default=2.0, help="expert: OMPL seconds per problem")
     parser.add_argument("--hybrid-time-limit", type=float, default=5.0,
@@ -346,9 +355,12 @@ def main(argv: list[str] | None = None) -> int:
     agents = build_agents(args, parser)
     selected = select_problems(len(problems), args.num_problems, args.stride)
     records = evaluate(agents, args.split, args.num_envs, args.device, args.seed, args.verify,
-                       progress=not args.quiet, num_problems=args.num_problems, stride=args.stride)
+                       progress=not args.quiet, num_problems=args.num_problems, stride=args.stride,
+                       candidates=args.candidates == "verify")
     settings = {k: v for k, v in vars(args).items() if k not in (*OUTPUT_OPTIONS, "quiet")}
     title = f"Evaluation: split {args.split} ({len(selected)} problems, verify={args.verify}, seed {args.seed})"
+    if args.candidates == "skip":
+        title += "; candidates not checked: feasibility counts each executed plan"
     markdown = to_markdown(records, title)
     print(markdown)
     writers = {"markdown": lambda out: write_atomic(out, markdown),

@@ -49,13 +49,14 @@ def timed(fn, *args) -> dict:
 def evaluate(checkpoint: Path | str, out: Path, split: str, stride: int = 1, num_problems: int | None = None,
              regimes=REGIMES) -> None:
     """``raft-gym evaluate`` of ``checkpoint`` at ``regimes`` into the JSON ``out`` unless it exists (in this
-    process, pybullet verification, seed 0; its report goes to ``out`` with the suffix .log)."""
+    process, pybullet verification, seed 0, candidates not checked: the studies read success and violations
+    only; its report goes to ``out`` with the suffix .log)."""
     from agents.evaluate import main
 
     if out.exists():
         return
     argv = ["--checkpoint", str(checkpoint), "--split", split, "--stride", str(stride), "--regimes", ",".join(regimes),
-            "--references", "none", "--threads", "1", "--quiet", "--json", str(out)]
+            "--references", "none", "--threads", "1", "--quiet", "--candidates", "skip", "--json", str(out)]
     argv += ["--num-problems", str(num_problems)] if num_problems else []
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_suffix(".log"), "a") as f, contextlib.redirect_stdout(f):

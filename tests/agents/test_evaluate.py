@@ -309,6 +309,17 @@ def test_planner_regimes_with_a_tiny_random_model(subset, tmp_path):
     assert [5 * k for k in counts["neurraft_Kx1"]] == counts["neurraft_Kx5"]     # same IK goals, 5 samples each
     with h5py.File(tmp_path / "p.h5", "r") as f:
         assert f["anchors"].shape == (12, 6, 7) and f["trajectory"].shape == (12, 50, 7)
+    skip = tmp_path / "skip.json"   # --candidates skip: the same plans and outcomes, no candidate scores
+    assert main(["--checkpoint", str(ckpt), "--split", str(path), "--num-problems", "3", "--references", "none",
+                 "--verify", "spheres", "--num-envs", "3", "--regimes", "Kx5", "--candidates", "skip", "--json",
+                 str(skip), "--quiet"]) == 0
+    skipped = json.loads(skip.read_text())
+    assert skipped["settings"]["candidates"] == "skip"
+    for checked, r in zip(doc["agents"]["neurraft_Kx5"]["records"], skipped["agents"]["neurraft_Kx5"]["records"]):
+        assert "num_candidates" not in r and "chosen" not in r
+        assert {k: v for k, v in checked.items() if k in r and not k.startswith("time")} == \
+            {k: v for k, v in r.items() if not k.startswith("time")}
+    assert skipped["agents"]["neurraft_Kx5"]["table"]["groups"]["overall"]["num_candidates"] == 3
 
 
 def test_a_plan_without_ik_goal_counts_as_one_infeasible_candidate():
