@@ -14,6 +14,10 @@ of ||e_i||² is the per-sample −ELBO estimate (up to constants and weighting) 
 :func:`surrogate_nll` averages ℓ_θ over the M draws, so several evaluations (policy / reference, winner / loser)
 can share them exactly and their noise cancels in differences.
 
+**Encoding.** :func:`encode_clouds` encodes each run of identical consecutive clouds once (a group's G samples
+share their problem's cloud): the encoder is deterministic, so the features are those of encoding every row (up to
+the batch-size-dependent rounding of the matmuls), at 1 / G of the cost — the encoder is most of a step.
+
 **Groups.** :func:`group_advantages` z_b = (r_b − mean_g r) / (std_g r + δ) (population std within each problem's
 group; singleton groups get 0), the baseline of RWR's weights and the policy gradient's advantage.
 """
@@ -30,7 +34,7 @@ from raft_gym.validate import check_positive
 
 __all__ = ["frozen_copy", "read_inputs", "check_points", "check_rewards", "group_mean", "group_advantages",
            "velocity_errors", "kinematic_errors", "anchor_mean", "interior_mask", "shared_draws", "surrogate_nll",
-           "flow_matching_terms"]
+           "flow_matching_terms", "encode_clouds"]
 
 
 # ---------------------------------------------------------------------------------------------- modules and inputs
@@ -46,6 +50,18 @@ def read_inputs(tensordict: TensorDictBase, keys: list) -> list:
         if value is None:
             raise KeyError(f"input tensordict has no {key!r} entry (see set_keys)")
     return values
+
+
+def encode_clouds(model, points: torch.Tensor) -> torch.Tensor:
+    """``model.encode`` features (B, F) of ``points`` (B, P, 4), each run of identical consecutive rows encoded
+    once (module docstring) and its feature repeated along the run."""
+    if len(points) < 2:
+        return model.encode(points)
+    first = torch.ones(len(points), dtype=torch.bool, device=points.device)
+    first[1:] = (points[1:] != points[:-1]).flatten(1).any(1)
+    if first.all():
+        return model.encode(points)
+    return model.encode(points[first])[first.cumsum(0) - 1]
 
 
 def check_points(points: torch.Tensor, batch: int) -> None:

@@ -41,8 +41,8 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from agents.flow import TIME_DISTRIBUTIONS, check_anchors
-from agents.objectives.common import (check_points, flow_matching_terms, frozen_copy, read_inputs, shared_draws,
-                                      surrogate_nll)
+from agents.objectives.common import (check_points, encode_clouds, flow_matching_terms, frozen_copy, read_inputs,
+                                      shared_draws, surrogate_nll)
 from raft_gym.robot import normalize_joints
 from raft_gym.validate import check_choice, check_int, check_number
 
@@ -108,12 +108,12 @@ class DPOLoss(LossModule):
         self.reference.eval()
         return self
 
-    def _pair_losses(self, model: torch.nn.Module, points: torch.Tensor, x1: torch.Tensor, x0: torch.Tensor,
+    def _pair_losses(self, model: torch.nn.Module, feature: torch.Tensor, x1: torch.Tensor, x0: torch.Tensor,
                      t: torch.Tensor) -> torch.Tensor:
-        """(2, B) ℓ of winner (row 0) and loser (row 1) averaged over the M draws; x1 (2, B, N, 7), x0 (M, B, N, 7)
-        and t (M, B) shared by the winner and the loser of a pair."""
+        """(2, B) ℓ of winner (row 0) and loser (row 1) averaged over the M draws; ``feature`` (B, F) the pairs'
+        scene features, x1 (2, B, N, 7), x0 (M, B, N, 7) and t (M, B) shared by the winner and the loser of a pair."""
         m, batch, n = x0.shape[:3]
-        losses = surrogate_nll(model, model.encode(points), x1.reshape(2 * batch, n, 7),
+        losses = surrogate_nll(model, feature, x1.reshape(2 * batch, n, 7),
                                x0[:, None].expand(m, 2, batch, n, 7).reshape(m, -1, n, 7),
                                t[:, None].expand(m, 2, batch).reshape(m, -1), self.eps)
         return losses.reshape(2, batch)
@@ -129,15 +129,16 @@ class DPOLoss(LossModule):
             raise ValueError(f"expert anchors must be (B={batch}, N, 7), got {getattr(expert, 'shape', expert)}")
         check_anchors(expert, "anchors")
         check_points(points, batch)
-        expert_out = flow_matching_terms(self.policy, self.policy.encode(points), normalize_joints(expert),
+        feature = encode_clouds(self.policy, points)   # one encoding for the expert term and the pairs
+        expert_out = flow_matching_terms(self.policy, feature, normalize_joints(expert),
                                          self.generator, eps=self.eps, time_distribution=self.time_distribution,
                                          use_kin=self.use_kin, kin_weight=self.kin_weight)
 
         x1 = normalize_joints(torch.stack([winner, loser]))
         x0, t = shared_draws(self.generator, self.num_mc, batch, n, self.time_distribution, x1.device, x1.dtype)
-        policy_loss = self._pair_losses(self.policy, points, x1, x0, t)
+        policy_loss = self._pair_losses(self.policy, feature, x1, x0, t)
         with torch.no_grad():
-            ref_loss = self._pair_losses(self.reference, points, x1, x0, t)
+            ref_loss = self._pair_losses(self.reference, encode_clouds(self.reference, points), x1, x0, t)
         # r = −ℓ, so m = (r_θ^w − r_θ^l) − (r_ref^w − r_ref^l) = (ℓ_θ^l − ℓ_θ^w) − (ℓ_ref^l − ℓ_ref^w)
         margin = (policy_loss[1] - policy_loss[0]) - (ref_loss[1] - ref_loss[0])
         loss_dpo = -F.logsigmoid(self.beta * margin).mean()

@@ -34,7 +34,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from agents.objectives.common import check_rewards, frozen_copy, group_advantages, read_inputs
+from agents.objectives.common import check_rewards, encode_clouds, frozen_copy, group_advantages, read_inputs
 from agents.objectives.flow_chain import (check_chain, check_sigma, gaussian_kl, gaussian_log_prob,
                                           num_stochastic_dims, sample_noisy_chain, step_means)
 from raft_gym.validate import check_choice, check_number, check_positive
@@ -114,7 +114,7 @@ class FlowPPOLoss(LossModule):
         """Collect: TensorDict (batch [B]) with ``anchors`` (B, N, 7) radians (clipped to the joint limits),
         ``chain`` (B, K+1, N, 7) and ``log_prob`` (B,), under the default key names (flow_chain.sample_noisy_chain)."""
         check_no_dropout(self.policy)
-        feature = self.policy.encode(points)
+        feature = encode_clouds(self.policy, points)
         anchors, chain, log_prob = sample_noisy_chain(self.policy, feature, q_start, q_goal, self.sigma,
                                                       self.num_steps, generator, eps=self.eps)
         return TensorDict({"anchors": anchors, "chain": chain, "log_prob": log_prob}, batch_size=[q_start.shape[0]])
@@ -135,7 +135,7 @@ class FlowPPOLoss(LossModule):
         dims = num_stochastic_dims(chain.shape[2], self.sigma)
         scale = dims if self.log_prob_reduction == "mean" else 1
 
-        means = step_means(self.policy, self.policy.encode(points), chain, self.eps)
+        means = step_means(self.policy, encode_clouds(self.policy, points), chain, self.eps)
         log_prob = gaussian_log_prob(chain, means, self.sigma)
         log_ratio = (log_prob - old_log_prob.to(log_prob.dtype)) / scale
         ratio = log_ratio.exp()
@@ -145,7 +145,7 @@ class FlowPPOLoss(LossModule):
         loss_objective = -torch.minimum(ratio * advantage, clipped * advantage).mean()
         if self.reference is not None:
             with torch.no_grad():
-                ref_means = step_means(self.reference, self.reference.encode(points), chain, self.eps)
+                ref_means = step_means(self.reference, encode_clouds(self.reference, points), chain, self.eps)
             kl = gaussian_kl(means, ref_means, self.sigma) / scale
         else:
             kl = torch.zeros_like(log_prob)

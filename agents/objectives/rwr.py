@@ -28,8 +28,8 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from agents.flow import TIME_DISTRIBUTIONS, check_anchors
-from agents.objectives.common import (check_rewards, group_advantages, group_mean, read_inputs, shared_draws,
-                                      surrogate_nll)
+from agents.objectives.common import (check_rewards, encode_clouds, group_advantages, group_mean, read_inputs,
+                                      shared_draws, surrogate_nll)
 from raft_gym.robot import normalize_joints
 from raft_gym.validate import check_choice, check_int, check_number, check_positive
 
@@ -105,7 +105,7 @@ class RWRLoss(LossModule):
         w = _weights(z, group, self.beta, self.weight_clip, self.normalize_weights)
         x1 = normalize_joints(anchors)
         x0, t = shared_draws(self.generator, self.num_mc, batch, n, self.time_distribution, x1.device, x1.dtype)
-        losses = surrogate_nll(self.policy, self.policy.encode(points), x1, x0, t, self.eps)
+        losses = surrogate_nll(self.policy, encode_clouds(self.policy, points), x1, x0, t, self.eps)
         return TensorDict({
             "loss_rwr": (w * losses).mean(),
             "sample_fm": losses.detach().mean(),

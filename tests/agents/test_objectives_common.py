@@ -1,13 +1,14 @@
 """agents.objectives.common: the shared draws' order, the likelihood surrogate against the per-sample flow-matching
 loss and a hand loop, a feature shared by several row blocks = the feature repeated, identical evaluations giving
-identical surrogates (DPO's cancellation), flow_matching_terms = FlowMatchingLoss, and the input checks."""
+identical surrogates (DPO's cancellation), flow_matching_terms = FlowMatchingLoss, each run of identical clouds
+encoded once (same features and gradients), and the input checks."""
 import pytest
 import torch
 from tensordict import TensorDict
 
 from agents.objectives import FlowMatchingLoss
-from agents.objectives.common import (flow_matching_terms, frozen_copy, interior_mask, read_inputs, shared_draws,
-                                      surrogate_nll)
+from agents.objectives.common import (encode_clouds, flow_matching_terms, frozen_copy, interior_mask, read_inputs,
+                                      shared_draws, surrogate_nll)
 from helpers import TinyFlowNet, hand_fm, random_q
 from raft_gym.robot import normalize_joints
 
@@ -72,6 +73,27 @@ def test_flow_matching_terms_are_the_flow_matching_loss():
                                 eps=0.05, time_distribution="uniform", use_kin=True, kin_weight=0.5)
     for key in out.keys():
         torch.testing.assert_close(terms[key], out[key], rtol=0, atol=0)
+
+
+def test_runs_of_identical_clouds_are_encoded_once_with_the_same_features_and_gradients():
+    model = TinyFlowNet(dtype=torch.float64)
+    clouds = torch.randn(3, 8, 4, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    points = clouds[[0, 0, 0, 1, 2, 2, 0]]          # runs 3, 1, 2, 1: the last 0 is a run of its own
+    seen = []
+    encode = model.encode
+    model.encode = lambda p: seen.append(len(p)) or encode(p)
+    grads = []
+    for fn in (lambda: model.encode(points), lambda: encode_clouds(model, points)):
+        model.zero_grad()
+        feature = fn()
+        (feature * torch.arange(1.0, 8.0, dtype=torch.float64)[:, None]).sum().backward()
+        grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
+        if len(grads) == 2:
+            torch.testing.assert_close(feature, encode(points), rtol=0, atol=1e-12)
+    assert seen == [7, 4] and grads[0] and len(grads[0]) == len(grads[1])
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    assert encode_clouds(model, clouds).shape == encode(clouds).shape and seen[-1] == 3   # no run: one call
 
 
 def test_read_inputs_names_the_missing_key():
