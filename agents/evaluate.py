@@ -3,8 +3,9 @@
     raft-gym evaluate --checkpoint runs/pretrain/last.pt --split mini --json runs/eval.json --markdown runs/eval.md
     raft-gym evaluate --split mini --num-problems 8 --references pointcloud_ompl,expert --save runs/eval.h5
 
-**Agents.** ``--checkpoint`` gives one :class:`agents.planner.NeurRAFTPlanner` per regime (``--regimes``, the
-paper's 1 IK × 1, K IK × 1, 1 IK × 5, K IK × 5 samples), named ``neurraft_<regime>``, acting through an env with
+**Agents.** ``--checkpoint`` gives one :class:`agents.planner.NeurRAFTPlanner` per regime (``--regimes``: 1xS or
+KxS, S samples per goal — by default the paper's 1 IK × 1, K IK × 1, 1 IK × 5, K IK × 5 — and e.g. Kx10 for a
+test-time compute table), named ``neurraft_<regime>``, acting through an env with
 the checkpoint's N anchors. The references (``--references``) plan dense paths:
 
 * ``pointcloud_ompl`` — a classical planner that sees only the observation (points, q_start, goal pose):
@@ -55,6 +56,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -255,7 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--split", "--problems", dest="split", default="mini",
                         help="bundled split name or problems file in any format of raft_gym.formats (ours, "
                              "robometrics / cuRobo YAML, mpinets-json, MπNets' test pickles; detected by content)")
-    parser.add_argument("--regimes", default=",".join(REGIMES), help="planner regimes (goals x samples)")
+    parser.add_argument("--regimes", default=",".join(REGIMES),
+                        help="planner regimes, goals x samples: 1xS (the nearest feasible IK goal) or KxS (every "
+                             "goal found), S samples each, e.g. Kx10 (the paper's: 1x1, Kx1, 1x5, Kx5)")
     parser.add_argument("--references", default=",".join(DEFAULT_REFERENCES),
                         help=f"reference planners ({', '.join(REFERENCES)}), or 'none'")
     parser.add_argument("--num-problems", type=int,
@@ -296,14 +300,20 @@ def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | Non
     """name → agent for parsed arguments: the checkpoint's regimes, then the references."""
     parser = parser or build_parser()
     agents: dict[str, object] = {}
-    regimes = _names(args.regimes, REGIMES, "--regimes", parser)
+    regimes = [t.strip() for t in args.regimes.split(",") if t.strip()]
+    bad = [r for r in regimes if not re.fullmatch(r"[1K]x[1-9][0-9]*", r)]
+    if bad or not regimes:
+        parser.error(f"--regimes: {bad or args.regimes!r} not of the form 1xS or KxS (S >= 1 samples a goal), "
+                     "comma-separated")
     if args.checkpoint:
         from agents.planner import NeurRAFTPlanner
 
         for regime in regimes:
             try:
-                agents[f"neurraft_{regime}"] = NeurRAFTPlanner.from_checkpoint(args.checkpoint, device=args.device,
-                                                                               regime=regime)
+                goals, samples = regime.split("x")
+                agents[f"neurraft_{regime}"] = NeurRAFTPlanner.from_checkpoint(
+                    args.checkpoint, device=args.device, regime=f"{goals}x{1 if samples == '1' else 5}",
+                    samples_per_goal=int(samples))
             except (ValueError, OSError) as e:  # an unusable file: agents.checkpoint names it and what is wrong
                 fail(parser, e)
     for ref in _names(args.references, REFERENCES, "--references", parser):

@@ -270,7 +270,8 @@ def test_save_h5_straight_rows(subset, tmp_path):
 def test_cli_errors(subset, capsys):
     for argv, message in ((["--references", "none"], "nothing to evaluate"),
                           (["--references", "rrt"], "unknown"),
-                          (["--regimes", "2x2", "--references", "none"], "unknown"),
+                          (["--regimes", "2x2", "--references", "none"], "not of the form 1xS or KxS"),
+                          (["--regimes", "Kx0", "--references", "none"], "not of the form 1xS or KxS"),
                           (["--split", "no_such_split"], "unknown split"),
                           (["--num-envs", "0"], "must be >= 1")):
         with pytest.raises(SystemExit):
@@ -320,6 +321,13 @@ def test_planner_regimes_with_a_tiny_random_model(subset, tmp_path):
         assert {k: v for k, v in checked.items() if k in r and not k.startswith("time")} == \
             {k: v for k, v in r.items() if not k.startswith("time")}
     assert skipped["agents"]["neurraft_Kx5"]["table"]["groups"]["overall"]["num_candidates"] == 3
+    other = tmp_path / "other.json"   # any S samples a goal: 1x3, Kx2
+    assert main(["--checkpoint", str(ckpt), "--split", str(path), "--num-problems", "3", "--references", "none",
+                 "--verify", "spheres", "--num-envs", "3", "--regimes", "1x3,Kx2", "--json", str(other),
+                 "--quiet"]) == 0
+    agents = json.loads(other.read_text())["agents"]
+    assert [r["num_candidates"] for r in agents["neurraft_1x3"]["records"]] == [3, 3, 3]
+    assert [r["num_candidates"] for r in agents["neurraft_Kx2"]["records"]] == [2 * k for k in counts["neurraft_Kx1"]]
 
 
 def test_a_plan_without_ik_goal_counts_as_one_infeasible_candidate():
