@@ -1,9 +1,11 @@
 """Class fractions and build-cost estimates from a paper-split classification log (``make-split --work-dir``).
 
-    .venv/bin/python scripts/split_class_stats.py data/splits_work [--markdown]
+    .venv/bin/python scripts/split_class_stats.py data/splits_work            # its one classification log
+    .venv/bin/python scripts/split_class_stats.py data/splits_work/split-classes-<tag>.jsonl
 
-Reads every ``split-classes-*.jsonl`` in the work dir (one line per classified problem: key = (family, type,
-seed), class, seconds of CPU) and prints, per scene family and problem type, how many problems fell in each
+Reads the ``split-classes-<tag>.jsonl`` log of the work dir — or the log file given; a work dir holding logs of
+several settings (tags) is refused, since their fractions do not mix — (one line per classified problem: key =
+(family, type, seed), class, seconds of CPU) and prints, per scene family and problem type, how many problems fell in each
 outcome of :data:`raft_gym.data.classify.CLASSES` (logs with the old class names are read as the new ones), the
 hybrid expert's success rate (hybrid_only + both), the mean CPU seconds per classified problem, and for every
 classified definition (:data:`raft_gym.data.splits.ACCEPTED`) the CPU hours a full build (FULL_COUNTS, thirds
@@ -27,21 +29,23 @@ from raft_gym.problems import PROBLEM_TYPES
 OUTCOMES = tuple(c for c in CLASSES if c != "unsampled")
 
 
-def read_log(work_dir: Path) -> list[dict]:
-    """Every classified problem of the work dir's logs, the last line of a key in its log (as the builds read
-    it: a global_only build appends the completed entry of a "hybrid_failed" one)."""
-    files = sorted(work_dir.glob("split-classes-*.jsonl"))
+def read_log(path: Path) -> list[dict]:
+    """Every classified problem of one log (``path``, or the one log of the work dir ``path``), the last line of
+    a key (as the builds read it: a global_only build appends the completed entry of a "hybrid_failed" one)."""
+    files = [path] if path.is_file() else sorted(path.glob("split-classes-*.jsonl"))
     if not files:
-        raise SystemExit(f"{work_dir}: no split-classes-*.jsonl (a make-split --work-dir of a paper split)")
+        raise SystemExit(f"{path}: no split-classes-*.jsonl (a make-split --work-dir of a paper split)")
+    if len(files) > 1:
+        raise SystemExit(f"{path}: {len(files)} classification logs of different settings "
+                         f"({', '.join(f.name for f in files)}): give one of them")
     rows = {}
-    for f in files:
-        for n, line in enumerate(f.read_text().splitlines(), 1):
-            if line.strip():
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError as err:
-                    raise SystemExit(f"{f}:{n}: not a JSON line ({err})") from None
-                rows[f.name, tuple(row["key"])] = row
+    for n, line in enumerate(files[0].read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as err:
+                raise SystemExit(f"{files[0]}:{n}: not a JSON line ({err})") from None
+            rows[tuple(row["key"])] = row
     return list(rows.values())
 
 
@@ -71,9 +75,9 @@ def stats(rows: list[dict]) -> dict:
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("work_dir", type=Path)
+    parser.add_argument("log", type=Path, help="a split work dir holding one classification log, or the log")
     args = parser.parse_args(argv)
-    out = stats(read_log(args.work_dir))
+    out = stats(read_log(args.log))
     print("| family | type | classified | " + " | ".join(OUTCOMES) + " | hybrid success | CPU s / problem |")
     print("|" + "---|" * (5 + len(OUTCOMES)))
     for family in FULL_COUNTS:

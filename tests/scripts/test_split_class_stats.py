@@ -1,5 +1,5 @@
 """scripts/split_class_stats.py on a hand-made classification log: counts, CPU per problem, the CPU-hour estimate
-worked by hand, never-seen classes, a corrupt line and a work dir without a log."""
+worked by hand, never-seen classes, a corrupt line, a work dir without a log and one with logs of two settings."""
 import json
 import math
 from pathlib import Path
@@ -47,3 +47,9 @@ def test_bad_logs(script, tmp_path):
     (tmp_path / "split-classes-x.jsonl").write_text('{"key": ["tabletop", "task_oriented", 1]}\n{"key": \n')
     with pytest.raises(SystemExit, match=r"split-classes-x.jsonl:2: not a JSON line"):
         script.main([str(tmp_path)])
+    (tmp_path / "split-classes-y.jsonl").write_text('{"key": ["tabletop", "task_oriented", 1], "class": "both", '
+                                                    '"seconds": 1.0}\n')
+    with pytest.raises(SystemExit, match=r"2 classification logs of different settings \(split-classes-x.jsonl, "
+                                         r"split-classes-y.jsonl\): give one of them"):
+        script.main([str(tmp_path)])
+    assert script.main([str(tmp_path / "split-classes-y.jsonl")])["groups"][("tabletop", "task_oriented")]["n"] == 1
