@@ -163,7 +163,7 @@ def test_statistics_on_hand_worked_cases():
 def test_the_real_sweep_plans_27_runs_at_equal_budgets(script):
     sweep = script.load_sweep(ROOT / script.SWEEP)
     assert list(sweep.methods) == ["dpo", "rwr", "ppo"] and len(sweep.budgets) * len(sweep.seeds) == 9
-    assert [len(sweep.grid(m)) for m in sweep.methods] == [3, 3, 4]
+    assert [len(sweep.grid(m)) for m in sweep.methods] == [4, 4, 9]
     for budget, samples in zip(sweep.budgets, (8, 32, 128)):
         cfgs = {m: script.arm_config(sweep, m, budget, 0, sweep.grid(m)[0], Path("run"), Path("out"), "base.pt")
                 for m in sweep.methods}

@@ -21,21 +21,23 @@ validation:                   # demo rows for the tuning step's validation probl
 tune:                         # at the middle budget, seed 0; the pick: best validation Kx5 success, ties -> 1x1
   budget: 8192
   seed: 0
-  # grid: the full product of each method's lists, 2-3 values of the one or two settings that set the method's
+  # grid: the full product of each method's lists, 3-4 values of the one or two settings that set the method's
   # step strength; the rest is the arm file's, and the lr stays the cpu_small recipe's 5e-5 for every arm so
-  # that the method, not the optimiser, differs (10 tune runs)
+  # that the method, not the optimiser, differs (17 tune runs). First 10 runs (beta 20-500, 0.3-3, sigma 0.05-0.1 x
+  # clip 0.01-0.03): every pick lay at its grid's edge (DPO beta 500, RWR beta 3, PPO sigma 0.05 / clip 0.01), so
+  # each grid was extended one step past it.
   grid:
     dpo:
       # beta is DPO's one strength knob (how far the winner / loser likelihood gap may move from the reference's
-      # before the loss saturates); the paper's 100 and a factor 5 either side
-      dpo.beta: [20.0, 100.0, 500.0]
+      # before the loss saturates); the paper's 100 and factors of 5 around it
+      dpo.beta: [20.0, 100.0, 500.0, 2500.0]
     rwr:
       # beta is RWR's one strength knob, the temperature of exp(beta z) on group z-scores: 0.3 gives weights
       # within about 0.5-2x for |z| <= 2 (close to flow matching on its own samples), 3 lets the clip (100) pick
-      # nearly only each group's best (close to best-of-group)
-      rwr.beta: [0.3, 1.0, 3.0]
+      # nearly only each group's best (close to best-of-group), 10 only it
+      rwr.beta: [0.3, 1.0, 3.0, 10.0]
     ppo:
       # sigma is the exploration noise of the chain AND the scale of its log-ratio (training samples are noisy,
       # evaluation deterministic), clip_epsilon the per-update trust region of the per-dimension ratio
-      ppo.sigma: [0.05, 0.1]
-      ppo.clip_epsilon: [0.01, 0.03]
+      ppo.sigma: [0.02, 0.05, 0.1]
+      ppo.clip_epsilon: [0.003, 0.01, 0.03]
