@@ -162,19 +162,19 @@ def _act(agent, obs: dict, env: PlanningVectorEnv) -> tuple[np.ndarray, list | N
 
 
 def _plan_fields(plan, problem: PlanningProblem, violation: bool, verify: str, verifier, device,
-                 num_waypoints: int, candidates: bool = True) -> dict:
-    """Candidate counts, plan_found, chosen index and timings of one plan (module doc); without ``candidates``
-    a planner plan's candidates are not scored (no candidate fields)."""
+                 num_waypoints: int, check_candidates: bool = True) -> dict:
+    """Candidate counts, plan_found, chosen index and timings of one plan (module doc); without
+    ``check_candidates`` a planner plan's candidates are not scored (no candidate fields)."""
     out = {}
     timings = getattr(plan, "timings", None) or {}
     out.update({f"time_{k}": float(v) for k, v in timings.items() if k != "total"})
     if "total" in timings:
         out["time"] = float(timings["total"])
-    check, candidates = candidates, getattr(plan, "candidates", None)
+    candidates = getattr(plan, "candidates", None)
     if candidates is not None and getattr(plan, "ik_found", True) is False:
         # no IK goal: the planner's candidates loop back to q_start; the problem counts as one infeasible candidate
         out.update(plan_found=False, num_candidates=1, num_feasible_candidates=0)
-    elif candidates is not None and check:
+    elif candidates is not None and check_candidates:
         feasible = score_candidates(_numpy(candidates), problem, verify, verifier, num_waypoints, device)
         out.update(num_candidates=len(feasible), num_feasible_candidates=int(feasible.sum()))
         chosen = getattr(plan, "chosen", None)

@@ -119,8 +119,8 @@ class CompactShard:
 
     ``columns`` (module docstring), ``meta``, ``len()`` = rows; ``problem(i)`` the row's problem,
     ``paths(expert)`` → (rows that have one, (n, T, 7) float32), ``scene_columns()`` the padded Primitives
-    fields of all rows, ``identity()`` the columns that decide a row (timings left out). Rebuilt scenes and
-    paths are computed on first use and kept."""
+    fields of all rows, ``identity()`` the columns that decide a row (timings left out), ``rebuilt_rows`` the rows
+    whose scene rebuilds from its seed. Rebuilt scenes and paths are computed on first use and kept."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = os.fspath(path)
@@ -143,6 +143,7 @@ class CompactShard:
         self._offsets = {"primitives": np.concatenate([[0], np.cumsum(np.where(stored, c["num_obstacles"] + volumes, 0))]),
                          "volumes": np.concatenate([[0], np.cumsum(np.where(stored, 0, volumes))]),
                          "vertices": np.concatenate([[0], np.cumsum(c["global_vertex_counts"].astype(np.int64))])}
+        self.rebuilt_rows = np.flatnonzero(~stored)  # rows whose scene is rebuilt from its seed
         self._tables: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self._sparse: np.ndarray | None = None
         self._paths: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -272,7 +273,7 @@ class CompactShard:
         """What the rows rebuild, as flat arrays for :meth:`restore` (:mod:`raft_gym.data.shard_cache`): ``rows``
         with a rebuilt scene, their table sizes ``counts``, ``kinds`` / ``values``, ``q_start`` / ``q_goal``;
         ``sparse_paths`` (S, T, 7) float64."""
-        rows = np.flatnonzero(self.columns["rejected_scenes"] >= 0)
+        rows = self.rebuilt_rows
         tables = [self._row(int(i)) for i in rows]
         return {"rows": rows, "counts": np.array([len(t[0]) for t in tables], np.int64),
                 "kinds": np.concatenate([np.zeros(0, np.uint8), *(t[0] for t in tables)]),
@@ -288,7 +289,7 @@ class CompactShard:
         shapes = {"counts": (len(rows),), "kinds": (int(counts.sum()),), "values": (int(counts.sum()), 10),
                   "q_start": (len(rows), 7), "q_goal": (len(rows), 7),
                   "sparse_paths": (int(self.columns["global_sparse"].sum()), SEQUENCE_LENGTH, 7)}
-        if not np.array_equal(rows, np.flatnonzero(self.columns["rejected_scenes"] >= 0)) or \
+        if not np.array_equal(rows, self.rebuilt_rows) or \
                 any(np.shape(arrays[k]) != shape for k, shape in shapes.items()):
             raise ValueError(f"{self.path}: the rebuilt arrays are not this shard's")
         tables = {int(i): (arrays["kinds"][e - n:e], arrays["values"][e - n:e], arrays["q_start"][k], arrays["q_goal"][k])

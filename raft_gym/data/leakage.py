@@ -107,7 +107,7 @@ def check_disjoint(shards, splits: Sequence[str] | None = None, root: str | os.P
     rebuild = rebuild_scenes or not seeded
     for path in _shard_paths(shards):
         shard = CompactShard(path)
-        rebuilt += int((shard.columns["rejected_scenes"] >= 0).sum()) if rebuild else 0
+        rebuilt += len(shard.rebuilt_rows) if rebuild else 0
         for i in range(len(shard)):
             for kind, key in row_keys(shard, i, rebuild_scene=rebuild).items():
                 if key in seen[kind]:

@@ -42,8 +42,7 @@ def cache_dir() -> Path | None:
 def open_shard(path: str | os.PathLike) -> CompactShard:
     """``CompactShard(path)`` with its rebuilt rows from the cache (rebuilt and cached on a miss)."""
     shard, root = CompactShard(path), cache_dir()
-    c = shard.columns
-    if root is None or not ((c["rejected_scenes"] >= 0).any() or c["global_sparse"].any()):
+    if root is None or not (len(shard.rebuilt_rows) or shard.columns["global_sparse"].any()):
         return shard
     file = root / CACHE_LAYOUT / f"{sha256_file(path)}.npz"
     try:
