@@ -68,6 +68,7 @@ import torch
 from agents.baselines import PrivilegedAgent
 from agents.cli_files import fail
 from agents.eval_report import save_h5, to_json, to_markdown
+from agents.planner import REGIME_PATTERN
 from agents.references import DENSE_WAYPOINTS, DenseExpertAgent, DenseHybridAgent, PointCloudOMPLAgent
 from raft_gym import engine
 from raft_gym.envs import PlanningVectorEnv, check_problem
@@ -301,7 +302,7 @@ def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | Non
     parser = parser or build_parser()
     agents: dict[str, object] = {}
     regimes = [t.strip() for t in args.regimes.split(",") if t.strip()]
-    bad = [r for r in regimes if not re.fullmatch(r"[1K]x[1-9][0-9]*", r)]
+    bad = [r for r in regimes if not re.fullmatch(REGIME_PATTERN, r)]
     if bad or not regimes:
         parser.error(f"--regimes: {bad or args.regimes!r} not of the form 1xS or KxS (S >= 1 samples a goal), "
                      "comma-separated")
@@ -310,10 +311,8 @@ def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | Non
 
         for regime in regimes:
             try:
-                goals, samples = regime.split("x")
-                agents[f"neurraft_{regime}"] = NeurRAFTPlanner.from_checkpoint(
-                    args.checkpoint, device=args.device, regime=f"{goals}x{1 if samples == '1' else 5}",
-                    samples_per_goal=int(samples))
+                agents[f"neurraft_{regime}"] = NeurRAFTPlanner.from_checkpoint(args.checkpoint, device=args.device,
+                                                                               regime=regime)
             except (ValueError, OSError) as e:  # an unusable file: agents.checkpoint names it and what is wrong
                 fail(parser, e)
     for ref in _names(args.references, REFERENCES, "--references", parser):

@@ -14,10 +14,10 @@ Per problem of a batched env observation (paper §"Anchor-Level Flow Matching", 
 2. **Encoder**: the observation's points are subsampled per label to the model's ``num_robot_points`` /
    ``num_obstacle_points`` (uniform without replacement, with replacement when fewer were observed; target
    points, label 2, are dropped: the model has no slot for them), and encoded ONCE per problem.
-3. **Flow**: the feature is expanded to the problem's G·S candidates (S = ``samples_per_goal`` for "…x5", 1 for
-   "…x1"), and ONE :func:`agents.flow.sample_anchors` call draws every candidate of every problem in the batch
-   (``num_steps`` Euler steps, endpoints re-pinned after each: candidates start exactly at q_start and end exactly
-   at their IK goal). Interior anchors are clipped into the real joint limits (the action space).
+3. **Flow**: the feature is expanded to the problem's G·S candidates (S of the regime "…xS"), and ONE
+   :func:`agents.flow.sample_anchors` call draws every candidate of every problem in the batch (``num_steps``
+   Euler steps, endpoints re-pinned after each: candidates start exactly at q_start and end exactly at their IK
+   goal). Interior anchors are clipped into the real joint limits (the action space).
 4. **Spline**: :func:`raft_gym.geometry.spline.interpolate` to ``num_waypoints`` (the env's reconstruction).
 5. **Filter** (no privileged geometry: :class:`raft_gym.geometry.reconstruct.PointCloudGeometry` of the observed
    obstacle points only): a candidate is *feasible* when its dense trajectory stays within the published joint
@@ -41,6 +41,7 @@ problem: its latency); ``cpu_timings`` the same in process CPU time (steadier on
 """
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass, fields
 from functools import lru_cache
@@ -59,10 +60,11 @@ from raft_gym.robot.spheres import SphereModel, self_collision
 from raft_gym.scene.pointcloud import LABEL_OBSTACLE, LABEL_ROBOT
 from raft_gym.validate import check_int, check_number, check_positive
 
-__all__ = ["REGIMES", "STAGES", "PlannerConfig", "PlanResult", "NeurRAFTPlanner", "select_candidate",
+__all__ = ["REGIMES", "REGIME_PATTERN", "STAGES", "PlannerConfig", "PlanResult", "NeurRAFTPlanner", "select_candidate",
            "ee_path_length"]
 
-REGIMES = ("1x1", "1x5", "Kx1", "Kx5")
+REGIMES = ("1x1", "1x5", "Kx1", "Kx5")    # the paper's; any "GxS" of REGIME_PATTERN is a regime
+REGIME_PATTERN = r"[1K]x[1-9][0-9]*"
 STAGES = ("ik", "encoder", "flow", "spline", "filter")
 
 
@@ -70,8 +72,9 @@ STAGES = ("ik", "encoder", "flow", "spline", "filter")
 class PlannerConfig:
     """Planner options (validated; ValueError names the field).
 
-    ``regime``: goals × samples, "1x1" | "1x5" | "Kx1" | "Kx5" (1 = the feasible IK goal nearest q_start, K = all
-    found, up to ``num_ik``; "x5" = ``samples_per_goal`` samples per goal, the paper's 5). ``num_steps`` Euler
+    ``regime``: goals × samples "GxS", G = 1 (the feasible IK goal nearest q_start) or K (all found, up to
+    ``num_ik``), S ≥ 1 flow samples per goal: the paper's "1x1" | "1x5" | "Kx1" | "Kx5" (:data:`REGIMES`), or more
+    samples for a test-time-compute sweep ("Kx10"). ``num_steps`` Euler
     steps; ``eps`` the velocity clip of :func:`agents.flow.velocity`. ``num_waypoints`` dense waypoints checked
     (the env's default reconstruction). IK: ``ik_min_distance`` (rad) between returned solutions,
     ``ik_q7_samples``, ``ik_oversample`` (solutions solved per goal kept, before the self-collision test),
@@ -90,7 +93,6 @@ class PlannerConfig:
 
     regime: str = "Kx5"
     num_ik: int = 8
-    samples_per_goal: int = 5
     num_steps: int = 2
     eps: float = 0.05
     num_waypoints: int = 50
@@ -106,11 +108,12 @@ class PlannerConfig:
     filter_chunk: int = 2
 
     def __post_init__(self):
-        if self.regime not in REGIMES:
-            raise ValueError(f"regime must be one of {REGIMES}, got {self.regime!r}")
+        if not isinstance(self.regime, str) or not re.fullmatch(REGIME_PATTERN, self.regime):
+            raise ValueError(f"regime must be 1xS or KxS with S >= 1 samples a goal (e.g. {', '.join(REGIMES)}), "
+                             f"got {self.regime!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        for name, low in (("num_ik", 1), ("samples_per_goal", 1), ("num_steps", 1), ("num_waypoints", 2),
+        for name, low in (("num_ik", 1), ("num_steps", 1), ("num_waypoints", 2),
                           ("ik_q7_samples", 1), ("ik_oversample", 1), ("densify", 1), ("filter_chunk", 1)):
             object.__setattr__(self, name, check_int(name, getattr(self, name), low))
         for name in ("ik_min_distance", "margin"):
@@ -128,8 +131,8 @@ class PlannerConfig:
 
     @property
     def samples(self) -> int:
-        """Samples per goal in this regime."""
-        return 1 if self.regime.endswith("x1") else self.samples_per_goal
+        """Samples per goal in this regime (its S)."""
+        return int(self.regime.split("x")[1])
 
     @classmethod
     def from_dict(cls, d: dict) -> "PlannerConfig":

@@ -222,7 +222,7 @@ def build_preferences(cfg: PrefsConfig, progress: bool = False) -> dict:
         return manifest
     planner = None
     if cfg.source == "planner":
-        planner = NeurRAFTPlanner(model, PlannerConfig(regime="Kx5", num_ik=cfg.num_ik, samples_per_goal=cfg.samples,
+        planner = NeurRAFTPlanner(model, PlannerConfig(regime=f"Kx{cfg.samples}", num_ik=cfg.num_ik,
                                                        num_steps=cfg.num_steps, num_waypoints=cfg.num_waypoints),
                                   device=device)
     problems, scorer = DatasetProblems(dataset), RewardScorer(cfg.verify, cfg.num_waypoints, device, cfg.reward)

@@ -61,8 +61,8 @@ def pose_errors(q: np.ndarray, pose7: np.ndarray) -> tuple[np.ndarray, np.ndarra
 def test_candidates_per_regime_and_exact_endpoints(obs):
     model = random_model()
     counts = {}
-    for regime in ("1x1", "1x5", "Kx1", "Kx5"):
-        planner = NeurRAFTPlanner(model, PlannerConfig(regime=regime, samples_per_goal=3), seed=0)
+    for regime in ("1x1", "1x3", "Kx1", "Kx3"):
+        planner = NeurRAFTPlanner(model, PlannerConfig(regime=regime), seed=0)
         r = planner.plan(one(obs))[0]
         counts[regime] = (len(r.candidates), len(r.goals))
         q_start = obs["q_start"][0].astype(np.float64)
@@ -77,7 +77,7 @@ def test_candidates_per_regime_and_exact_endpoints(obs):
         assert ((r.candidates >= lo) & (r.candidates <= hi)).all()
     G = counts["Kx1"][1]
     assert G >= 2
-    assert counts == {"1x1": (1, 1), "1x5": (3, 1), "Kx1": (G, G), "Kx5": (3 * G, G)}
+    assert counts == {"1x1": (1, 1), "1x3": (3, 1), "Kx1": (G, G), "Kx3": (3 * G, G)}
 
 
 def test_single_goal_regimes_take_the_ik_goal_nearest_q_start(obs):
@@ -207,7 +207,7 @@ def test_ee_path_length_matches_fk():
 
 
 def test_bad_config_and_obs(obs):
-    for bad in ({"regime": "2x2"}, {"num_ik": 0}, {"samples_per_goal": 1.5}, {"margin": -0.1}, {"eps": 0.0},
+    for bad in ({"regime": "2x2"}, {"regime": "Kx0"}, {"regime": "Kx05"}, {"num_ik": 0}, {"margin": -0.1}, {"eps": 0.0},
                 {"backend": "grid"}, {"early_exit": 1}, {"max_clearance": float("nan")}, {"densify": 0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             PlannerConfig(**bad)
@@ -243,7 +243,7 @@ def test_unreachable_goal_falls_back_to_no_motion(obs):
     o = one(obs)
     far = o["goal_pose"].copy()
     far[0, :3] = [2.0, 0.0, 0.5]                                             # beyond the Panda's reach
-    r = NeurRAFTPlanner(random_model(), PlannerConfig(regime="Kx5", samples_per_goal=2), seed=0).plan(
+    r = NeurRAFTPlanner(random_model(), PlannerConfig(regime="Kx2"), seed=0).plan(
         {**o, "goal_pose": far})[0]
     q_start = o["q_start"][0].astype(np.float64)
     assert not r.ik_found and not r.ik_scene_free

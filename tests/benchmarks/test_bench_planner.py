@@ -36,8 +36,8 @@ def test_smallest_run_rows_json_and_table(bench, tmp_path, capsys):
     rows = result["rows"]
     check_rows(rows, "cpu_small")
     cfg = bench.PlannerConfig(regime="Kx5")  # at most K IK goals × 5 flow samples, 5 per goal found
-    assert cfg.samples_per_goal <= rows[0]["candidates"] <= cfg.num_ik * cfg.samples_per_goal
-    assert rows[0]["candidates"] % cfg.samples_per_goal == 0
+    assert cfg.samples == 5 and cfg.samples <= rows[0]["candidates"] <= cfg.num_ik * cfg.samples
+    assert rows[0]["candidates"] % cfg.samples == 0
     assert rows[0]["candidates"] == rows[1]["candidates"] and rows[0]["checked"] == rows[1]["checked"]
     assert result["regime"] == "Kx5" and result["threads"] == 1 and result["device"] == "cpu"
     saved = json.loads(out.read_text())
