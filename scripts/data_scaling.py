@@ -1,12 +1,15 @@
-"""Issue 17 item 1: the data-scaling study — flow pretraining on nested subsets of one demo set (its first N
-demos) at several training budgets (samples seen), every point evaluated on validation problems of its own seeds.
+"""Issue 17 items 1, 2 and 6: the data-scaling study — flow pretraining on nested subsets of one demo set (its
+first N demos) at several training budgets (samples seen), every point evaluated on validation problems of its own
+seeds — and, with ``variants``, the same grid for other recipes (a larger model, fewer anchors, no L_KIN), each
+compared with the base recipe on the same problems.
 
     python scripts/data_scaling.py all      # validation, train, eval, stats, plot (CPU hours); or one step by name
 
 The plan is ``--plan`` (configs/pretrain/scaling/scaling.yaml): ``recipe`` (the pretrain config every point
 extends), ``data`` (compact demo set directories), ``sizes`` (demos; ``all`` = the whole set), ``samples``
 (samples seen = steps × the recipe's batch size), ``seed``, ``validation`` {``data``: a demo set generated with
-its own seed, ``num_problems``}. Steps and outputs under ``--out``:
+its own seed, ``num_problems``}, optionally ``variants`` {name: recipe}: every variant trains every (size, samples)
+point too (point ``<name>-n<N>_s<samples>``; a base point is ``n<N>_s<samples>``). Steps and outputs under ``--out``:
 
 1. validation: ``validation_problems.json``, the first ``num_problems`` rows of ``validation.data`` as problems
    (the training distribution, never a bundled split), refused if one shares a problem seed, scene or start /
@@ -18,9 +21,11 @@ its own seed, ``num_problems``}. Steps and outputs under ``--out``:
    at 1x1 and Kx5 (:mod:`agents.studies`).
 4. stats: ``stats.json`` / ``stats.md``: per point success with a 95 % bootstrap interval over the problems, CPU
    hours (CPU s per step of the recorded invocations × the point's steps), and paired comparisons on the same
-   problems (bootstrap Δ, exact McNemar) of each point against the same size at the next smaller budget and
-   against the next smaller size at the same budget.
-5. plot: ``--figure``: success vs samples seen per data size, and vs data size per budget, at 1x1 and Kx5.
+   problems (bootstrap Δ, exact McNemar) of each base point against the same size at the next smaller budget and
+   against the next smaller size at the same budget, and of each variant point against the base point of its
+   size and budget.
+5. plot: ``--figure``: success vs samples seen per data size (variants dashed), and vs data size per budget, at
+   1x1 and Kx5.
 
 Resumable: a finished step's output is kept and the step skipped. Every error is one line. One driver per
 ``--out`` at a time.
@@ -29,8 +34,10 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import yaml
@@ -42,6 +49,7 @@ from raft_gym.files import write_atomic, write_json_atomic
 PLAN = "configs/pretrain/scaling/scaling.yaml"
 STEPS = ("validation", "train", "eval", "stats", "plot")
 PLAN_KEYS = {"recipe", "data", "sizes", "samples", "seed", "validation"}
+OPTIONAL_KEYS = {"variants"}
 
 
 def fail(message: str):
@@ -49,9 +57,28 @@ def fail(message: str):
 
 
 # ---------------------------------------------------------------------------------------------- the plan
+class Point(NamedTuple):
+    """One training run of the study: a recipe (None: the base ``recipe``, else a variant's name), a data size
+    (int or "all") and a budget in samples seen."""
+
+    variant: str | None
+    size: int | str
+    samples: int
+
+    @property
+    def tag(self) -> str:
+        """Its directory name: ``n4000_s640000``, ``nall_s160000``; ``kin_off-n4000_s640000`` for a variant."""
+        base = f"n{self.size}_s{self.samples}"
+        return base if self.variant is None else f"{self.variant}-{base}"
+
+    def base(self) -> "Point":
+        return self._replace(variant=None)
+
+
 @dataclass
 class Plan:
-    """The plan file, checked: recipe path, data dirs, sizes (ints or "all"), samples seen, seed, validation."""
+    """The plan file, checked: recipe path, data dirs, sizes (ints or "all"), samples seen, seed, validation,
+    variants (name → recipe path)."""
 
     recipe: Path
     data: list
@@ -59,14 +86,22 @@ class Plan:
     samples: list
     seed: int
     validation: dict
-    batch_size: int = 0
+    variants: dict = field(default_factory=dict)
+    batch_sizes: dict = field(default_factory=dict)   # variant (None: base) → its recipe's batch size
 
-    def steps(self, samples: int) -> int:
-        return samples // self.batch_size
+    @property
+    def batch_size(self) -> int:
+        return self.batch_sizes[None]
 
-    def points(self) -> list[tuple[int | str, int]]:
-        """(size, samples) of every point, sizes outer, both in the plan's order."""
-        return [(n, s) for n in self.sizes for s in self.samples]
+    def steps(self, samples: int, variant: str | None = None) -> int:
+        return samples // self.batch_sizes[variant]
+
+    def recipe_of(self, variant: str | None) -> Path:
+        return self.recipe if variant is None else self.variants[variant]
+
+    def points(self) -> list[Point]:
+        """Every point: the base recipe's then each variant's, sizes outer, all in the plan's order."""
+        return [Point(v, n, s) for v in (None, *self.variants) for n in self.sizes for s in self.samples]
 
 
 def load_plan(path: Path) -> Plan:
@@ -82,10 +117,16 @@ def load_plan(path: Path) -> Plan:
         raw = yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as e:
         raise StudyError(f"--plan {path}: cannot read it ({e})") from None
-    need(isinstance(raw, dict) and set(raw) == PLAN_KEYS, f"needs exactly the keys {sorted(PLAN_KEYS)}")
+    need(isinstance(raw, dict) and PLAN_KEYS <= set(raw) <= PLAN_KEYS | OPTIONAL_KEYS,
+         f"needs exactly the keys {sorted(PLAN_KEYS)} (optionally {sorted(OPTIONAL_KEYS)})")
     p = Plan(**raw)
+    need(isinstance(p.variants, dict) and all(isinstance(k, str) and re.fullmatch(r"[a-z][a-z0-9_]*", k)
+                                              and isinstance(v, str) for k, v in p.variants.items()),
+         "'variants' must map names (lower case, digits, _) to recipe paths")
     p.recipe = (path.parent / str(p.recipe)).resolve()
-    need(p.recipe.is_file(), f"recipe {p.recipe} does not exist")
+    p.variants = {k: (path.parent / v).resolve() for k, v in p.variants.items()}
+    for recipe in (p.recipe, *p.variants.values()):
+        need(recipe.is_file(), f"recipe {recipe} does not exist")
     need(isinstance(p.data, list) and p.data and all(isinstance(d, str) for d in p.data),
          "'data' must be a non-empty list of demo set directories")
     listed = isinstance(p.sizes, list) and bool(p.sizes)
@@ -99,31 +140,27 @@ def load_plan(path: Path) -> Plan:
     need(isinstance(v, dict) and set(v) == {"data", "num_problems"} and isinstance(v["data"], str)
          and isinstance(v["num_problems"], int) and v["num_problems"] >= 1,
          "'validation' needs exactly data (a demo set directory) and num_problems (an int >= 1)")
-    try:
-        p.batch_size = load_config(p.recipe).batch_size
-    except ValueError as e:
-        raise StudyError(f"recipe {p.recipe}: {e}") from None
-    short = [s for s in p.samples if s < p.batch_size]
-    need(not short, f"samples {short} are below one batch ({p.batch_size})")
+    for variant in (None, *p.variants):
+        try:
+            p.batch_sizes[variant] = load_config(p.recipe_of(variant)).batch_size
+        except ValueError as e:
+            raise StudyError(f"recipe {p.recipe_of(variant)}: {e}") from None
+        short = [s for s in p.samples if s < p.batch_sizes[variant]]
+        need(not short, f"samples {short} are below one batch ({p.batch_sizes[variant]}) of {p.recipe_of(variant)}")
     return p
 
 
-def tag(size, samples: int) -> str:
-    """A point's directory name: ``n4000_s640000``, ``nall_s160000``."""
-    return f"n{size}_s{samples}"
-
-
-def point_config(plan: Plan, size, samples: int, out: Path):
+def point_config(plan: Plan, point: Point, out: Path):
     """The checked PretrainConfig of one point."""
     from agents.train.pretrain import load_config
 
-    overrides = [f"data={json.dumps(plan.data)}", f"data_limit={'null' if size == 'all' else size}",
-                 f"max_steps={plan.steps(samples)}", "epochs=null", f"seed={plan.seed}",
-                 f"run_dir={out / 'runs' / tag(size, samples)}"]
+    overrides = [f"data={json.dumps(plan.data)}", f"data_limit={'null' if point.size == 'all' else point.size}",
+                 f"max_steps={plan.steps(point.samples, point.variant)}", "epochs=null", f"seed={plan.seed}",
+                 f"run_dir={out / 'runs' / point.tag}"]
     try:
-        return load_config(plan.recipe, overrides)
+        return load_config(plan.recipe_of(point.variant), overrides)
     except ValueError as e:
-        raise StudyError(f"{tag(size, samples)}: {e}") from None
+        raise StudyError(f"{point.tag}: {e}") from None
 
 
 # ---------------------------------------------------------------------------------------------- steps
@@ -175,19 +212,19 @@ def train(cfg) -> None:
 
 
 def step_train(args, plan: Plan) -> None:
-    for size, samples in plan.points():
-        train(point_config(plan, size, samples, args.out))
+    for point in plan.points():
+        train(point_config(plan, point, args.out))
 
 
 def step_eval(args, plan: Plan) -> None:
     problems = str(args.out / "validation_problems.json")
     if not Path(problems).exists():
         raise StudyError(f"{problems} does not exist: run the validation step first")
-    for size, samples in plan.points():
-        run = args.out / "runs" / tag(size, samples)
+    for point in plan.points():
+        run = args.out / "runs" / point.tag
         if not (run / "timing.json").exists():
             raise StudyError(f"{run} has not finished training: run the train step first")
-        evaluate(run / "last.pt", args.out / "eval" / f"{tag(size, samples)}.json", problems)
+        evaluate(run / "last.pt", args.out / "eval" / f"{point.tag}.json", problems)
 
 
 def cpu_hours(runs: list[dict], steps: int) -> float:
@@ -196,28 +233,34 @@ def cpu_hours(runs: list[dict], steps: int) -> float:
     return sum(r["cpu_s"] for r in runs) / max(done, 1) * steps / 3600
 
 
+def baselines(plan: Plan, point: Point) -> dict[str, Point]:
+    """The points a point is compared with: a base point with the same size at the next smaller budget and the
+    next smaller size at the same budget, a variant point with the base point of its size and budget."""
+    if point.variant is not None:
+        return {"vs_base": point.base()}
+    i, j = plan.sizes.index(point.size), plan.samples.index(point.samples)
+    return {**({"vs_fewer_samples": point._replace(samples=plan.samples[j - 1])} if j else {}),
+            **({"vs_fewer_demos": point._replace(size=plan.sizes[i - 1])} if i else {})}
+
+
 def step_stats(args, plan: Plan) -> dict:
     points, success = {}, {}
-    for size, samples in plan.points():
-        key = tag(size, samples)
+    for point in plan.points():
+        key, steps = point.tag, plan.steps(point.samples, point.variant)
         result = outcomes(args.out / "eval" / f"{key}.json")
         runs = json.loads((args.out / "runs" / key / "timing.json").read_text())
         demos = runs[-1]["num_demos"]
         success[key] = {r: result[r]["success"][None] for r in REGIMES}
-        points[key] = {"size": size, "demos": demos, "samples": samples, "steps": plan.steps(samples),
-                       "epochs": plan.steps(samples) * plan.batch_size / demos,
-                       "cpu_h": cpu_hours(runs, plan.steps(samples)),
+        points[key] = {"variant": point.variant, "size": point.size, "demos": demos, "samples": point.samples,
+                       "steps": steps, "epochs": steps * plan.batch_sizes[point.variant] / demos, "cpu_h": cpu_hours(runs, steps),
                        **{r: {"success": bootstrap_rate(success[key][r])} for r in REGIMES}}
-    for i, size in enumerate(plan.sizes):
-        for j, samples in enumerate(plan.samples):
-            entry = points[tag(size, samples)]
-            for name, other in (("vs_fewer_samples", (size, plan.samples[j - 1]) if j else None),
-                                ("vs_fewer_demos", (plan.sizes[i - 1], samples) if i else None)):
-                if other:
-                    for r in REGIMES:
-                        entry[r][name] = compare_runs(success[tag(size, samples)][r], success[tag(*other)][r])
+    for point in plan.points():
+        for name, other in baselines(plan, point).items():
+            for r in REGIMES:
+                points[point.tag][r][name] = compare_runs(success[point.tag][r], success[other.tag][r])
     problems = len(next(iter(success.values()))["1x1"][0])
-    stats = {"problems": problems, "batch_size": plan.batch_size, "points": points}
+    stats = {"problems": problems, "batch_size": plan.batch_size,
+             "variants": {k: str(v) for k, v in plan.variants.items()}, "points": points}
     write_json_atomic(args.out / "stats.json", stats)
     markdown = stats_markdown(stats)
     write_atomic(args.out / "stats.md", markdown)
@@ -233,16 +276,25 @@ def stats_markdown(stats: dict) -> str:
              "| demos | samples seen | epochs | CPU h | " + " | ".join(
                  f"{r} success % | {r} Δ vs fewer samples | {r} Δ vs fewer demos" for r in REGIMES) + " |",
              "|---|---|---|---|" + "---|---|---|" * len(REGIMES)]
-    for e in stats["points"].values():
-        cells = []
-        for r in REGIMES:
-            cells.append(rate_cell(e[r]["success"]))
-            for name in ("vs_fewer_samples", "vs_fewer_demos"):
-                c = e[r].get(name)
-                cells.append("–" if c is None else f"{delta_cell(c)}; {mcnemar_cell(c)}")
-        lines.append(f"| {e['demos']} | {e['samples']:,} | {e['epochs']:.1f} | {e['cpu_h']:.2f} | " + " | ".join(cells)
-                     + " |")
+    lines += [_row(e, ("vs_fewer_samples", "vs_fewer_demos")) for e in stats["points"].values() if e["variant"] is None]
+    if stats["variants"]:
+        lines += ["", "Variants (recipes: " + ", ".join(f"{k} = {v}" for k, v in stats["variants"].items())
+                  + "); Δ vs the base recipe at the same demos and samples, same problems:", "",
+                  "| variant | demos | samples seen | epochs | CPU h | "
+                  + " | ".join(f"{r} success % | {r} Δ vs base" for r in REGIMES) + " |",
+                  "|---|---|---|---|---|" + "---|---|" * len(REGIMES)]
+        lines += [f"| {e['variant']} " + _row(e, ("vs_base",)) for e in stats["points"].values() if e["variant"]]
     return "\n".join(lines) + "\n"
+
+
+def _row(e: dict, comparisons: tuple) -> str:
+    cells = []
+    for r in REGIMES:
+        cells.append(rate_cell(e[r]["success"]))
+        for name in comparisons:
+            c = e[r].get(name)
+            cells.append("–" if c is None else f"{delta_cell(c)}; {mcnemar_cell(c)}")
+    return f"| {e['demos']} | {e['samples']:,} | {e['epochs']:.1f} | {e['cpu_h']:.2f} | " + " | ".join(cells) + " |"
 
 
 def step_plot(args, plan: Plan) -> Path:
@@ -257,11 +309,13 @@ def step_plot(args, plan: Plan) -> Path:
     points = json.loads(path.read_text())["points"]
     fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
     for row, regime in enumerate(REGIMES):
-        for size in plan.sizes:
-            e = [points[tag(size, s)] for s in plan.samples]
-            _curve(axes[row, 0], [x["samples"] for x in e], e, regime, f"{e[0]['demos']} demos")
+        for variant in (None, *plan.variants):
+            for size in plan.sizes:
+                e = [points[Point(variant, size, s).tag] for s in plan.samples]
+                _curve(axes[row, 0], [x["samples"] for x in e], e, regime,
+                       f"{variant + ', ' if variant else ''}{e[0]['demos']} demos", "o--" if variant else "o-")
         for samples in plan.samples:
-            e = [points[tag(n, samples)] for n in plan.sizes]
+            e = [points[Point(None, n, samples).tag] for n in plan.sizes]
             _curve(axes[row, 1], [x["demos"] for x in e], e, regime, f"{samples:,} samples")
         axes[row, 0].set(xlabel="samples seen (log)", title=f"{regime}: success vs training budget, per data size")
         axes[row, 1].set(xlabel="demos (log)", title=f"{regime}: success vs data size, per training budget")
@@ -272,9 +326,9 @@ def step_plot(args, plan: Plan) -> Path:
     return args.figure
 
 
-def _curve(ax, x, entries, regime: str, label: str) -> None:
+def _curve(ax, x, entries, regime: str, label: str, fmt: str = "o-") -> None:
     s = np.array([e[regime]["success"] for e in entries]) * 100
-    ax.errorbar(x, s[:, 0], yerr=[s[:, 0] - s[:, 1], s[:, 2] - s[:, 0]], fmt="o-", capsize=3, label=label)
+    ax.errorbar(x, s[:, 0], yerr=[s[:, 0] - s[:, 1], s[:, 2] - s[:, 0]], fmt=fmt, capsize=3, label=label)
     ax.set(xscale="log", ylabel="validation success % (95 % CI)", ylim=(0, 100))
     ax.legend(fontsize=8)
 
@@ -298,8 +352,8 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         plan = load_plan(args.plan)
         if "train" in steps:   # every point's config checked before hours of work
-            for size, samples in plan.points():
-                point_config(plan, size, samples, args.out)
+            for point in plan.points():
+                point_config(plan, point, args.out)
         args.out.mkdir(parents=True, exist_ok=True)
         return {step: handlers[step](args, plan) for step in steps}
     except StudyError as e:

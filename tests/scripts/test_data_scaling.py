@@ -1,12 +1,13 @@
 """scripts/data_scaling.py end to end at a tiny scale (a tiny model on 6 synthetic compact demos, sizes 3 and all,
-budgets of 4 and 8 samples, 2 validation problems of another demo set): every step's outputs, nested subsets,
-statistics that are those of the per-problem records, a resumed study that does no work, a leaking validation set
-refused, one-line errors; the shipped plan."""
+budgets of 4 and 8 samples, 2 validation problems of another demo set, and a variant recipe without L_KIN at
+another batch size): every step's outputs, nested subsets, statistics that are those of the per-problem records,
+a resumed study that does no work, a leaking validation set refused, one-line errors; the shipped plan."""
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from agents.eval_stats import bootstrap_rate, compare_runs
 from raft_gym.data.compact_write import DemoRow, write_compact_shard
@@ -35,8 +36,10 @@ def write_plan(d: Path, **changes) -> Path:
     recipe = {"extends": str(ROOT / "configs/pretrain/cpu_small.yaml"), "model": TINY, "batch_size": 2,
               "warmup_steps": 1, "log_every": 1, "checkpoint_every": 2}
     (d / "recipe.yaml").write_text(json.dumps(recipe))
+    (d / "kin_off.yaml").write_text(json.dumps({"extends": "recipe.yaml", "use_kin": False, "batch_size": 1}))
     plan = {"recipe": "recipe.yaml", "data": [str(d / "train")], "sizes": [3, "all"], "samples": [4, 8], "seed": 1,
-            "validation": {"data": str(d / "val"), "num_problems": 2}, **changes}
+            "validation": {"data": str(d / "val"), "num_problems": 2}, "variants": {"kin_off": "kin_off.yaml"},
+            **changes}
     (d / "plan.yaml").write_text(json.dumps(plan))
     return d / "plan.yaml"
 
@@ -67,13 +70,21 @@ def test_every_step_writes_its_outputs(world, study):
     assert read_problem_file(out / "validation_problems.json") == val[:2]
     for size, demos in ((3, 3), ("all", 6)):
         for samples, steps in ((4, 2), (8, 4)):
-            run = out / "runs" / f"n{size}_s{samples}"
-            timing = json.loads((run / "timing.json").read_text())
-            assert [(t["from_step"], t["to_step"], t["num_demos"]) for t in timing] == [(0, steps, demos)]
-            assert timing[0]["cpu_s"] > 0 and (run / "last.pt").exists()
-            assert (out / "eval" / f"n{size}_s{samples}.json").exists()
+            for tag, batch in ((f"n{size}_s{samples}", 2), (f"kin_off-n{size}_s{samples}", 1)):
+                run = out / "runs" / tag
+                timing = json.loads((run / "timing.json").read_text())
+                assert [(t["from_step"], t["to_step"], t["num_demos"]) for t in timing] == [(0, steps * 2 // batch,
+                                                                                             demos)]
+                assert timing[0]["cpu_s"] > 0 and (run / "last.pt").exists()
+                assert (out / "eval" / f"{tag}.json").exists()
+    assert yaml_config(out / "runs" / "kin_off-n3_s4")["use_kin"] is False
+    assert yaml_config(out / "runs" / "n3_s4")["use_kin"] is True
     assert (out / "stats.md").exists() and (out / "scaling.png").stat().st_size > 10_000
     assert study["stats"]["points"]["n3_s4"]["demos"] == 3 and study["stats"]["points"]["nall_s4"]["demos"] == 6
+
+
+def yaml_config(run: Path) -> dict:
+    return yaml.safe_load((run / "config.yaml").read_text())
 
 
 def success(path: Path, regime: str) -> np.ndarray:
@@ -93,6 +104,11 @@ def test_stats_are_those_of_the_per_problem_records(world, study):
         assert entry["vs_fewer_samples"] == json.loads(json.dumps(compare_runs(
             big, success(out / "eval" / "nall_s4.json", regime))))
         assert "vs_fewer_samples" not in points["n3_s4"][regime] and "vs_fewer_demos" not in points["n3_s4"][regime]
+        variant = success(out / "eval" / "kin_off-nall_s8.json", regime)
+        assert points["kin_off-nall_s8"][regime] == json.loads(json.dumps({
+            "success": list(bootstrap_rate(variant)), "vs_base": compare_runs(variant, big)}))
+    assert points["kin_off-n3_s8"]["variant"] == "kin_off" and points["n3_s8"]["variant"] is None
+    assert "| kin_off | 6 | 8 |" in (out / "stats.md").read_text()
     assert points["nall_s8"]["epochs"] == pytest.approx(8 / 6)
 
 
@@ -119,7 +135,9 @@ def test_a_leaking_validation_set_and_bad_plans_are_one_line(script, world, stud
     assert "validation problems vs training data" in one_line_error(script, ["validation", *leaky])
     assert not (tmp_path / "o" / "validation_problems.json").exists()
     for changes, words in (({"sizes": [4, 3]}, "'sizes' must be increasing"), ({"samples": [1]}, "below one batch"),
-                           ({"seed": -1}, "'seed'"), ({"extra": 1}, "needs exactly the keys")):
+                           ({"seed": -1}, "'seed'"), ({"extra": 1}, "needs exactly the keys"),
+                           ({"variants": {"Big": "recipe.yaml"}}, "'variants' must map"),
+                           ({"variants": {"big": "none.yaml"}}, "none.yaml does not exist")):
         plan = ["--plan", str(write_plan(d, **changes)), "--out", str(tmp_path / "o")]
         assert words in one_line_error(script, ["train", *plan]), changes
     write_plan(d)
@@ -132,3 +150,15 @@ def test_the_shipped_plan(script):
     plan = script.load_plan(ROOT / script.PLAN)
     assert plan.batch_size == 64 and plan.sizes == [1000, 4000, 16000, 64000, "all"]
     assert [plan.steps(s) for s in plan.samples] == [2500, 10000, 40000] and plan.validation["num_problems"] >= 300
+
+
+@pytest.mark.parametrize("plan", ["configs/pretrain/scaling/models.yaml", "configs/pretrain/ablations/cpu_small/plan.yaml"])
+def test_the_shipped_variant_plans(script, plan):
+    from agents.train.pretrain import load_config
+
+    plan = script.load_plan(ROOT / plan)
+    assert plan.variants and all(plan.batch_sizes[v] == 64 for v in (None, *plan.variants))
+    configs = {v: {k: x for k, x in load_config(plan.recipe_of(v)).to_dict().items() if k != "run_dir"}
+               for v in (None, *plan.variants)}
+    assert all(configs[v] != configs[None] for v in plan.variants)   # each variant changes the recipe
+    assert [p.tag for p in plan.points()][:1] == [f"n{plan.sizes[0]}_s{plan.samples[0]}"]

@@ -1,0 +1,5 @@
+# Ablation "number of anchors" on the CPU recipe (configs/pretrain/ablations/cpu_small/plan.yaml): N = 16 instead of 8.
+extends: ../../cpu_small.yaml
+run_dir: runs/pretrain/ablations/cpu_small/anchors_16
+model:
+  num_anchors: 16
