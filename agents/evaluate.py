@@ -20,10 +20,10 @@ Dense paths act through an env with ``num_anchors = num_waypoints = 50``: the sp
 waypoints bit-exactly, so the env scores exactly the planner's path (:mod:`agents.references`). A failed
 reference plan is the no-motion plan (scored as a failure) with ``plan_found`` False.
 
-**Loop** (:func:`evaluate`). Per agent: one :class:`~raft_gym.envs.PlanningVectorEnv` over the split (its
-``verify`` mode, 50 waypoints), reset with ``seed`` at the first batch, then the selected problems in order
-(:func:`select_problems`: every ``stride``-th, the first ``num_problems`` of those), ``num_envs`` at a time (``problem_index`` reset option; the last batch is padded by wrapping
-around and the padding dropped); ``agent.plan(obs)`` when the agent has it (else ``predict_action``) →
+**Loop** (:func:`evaluate`). The split is read once. Per agent: one :class:`~raft_gym.envs.PlanningVectorEnv`
+(its ``verify`` mode, 50 waypoints), reset with ``seed`` at the first batch, then the selected problems in order
+(:func:`select_problems`: every ``stride``-th, the first ``num_problems`` of those), ``num_envs`` at a time (the
+``problems`` reset option; the last batch is padded by wrapping around and the padding dropped); ``agent.plan(obs)`` when the agent has it (else ``predict_action``) →
 ``env.step``. Every agent sees the same observations (same seed, same batches). Privileged agents
 (:class:`agents.baselines.PrivilegedAgent`) get the env's true problems.
 
@@ -215,13 +215,13 @@ def evaluate(agents: Mapping[str, object], split: str | os.PathLike = "mini", nu
     try:
         for name, agent in agents.items():
             count = _num_anchors(agent, num_anchors)
-            env = PlanningVectorEnv(width, device, split=path, verify=verify, num_anchors=count,
-                                    num_waypoints=num_waypoints)
+            env = PlanningVectorEnv(width, device, verify=verify, num_anchors=count, num_waypoints=num_waypoints)
             agent.reset(seed)
             try:
                 for start in tqdm(range(0, n, width), desc=name, leave=False, file=sys.stderr, disable=not progress):
                     indices = [selected[(start + k) % n] for k in range(width)]
-                    obs, _ = env.reset(seed=seed if start == 0 else None, options={"problem_index": indices})
+                    obs, _ = env.reset(seed=seed if start == 0 else None,   # the problems read once, not per env
+                                       options={"problems": [problems[i] for i in indices]})
                     actions, plans, elapsed = _act(agent, obs, env)
                     if actions.shape != (width, count, 7):
                         raise ValueError(f"agent {name!r} returned actions of shape {actions.shape}, expected "
