@@ -17,8 +17,8 @@ point too (point ``<name>-n<N>_s<samples>``; a base point is ``n<N>_s<samples>``
 2. train: ``runs/n<N>_s<samples>/``: ``raft-gym pretrain`` of the recipe with ``data``, ``data_limit`` N,
    ``max_steps`` = samples / batch size (the recipe's schedule over those steps), ``seed``; a killed run resumes
    from its ``last.pt``. ``timing.json`` lists each finished invocation's wall / CPU s and the steps it ran.
-3. eval: ``eval/n<N>_s<samples>.json``: ``raft-gym evaluate`` of the last checkpoint on the validation problems
-   at 1x1 and Kx5 (:mod:`agents.studies`).
+3. eval: ``eval/n<N>_s<samples>.json`` and its few-KB ``.outcomes.json``: ``raft-gym evaluate`` of the last
+   checkpoint on the validation problems at 1x1 and Kx5 (:mod:`agents.studies`).
 4. stats: ``stats.json`` / ``stats.md``: per point success with a 95 % bootstrap interval over the problems, CPU
    hours (CPU s per step of the recorded invocations × the point's steps), and paired comparisons on the same
    problems (bootstrap Δ, exact McNemar) of each base point against the same size at the next smaller budget and
@@ -27,8 +27,10 @@ point too (point ``<name>-n<N>_s<samples>``; a base point is ``n<N>_s<samples>``
 5. plot: ``--figure``: success vs samples seen per data size (variants dashed), and vs data size per budget, at
    1x1 and Kx5.
 
-Resumable: a finished step's output is kept and the step skipped. Every error is one line. One driver per
-``--out`` at a time.
+Resumable: a finished step's output is kept and the step skipped. A point's ``runs/<tag>/timing.json`` and
+``eval/<tag>.outcomes.json`` (plus ``validation_problems.json``) are all the later steps read: committed, they
+let a study on a fresh machine skip that point's training and evaluation. Every error is one line. One driver
+per ``--out`` at a time.
 """
 from __future__ import annotations
 

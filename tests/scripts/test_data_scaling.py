@@ -120,6 +120,21 @@ def test_a_finished_study_does_no_work_again(script, world, study):
     assert stamps == {p: p.stat().st_mtime_ns for p in stamps}
 
 
+def test_a_study_archived_as_timing_and_outcomes_files_is_reused(script, world, study, tmp_path):
+    """What a study commits (each point's timing.json and eval/<tag>.outcomes.json, a few KB) is all a fresh --out
+    needs: no training, no evaluation, the same statistics."""
+    d, out = world[0], world[0] / "out"
+    fresh = tmp_path / "fresh"
+    kept = [*out.glob("runs/*/timing.json"), *out.glob("eval/*.outcomes.json"), out / "validation_problems.json"]
+    assert len(kept) == 2 * 8 + 1 and all(p.stat().st_size < 20_000 for p in kept if "eval" in p.parts)
+    for p in kept:
+        (fresh / p.relative_to(out)).parent.mkdir(parents=True, exist_ok=True)
+        (fresh / p.relative_to(out)).write_bytes(p.read_bytes())
+    again = script.main(["all", "--plan", str(d / "plan.yaml"), "--out", str(fresh), "--figure", str(fresh / "f.png")])
+    assert json.loads(json.dumps(again["stats"])) == json.loads(json.dumps(study["stats"]))
+    assert not list(fresh.glob("runs/*/last.pt")) and not list(fresh.glob("eval/*[0-9].json"))
+
+
 def one_line_error(script, argv) -> str:
     with pytest.raises(SystemExit) as e:
         script.main(argv)
