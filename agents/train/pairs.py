@@ -24,8 +24,9 @@ For each context c of a strided subset of the training demonstrations (``problem
 
 Storage: ``prefs.dir`` holds ``chunk_XXXXX.h5`` files, one per ``chunk`` consecutive contexts, each written
 atomically (:func:`raft_gym.files.atomic_path`) with the settings it was built with, and at the end ``prefs.json``
-(the manifest: settings, dataset identity, base-checkpoint SHA-256, totals incl. reward evaluations and the
-three regimes of the paper: some / none / all candidates collision-free). A killed pass resumes at the first
+(the manifest: settings; dataset identity, i.e. the files holding the contexts by name, rows and SHA-256 and the
+contexts' own hash, so files appended later leave the pairs usable; base-checkpoint SHA-256; totals incl. reward
+evaluations and the three regimes of the paper: some / none / all candidates collision-free). A killed pass resumes at the first
 missing chunk; every chunk's randomness is a function of (seed, chunk index), so the result does not depend on
 interruptions. Per pair a chunk stores the dataset ``index`` of its context, ``winner`` / ``loser`` (N, 7)
 float64 radians exactly as scored, and their rewards. Point clouds are not stored: the pair's context is the
@@ -36,6 +37,7 @@ contexts with a generator seeded ``derive_seed(seed, chunk, 1)``, reproducible i
 from __future__ import annotations
 
 import datetime
+import hashlib
 import json
 import os
 from dataclasses import asdict, dataclass
@@ -190,9 +192,16 @@ def _process_chunk(cfg, c, idx, dataset, problems, model, planner, scorer) -> tu
     return arrays, {"reward_evals": int(counts.sum())}
 
 
-def _dataset_info(dataset: DemoDataset) -> dict:
-    return {"num_items": len(dataset), "files": [str(p) for p in dataset.paths], "file_rows": dataset.file_rows,
-            "expert": dataset.expert, "num_anchors": dataset.num_anchors}
+def _dataset_info(dataset: DemoDataset, contexts: np.ndarray) -> dict:
+    """What pairs on ``contexts`` (dataset rows) depend on: the files holding rows 0 … max(contexts) (name, rows,
+    sha256), the contexts themselves (count, sha256 of the int64 rows), expert and N. Files after them may be
+    added (a demo set growing shard by shard) without changing it."""
+    k = int(np.searchsorted(np.cumsum(dataset.file_rows), int(contexts.max()), side="right")) + 1
+    rows = np.ascontiguousarray(contexts, dtype="<i8")
+    return {"files": [p.name for p in dataset.paths[:k]], "file_rows": dataset.file_rows[:k],
+            "sha256": [sha256_file(p) for p in dataset.paths[:k]], "num_contexts": len(rows),
+            "contexts_sha256": hashlib.sha256(rows.tobytes()).hexdigest(), "expert": dataset.expert,
+            "num_anchors": dataset.num_anchors}
 
 
 def build_preferences(cfg: PrefsConfig, progress: bool = False) -> dict:
@@ -210,7 +219,8 @@ def build_preferences(cfg: PrefsConfig, progress: bool = False) -> dict:
     contexts = context_indices(len(dataset), cfg.stride, cfg.offset, cfg.limit)
     if not len(contexts):
         raise ValueError(f"no contexts: offset {cfg.offset} with {len(dataset)} demos")
-    settings = {**cfg.settings(), "checkpoint_sha256": sha256_file(cfg.checkpoint), "dataset": _dataset_info(dataset)}
+    settings = {**cfg.settings(), "checkpoint_sha256": sha256_file(cfg.checkpoint),
+                "dataset": _dataset_info(dataset, contexts)}
     settings_json = json.dumps(settings, sort_keys=True)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -301,12 +311,17 @@ class PreferencePairs:
     def reward_evals(self) -> int:
         return int(self.totals["reward_evals"])
 
-    def check_compatible(self, dataset: DemoDataset, checkpoint_sha256: str) -> None:
-        """ValueError unless the pairs were built on ``dataset`` from the checkpoint with this hash."""
-        info = self.settings["dataset"]
-        if info["num_items"] != len(dataset) or info["file_rows"] != dataset.file_rows:
-            raise ValueError(f"{self.directory}: pairs were built on a dataset of {info['num_items']} demos "
-                             f"{info['file_rows']}, this one has {len(dataset)} {dataset.file_rows}")
+    def check_compatible(self, dataset: DemoDataset, contexts: np.ndarray, checkpoint_sha256: str) -> None:
+        """ValueError unless the pairs were built on these ``contexts`` of ``dataset`` (its files holding them
+        unchanged, by sha256: :func:`_dataset_info`) from the checkpoint with this hash."""
+        built = self.settings["dataset"]
+        now = _dataset_info(dataset, contexts) if len(contexts) else {}
+        for key, what in (("files", "files"), ("file_rows", "rows per file"), ("sha256", "file contents (sha256)"),
+                          ("contexts_sha256", "context rows"), ("expert", "expert"), ("num_anchors", "anchors N")):
+            if built.get(key) != now.get(key):
+                raise ValueError(f"{self.directory}: the pairs were built on other {what} than this dataset's "
+                                 f"{len(contexts)} contexts ({built.get(key)!r:.80} vs {now.get(key)!r:.80}): build "
+                                 f"them again for this data (another prefs.dir)")
         if self.settings["checkpoint_sha256"] != checkpoint_sha256:
             raise ValueError(f"{self.directory}: pairs were sampled from another checkpoint (SHA-256 "
                              f"{self.settings['checkpoint_sha256'][:12]}…), not the fine-tuning base "

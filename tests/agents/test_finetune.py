@@ -138,6 +138,34 @@ def test_sigkill_then_resume(world, tmp_path):
     assert steps == [1, 2, 3, 4, 5, 6]
 
 
+def test_pairs_follow_their_files_not_the_dataset_size(world, tmp_path):
+    """A shard appended after the contexts' files keeps the pairs usable; a changed file or other contexts do not."""
+    import shutil
+
+    d = world["dir"]
+    grown = tmp_path / "grown"
+    shutil.copytree(d / "demos", grown)
+    shutil.copy(d / "demos" / "shard_00000.h5", grown / "shard_00001.h5")       # 4 more rows after the contexts
+    limited = {"stride": 1, "offset": 0, "limit": 4}                          # the 4 contexts of the pairs
+    prefs = {"dir": str(tmp_path / "prefs"), "source": "demo_goal", "samples": 3, "margin": 0.0, "chunk": 3}
+    build_preferences(PrefsConfig.from_finetune(config(world, "dpo", "x", prefs=prefs, problems=limited)))
+    summary = finetune(config(world, "dpo", str(tmp_path / "run"), data=[str(grown)], prefs=prefs, problems=limited))
+    assert summary["grad_steps"] == S
+    with pytest.raises(ValueError, match="other files than this dataset's 8 contexts"):   # no limit: all 8 rows
+        finetune(config(world, "dpo", str(tmp_path / "run2"), data=[str(grown)], prefs=prefs))
+    with pytest.raises(ValueError, match="other context rows"):
+        finetune(config(world, "dpo", str(tmp_path / "run4"), data=[str(grown)], prefs=prefs,
+                        problems={**limited, "offset": 1, "limit": 3}))
+    changed = tmp_path / "changed"
+    changed.mkdir()
+    problems = load_problems(resolve_split("mini"))[4:8]
+    write_shard(changed / "shard_00000.h5", [DemoRecord.from_problem(p, np.linspace(p.q_start, p.q_goal, 50),
+                                                                      expert="synthetic", planning_time=0.0)
+                                             for p in problems])
+    with pytest.raises(ValueError, match=r"other file contents \(sha256\)"):
+        finetune(config(world, "dpo", str(tmp_path / "run3"), data=[str(changed)], prefs=prefs, problems=limited))
+
+
 def test_config_validation_and_refusals(world, tmp_path):
     with pytest.raises(ValueError, match="unknown config keys"):
         FinetuneConfig.from_dict({"method": "dpo", "gamma": 1})

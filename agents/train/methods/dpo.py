@@ -54,7 +54,7 @@ class DPO(FineTuning):
 
         super().__init__(cfg, device)
         self.pairs = PreferencePairs(cfg.prefs["dir"])
-        self.pairs.check_compatible(self.dataset, self.base_sha256)
+        self.pairs.check_compatible(self.dataset, self.subset, self.base_sha256)
         if cfg.budget is not None and self.pairs.reward_evals != cfg.budget["reward_evals"]:
             fail("budget.reward_evals", f"the pairs in {cfg.prefs['dir']} cost {self.pairs.reward_evals} reward "
                                         f"evaluations, not the budget's {cfg.budget['reward_evals']} (with "
