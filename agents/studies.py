@@ -96,7 +96,8 @@ def write_outcomes(out: Path) -> Path:
         regimes[name.removeprefix("neurraft_")] = {k: [int(r[k]) for r in recs] for k in FIELDS}
     settings = {k: doc["settings"][k] for k in ("checkpoint", "split", "stride", "num_problems")}
     path = outcomes_path(out)
-    write_json_atomic(path, {"format": OUTCOMES_FORMAT, "version": 1, "settings": settings, "regimes": regimes})
+    write_json_atomic(path, {"format": OUTCOMES_FORMAT, "version": 1, "settings": settings, "regimes": regimes},
+                      indent=None)   # one line: ~18 KB for 600 problems × 2 regimes
     return path
 
 def outcomes(path: Path, expected: tuple | None = None, regimes=REGIMES) -> dict:
