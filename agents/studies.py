@@ -5,7 +5,8 @@ of a TensorBoard run directory.
 Beside each evaluation JSON ``<name>.json`` (≈ 1.3 MB for 600 problems × 2 regimes) :func:`evaluate` writes its
 outcomes file ``<name>.outcomes.json`` (:func:`outcomes_path`; the few KB the studies read: settings and, per
 regime, problem index, success and violations). A study's outcomes and timing files are small enough to commit,
-and a point whose outcomes file exists is not evaluated again, so a study on a new machine reuses them.
+and a point whose outcomes file exists is not evaluated again, so a study on a new machine reuses them (to
+evaluate a point again, delete both files).
 
 A driver's step is skipped when its output exists, so each helper that writes is "unless it exists"; every
 failure is a :class:`StudyError` with a one-line message, which a driver prints as its one-line error.
@@ -29,8 +30,8 @@ __all__ = ["REGIMES", "VIOLATIONS", "StudyError", "OneLineParser", "timed", "eva
 REGIMES = ("1x1", "Kx5")
 #: the per-problem violation flags the studies report beside success
 VIOLATIONS = ("joint_limit_violation", "self_collision")
-OUTCOMES_FORMAT = "raft-gym-study-outcomes"
-FIELDS = ("problem_index", "success", *VIOLATIONS)
+_OUTCOMES_FORMAT = "raft-gym-study-outcomes"
+_FIELDS = ("problem_index", "success", *VIOLATIONS)
 
 
 class StudyError(ValueError):
@@ -93,12 +94,13 @@ def write_outcomes(out: Path) -> Path:
     regimes = {}
     for name, agent in doc["agents"].items():
         recs = sorted(agent["records"], key=lambda r: r["problem_index"])
-        regimes[name.removeprefix("neurraft_")] = {k: [int(r[k]) for r in recs] for k in FIELDS}
+        regimes[name.removeprefix("neurraft_")] = {k: [int(r[k]) for r in recs] for k in _FIELDS}
     settings = {k: doc["settings"][k] for k in ("checkpoint", "split", "stride", "num_problems")}
     path = outcomes_path(out)
-    write_json_atomic(path, {"format": OUTCOMES_FORMAT, "version": 1, "settings": settings, "regimes": regimes},
+    write_json_atomic(path, {"format": _OUTCOMES_FORMAT, "version": 1, "settings": settings, "regimes": regimes},
                       indent=None)   # one line: ~18 KB for 600 problems × 2 regimes
     return path
+
 
 def outcomes(path: Path, expected: tuple | None = None, regimes=REGIMES) -> dict:
     """regime → {problem_index, success, joint_limit_violation, self_collision} arrays (by problem index) of an
@@ -110,8 +112,8 @@ def outcomes(path: Path, expected: tuple | None = None, regimes=REGIMES) -> dict
             raise StudyError(f"{path} does not exist: run the eval step first")
         write_outcomes(path)
     doc = json.loads(compact.read_text())
-    if doc.get("format") != OUTCOMES_FORMAT or doc.get("version") != 1:
-        raise StudyError(f"{compact}: not a {OUTCOMES_FORMAT} v1 file")
+    if doc.get("format") != _OUTCOMES_FORMAT or doc.get("version") != 1:
+        raise StudyError(f"{compact}: not a {_OUTCOMES_FORMAT} v1 file")
     s = doc["settings"]
     if expected is not None and (s["split"], s["stride"], s["num_problems"]) != tuple(expected):
         raise StudyError(f"{path} evaluates split {s['split']} stride {s['stride']} num_problems {s['num_problems']}, "
