@@ -101,6 +101,15 @@ def _cmd_merge(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_upgrade_shards(args: argparse.Namespace) -> int:
+    from raft_gym.data.demo_set import upgrade_demo_set
+
+    for directory in args.dirs:
+        check_input_directory("dir", directory)
+        print(f"{directory}: {upgrade_demo_set(directory)} shard(s) upgraded to the current format")
+    return 0
+
+
 def _planner_range(text: str) -> float | None:
     """--planner-range: a number of rad (checked by GenerateConfig) or 'ompl' (None: OMPL's default)."""
     if text == "ompl":
@@ -226,6 +235,14 @@ def build_parser() -> argparse.ArgumentParser:
     merge.add_argument("dir", help="a raft-gym generate --out directory")
     merge.add_argument("--out", required=True, help="the .h5 file to write")
     merge.set_defaults(func=_reporting_file_errors(_cmd_merge))
+
+    upgrade = sub.add_parser("upgrade-shards", help="rewrite a generate directory's format 2 shards as format 3",
+                             description="Rewrite the finished format 2 shards of raft-gym generate directories as "
+                                         "format 3 (the same rows; tolerant fingerprints in place of exact hashes, "
+                                         "which another CPU's BLAS breaks), updating their manifests. Run it where "
+                                         "the shards rebuild bit for bit (e.g. with the writer's OPENBLAS_CORETYPE).")
+    upgrade.add_argument("dirs", nargs="+", help="raft-gym generate --out directories")
+    upgrade.set_defaults(func=_reporting_file_errors(_cmd_upgrade_shards))
 
     from raft_gym.data.split_build import HYBRID_BATCH
     from raft_gym.data.splits import DEFINITIONS

@@ -8,8 +8,14 @@ The member table (columns, N rows in slot order) is in ``docs/DATA.md`` § A sha
 ``meta.json``: ``format`` = FORMAT_NAME, ``version``, ``labels``, ``sequence_length``, ``num_rows``, the writer's
 ``summary``. The writer (:mod:`raft_gym.data.compact_write`) stores a row's scene as its seed (and neutral
 draw) and its global path as its vertices only when they rebuild bit for bit. Rebuilt rows are checked against
-their hashes (one ValueError line: e.g. another numpy build) and kept; ``rebuilt()`` / ``restore()`` hand them
-to and take them from a cache (:mod:`raft_gym.data.shard_cache`), hash-checked again; format 1 shards are read.
+their fingerprints (:func:`fingerprint`; one ValueError line: e.g. another raft_gym build) and kept; ``rebuilt()``
+/ ``restore()`` hand them to and take them from a cache (:mod:`raft_gym.data.shard_cache`), checked again.
+
+Format 3 checks a rebuilt row by a tolerant fingerprint, format 2 by a 32-bit hash of its exact bytes — which
+differ between machines: OpenBLAS picks its kernels by CPU (e.g. SkylakeX on Intel AVX-512, Haswell on AMD EPYC)
+and their dot products round differently, up to 1e-16 in a scene's quaternions and 3e-13 rad in a retimed path.
+Format 2 shards are read where they rebuild exactly; ``upgrade_shard`` (``raft-gym upgrade-shards``) turns them
+into format 3 on a machine where they do. Format 1 shards (every row stored) are read too.
 """
 from __future__ import annotations
 
@@ -29,10 +35,12 @@ from raft_gym.scene.scenes import SCENE_TYPES, generate_scene
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "META", "SEQUENCE_LENGTH", "TIMING_COLUMNS", "digest", "scene_seed",
            "neutral_draws", "rebuild_global_path", "primitive_table", "volume_candidates", "is_compact_shard",
-           "CompactShard"]
+           "fingerprint", "CompactShard"]
 
 FORMAT_NAME = "raft_gym.compact_demos"
-FORMAT_VERSION = 2  # 1: every row's primitives and dense paths stored (still read)
+FORMAT_VERSION = 3  # 2: exact hashes of the rebuilt rows (read, upgradable); 1: every row stored (read)
+READ_VERSIONS = (1, 2, FORMAT_VERSION)
+FINGERPRINT_TOLERANCE = 1e-9  # × (1 + Σ|x|): far above BLAS rounding (≤ 1e-12 relative), far below any real change
 META = "meta.json"
 SEQUENCE_LENGTH = 50
 TIMING_COLUMNS = ("planning_time",)
@@ -42,25 +50,44 @@ ROW_COLUMNS = {"slot": ((), np.uint32), "attempt": ((), np.uint16), "problem_see
                "scene_type": ((), np.uint8), "problem_type": ((), np.uint8), "q_start": ((7,), np.float64),
                "q_goal": ((7,), np.float64), "goal_pose": ((3, 4), np.float64), "num_obstacles": ((), np.uint16),
                "num_negative_volumes": ((), np.uint8), "rejected_scenes": ((), np.int16), "neutral_draw": ((), np.int8),
-               "scene_hash": ((), np.uint32), "has_global_path": ((), np.bool_), "global_sparse": ((), np.bool_),
+               "scene_check": ((), np.float64), "has_global_path": ((), np.bool_), "global_sparse": ((), np.bool_),
                "has_hybrid_path": ((), np.bool_), "planning_time": ((), np.float32)}
 OTHER_COLUMNS = {"volume_codes": ((), np.uint8), "primitive_kind": ((), np.uint8), "primitives": ((10,), np.float64),
                  "global_vertex_counts": ((), np.uint16), "global_vertices": ((7,), np.float64),
-                 "global_deviation": ((), np.float64), "global_hash": ((), np.uint32),
+                 "global_deviation": ((), np.float64), "global_check": ((), np.float64),
                  "global_paths": ((SEQUENCE_LENGTH, 7), np.float32), "hybrid_paths": ((SEQUENCE_LENGTH, 7), np.float32)}
-VERSION_2_MEMBERS = ("rejected_scenes", "neutral_draw", "scene_hash", "global_sparse", "volume_codes",
-                     "global_vertex_counts", "global_vertices", "global_deviation", "global_hash")
+REBUILD_MEMBERS = ("rejected_scenes", "neutral_draw", "scene_check", "global_sparse", "volume_codes",
+                   "global_vertex_counts", "global_vertices", "global_deviation", "global_check")  # not in format 1
+VERSION_2_HASHES = {"scene_check": "scene_hash", "global_check": "global_hash"}  # format 2's member of each check
 NEUTRAL_COLUMN = {"neutral_start": "q_start", "neutral_goal": "q_goal"}  # where a problem type's neutral q is
 EXPERT_PATHS = {"global": ("has_global_path", "global_paths"), "hybrid": ("has_hybrid_path", "hybrid_paths")}
 
 
 def digest(*arrays: np.ndarray) -> int:
-    """A 32-bit hash (blake2b) of the arrays' little-endian bytes."""
+    """A 32-bit hash (blake2b) of the arrays' little-endian bytes: format 2's check of a rebuilt row."""
     h = hashlib.blake2b(digest_size=4)
     for a in arrays:
         a = np.asarray(a)
         h.update(np.ascontiguousarray(a, a.dtype.newbyteorder("<")).tobytes())
     return int.from_bytes(h.digest(), "little")
+
+
+def _values(arrays) -> np.ndarray:
+    return np.nan_to_num(np.concatenate([np.asarray(a, np.float64).ravel() for a in arrays]), nan=0.0)
+
+
+def fingerprint(*arrays: np.ndarray) -> float:
+    """Σ_j w_j x_j, w_j = 1 + (j mod 61) / 61, over the arrays' values x in order (NaN read as 0): format 3's
+    check of a rebuilt row, which :func:`matches_fingerprint` compares with a tolerance."""
+    x = _values(arrays)
+    return float(((1.0 + (np.arange(x.size) % 61) / 61.0) * x).sum())
+
+
+def matches_fingerprint(check: float, *arrays: np.ndarray) -> bool:
+    """Whether the arrays' fingerprint is ``check`` within FINGERPRINT_TOLERANCE × (1 + Σ|x|): a rebuild that
+    differs in the last bits (another CPU's BLAS) passes, one value changed by more than ~1e-7 does not."""
+    tolerance = FINGERPRINT_TOLERANCE * (1.0 + np.abs(_values(arrays)).sum())
+    return bool(abs(fingerprint(*arrays) - check) <= tolerance)
 
 
 def scene_seed(scene_type: str, seed: int, rejected_scenes: int) -> int:
@@ -108,10 +135,17 @@ def is_compact_shard(path: str | os.PathLike) -> bool:
 
 
 def _version_1_defaults(n: int) -> dict[str, np.ndarray]:
-    """The version 2 members of a version 1 shard of ``n`` rows: stored primitives, dense paths."""
-    out = {k: np.zeros((0, *OTHER_COLUMNS[k][0]), OTHER_COLUMNS[k][1]) for k in VERSION_2_MEMBERS if k in OTHER_COLUMNS}
+    """The members a format 1 shard of ``n`` rows lacks: stored primitives, dense paths."""
+    out = {k: np.zeros((0, *OTHER_COLUMNS[k][0]), OTHER_COLUMNS[k][1]) for k in REBUILD_MEMBERS if k in OTHER_COLUMNS}
     return {**out, "rejected_scenes": np.full(n, -1, np.int16), "neutral_draw": np.full(n, -1, np.int8),
-            "scene_hash": np.zeros(n, np.uint32), "global_sparse": np.zeros(n, bool)}
+            "scene_check": np.zeros(n), "global_sparse": np.zeros(n, bool)}
+
+
+def _member(version, key: str) -> str | None:
+    """The file member holding column ``key`` in a shard of ``version`` (None: not stored)."""
+    if version == 1 and key in REBUILD_MEMBERS:
+        return None
+    return VERSION_2_HASHES.get(key, key) if version == 2 else key
 
 
 class CompactShard:
@@ -128,14 +162,18 @@ class CompactShard:
             with zipfile.ZipFile(self.path) as zf:
                 self.meta = json.loads(zf.read(META).decode("utf-8"))
                 version = self.meta.get("version") if isinstance(self.meta, dict) else None
-                names = [k for k in (*ROW_COLUMNS, *OTHER_COLUMNS) if version != 1 or k not in VERSION_2_MEMBERS]
-                self.columns = {k: np.lib.format.read_array(zf.open(f"{k}.npy"), allow_pickle=False) for k in names}
+                members = {k: _member(version, k) for k in (*ROW_COLUMNS, *OTHER_COLUMNS)}
+                self.columns = {k: np.lib.format.read_array(zf.open(f"{m}.npy"), allow_pickle=False)
+                                for k, m in members.items() if m is not None}
         except FileNotFoundError:
             raise
         except (OSError, zipfile.BadZipFile, KeyError, ValueError, UnicodeDecodeError) as e:
             raise ValueError(f"{self.path}: not a readable {FORMAT_NAME} shard ({type(e).__name__}: {e})") from None
         if version == 1:
             self.columns.update(_version_1_defaults(len(self.columns["slot"])))
+        if version == 2:  # the 32-bit hashes as the checks (exact in float64)
+            self.columns.update({k: self.columns[k].astype(np.float64) for k in VERSION_2_HASHES
+                                 if self.columns[k].dtype == np.uint32})
         self._validate()
         c = self.columns
         stored = c["rejected_scenes"] < 0
@@ -152,9 +190,9 @@ class CompactShard:
         meta, cols = self.meta, self.columns
         if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
             raise ValueError(f"{self.path}: {META} does not name the format {FORMAT_NAME!r}")
-        if meta.get("version") not in (1, FORMAT_VERSION):
-            raise ValueError(f"{self.path}: format version {meta.get('version')!r}, this reader supports 1 and "
-                             f"{FORMAT_VERSION}")
+        if meta.get("version") not in READ_VERSIONS:
+            raise ValueError(f"{self.path}: format version {meta.get('version')!r}, this reader supports "
+                             f"{', '.join(map(str, READ_VERSIONS))}")
         n = len(cols["slot"])
         for key, (shape, dtype) in ROW_COLUMNS.items():
             v = cols[key]
@@ -165,7 +203,7 @@ class CompactShard:
         volumes = 1 + cols["num_negative_volumes"].astype(np.int64)
         prims = int((cols["num_obstacles"] + volumes)[stored].sum())
         expected = {"volume_codes": int(volumes[~stored].sum()), "primitive_kind": prims, "primitives": prims,
-                    "global_vertex_counts": s, "global_deviation": s, "global_hash": s,
+                    "global_vertex_counts": s, "global_deviation": s, "global_check": s,
                     "global_vertices": int(cols["global_vertex_counts"].sum()),
                     "hybrid_paths": int(cols["has_hybrid_path"].sum()),
                     "global_paths": int((cols["has_global_path"] & ~sparse).sum())}
@@ -226,7 +264,7 @@ class CompactShard:
         return kinds[:n], values[:n]
 
     def _row(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(kinds, values) of row ``i``'s obstacles, target, negatives; q_start, q_goal: stored or rebuilt (hash-checked)."""
+        """(kinds, values) of row ``i``'s obstacles, target, negatives; q_start, q_goal: stored or rebuilt (checked)."""
         if i in self._tables:
             return self._tables[i]
         c = self.columns
@@ -243,17 +281,27 @@ class CompactShard:
         if not self._table_matches(i, (*table, q_start, q_goal)):
             raise ValueError(f"{self.path}: row {i}: the {SCENE_TYPES[c['scene_type'][i]]} scene rebuilt from problem "
                              f"seed {int(c['problem_seed'][i])} (after {int(c['rejected_scenes'][i])} rejected scenes) "
-                             f"does not match its stored hash: this numpy / raft_gym build generates other scenes "
-                             f"than the writer's; regenerate the shard with it")
+                             f"does not match its stored check: {self._mismatch('generates other scenes')}")
         self._tables[i] = (*table, q_start, q_goal)
         return self._tables[i]
 
+    def _matches(self, check: np.ndarray, *arrays: np.ndarray) -> bool:
+        """Rebuilt ``arrays`` against their stored ``check``: format 2's exact hash, format 3's fingerprint."""
+        return digest(*arrays) == check if self.meta["version"] == 2 else matches_fingerprint(check, *arrays)
+
+    def _mismatch(self, what: str) -> str:
+        if self.meta["version"] == 2:
+            return (f"format 2 checks exact bytes, which this machine's BLAS kernels round differently from the "
+                    f"writer's; upgrade the shard (raft-gym upgrade-shards) where it rebuilds, e.g. with the "
+                    f"writer's OPENBLAS_CORETYPE")
+        return f"this raft_gym / numpy build {what} than the writer's; regenerate the shard with it"
+
     def _table_matches(self, i: int, row: tuple) -> bool:
         lo, hi = self._offsets["volumes"][i:i + 2]
-        return len(row[0]) == self.columns["num_obstacles"][i] + hi - lo and digest(*row) == self.columns["scene_hash"][i]
+        return len(row[0]) == self.columns["num_obstacles"][i] + hi - lo and self._matches(self.columns["scene_check"][i], *row)
 
     def _sparse_paths(self) -> np.ndarray:
-        """(S, T, 7) float64: the ``global_sparse`` rows' paths rebuilt from their vertices (hash-checked, kept)."""
+        """(S, T, 7) float64: the ``global_sparse`` rows' paths rebuilt from their vertices (checked, kept)."""
         if self._sparse is None:
             c, rows = self.columns, np.flatnonzero(self.columns["global_sparse"])
             paths = np.zeros((len(rows), SEQUENCE_LENGTH, 7))
@@ -262,10 +310,9 @@ class CompactShard:
                 q_start, q_goal = self._row(i)[2:]
                 paths[k] = rebuild_global_path(np.concatenate([q_start[None], c["global_vertices"][lo:hi], q_goal[None]]),
                                                float(c["global_deviation"][k]))
-                if digest(paths[k]) != c["global_hash"][k]:
+                if not self._matches(c["global_check"][k], paths[k]):
                     raise ValueError(f"{self.path}: row {i}: the global path rebuilt from its vertices does not "
-                                     f"match its stored hash: this numpy / raft_gym build retimes differently "
-                                     f"from the writer's; regenerate the shard with it")
+                                     f"match its stored check: {self._mismatch('retimes differently')}")
             self._sparse = paths
         return self._sparse
 
@@ -283,7 +330,7 @@ class CompactShard:
 
     def restore(self, arrays) -> None:
         """Take :meth:`rebuilt`'s ``arrays`` in place of rebuilding; ValueError (nothing taken) unless every row
-        matches the shard's own hashes."""
+        matches the shard's own checks."""
         rows, counts = np.asarray(arrays["rows"]), np.asarray(arrays["counts"], np.int64)
         ends, paths = np.cumsum(counts), np.asarray(arrays["sparse_paths"], np.float64)
         shapes = {"counts": (len(rows),), "kinds": (int(counts.sum()),), "values": (int(counts.sum()), 10),
@@ -295,8 +342,8 @@ class CompactShard:
         tables = {int(i): (arrays["kinds"][e - n:e], arrays["values"][e - n:e], arrays["q_start"][k], arrays["q_goal"][k])
                   for k, (i, n, e) in enumerate(zip(rows, counts, ends))}
         if not all(self._table_matches(i, row) for i, row in tables.items()) or \
-                any(digest(p) != h for p, h in zip(paths, self.columns["global_hash"])):
-            raise ValueError(f"{self.path}: the rebuilt arrays do not match the shard's hashes")
+                not all(self._matches(h, p) for p, h in zip(paths, self.columns["global_check"])):
+            raise ValueError(f"{self.path}: the rebuilt arrays do not match the shard's checks")
         self._tables, self._sparse, self._paths = tables, paths, {}
 
     def problem(self, i: int) -> PlanningProblem:
@@ -317,7 +364,7 @@ class CompactShard:
 
     def paths(self, expert: str) -> tuple[np.ndarray, np.ndarray]:
         """(rows with an ``expert`` ("global" | "hybrid") path, their (n, T, 7) float32 paths); sparse global
-        paths are rebuilt (≈ 10 ms each, once) and checked against their hashes."""
+        paths are rebuilt (≈ 10 ms each, once) and checked against their stored checks."""
         if expert not in self._paths:
             has, key = EXPERT_PATHS[expert]
             c = self.columns

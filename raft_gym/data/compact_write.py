@@ -1,6 +1,7 @@
 """Writing compact shards (the format is :mod:`raft_gym.data.compact`'s): demo rows → columns → the shard's
 bytes. A row's scene is stored as its seed (and neutral draw) and its global path as its vertices only when they
-rebuild it bit for bit; otherwise the primitives / dense path are stored.
+rebuild it bit for bit; otherwise the primitives / dense path are stored. ``upgrade_shard`` rewrites a format 2
+shard as format 3.
 """
 from __future__ import annotations
 
@@ -13,13 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from raft_gym.data.compact import (FORMAT_NAME, FORMAT_VERSION, META, NEUTRAL_COLUMN, OTHER_COLUMNS, ROW_COLUMNS,
-                                   SEQUENCE_LENGTH, ZIP_TIME, digest, neutral_draws, primitive_table,
-                                   rebuild_global_path, scene_seed, volume_candidates)
+                                   SEQUENCE_LENGTH, ZIP_TIME, CompactShard, fingerprint, neutral_draws,
+                                   primitive_table, rebuild_global_path, scene_seed, volume_candidates)
 from raft_gym.files import write_atomic
 from raft_gym.problems import PROBLEM_TYPES, PlanningProblem
 from raft_gym.scene.scenes import SCENE_TYPES, generate_scene
 
-__all__ = ["DemoRow", "rows_to_columns", "shard_bytes", "write_compact_shard"]
+__all__ = ["DemoRow", "rows_to_columns", "shard_bytes", "write_compact_shard", "upgrade_shard"]
 
 
 @dataclass(frozen=True)
@@ -68,17 +69,17 @@ def _path(x, what: str, dtype=np.float32) -> np.ndarray:
 
 
 def _sparse_global(i: int, r: DemoRow) -> tuple[np.ndarray, float, int]:
-    """(interior vertices, deviation, hash) of row ``i``'s global path; ValueError unless they rebuild it."""
+    """(interior vertices, deviation, fingerprint) of row ``i``'s global path; ValueError unless they rebuild it."""
     path = _path(r.global_path, f"row {i}: global path", np.float64)
     v = np.asarray(r.global_vertices, dtype=np.float64)
     ends = np.stack([r.problem.q_start, np.full(7, np.nan) if r.problem.q_goal is None else r.problem.q_goal])
     if v.ndim != 2 or v.shape[1:] != (7,) or len(v) < 2 or not np.array_equal(v[[0, -1]], ends):
         raise ValueError(f"row {i}: global_vertices must be (M ≥ 2, 7) from the problem's q_start to its q_goal")
     deviation = float(r.global_deviation)
-    if digest(rebuild_global_path(v, deviation)) != digest(path):
+    if not np.array_equal(rebuild_global_path(v, deviation), path):
         raise ValueError(f"row {i}: the global path is not the retiming of its global_vertices with max_deviation "
                          f"{deviation!r} (raft_gym.data.compact.rebuild_global_path)")
-    return v[1:-1], deviation, digest(path)
+    return v[1:-1], deviation, fingerprint(path)
 
 
 def rows_to_columns(rows: list[DemoRow]) -> dict[str, np.ndarray]:
@@ -103,7 +104,7 @@ def rows_to_columns(rows: list[DemoRow]) -> dict[str, np.ndarray]:
         else:
             cols["rejected_scenes"][i], seed, codes, table = rebuilt
             other["volume_codes"] += codes
-            cols["scene_hash"][i] = digest(*table, cols["q_start"][i], cols["q_goal"][i])
+            cols["scene_check"][i] = fingerprint(*table, cols["q_start"][i], cols["q_goal"][i])
             key = NEUTRAL_COLUMN.get(p.problem_type)
             k = next(iter(np.flatnonzero((neutral_draws(p.scene_type, seed) == cols[key][i]).all(1))), -1) if key else -1
             cols["neutral_draw"][i] = k
@@ -113,7 +114,7 @@ def rows_to_columns(rows: list[DemoRow]) -> dict[str, np.ndarray]:
             interior, deviation, h = _sparse_global(i, r)
             cols["global_sparse"][i], other["global_vertices"] = True, other["global_vertices"] + list(interior)
             for key, value in (("global_vertex_counts", len(interior)), ("global_deviation", deviation),
-                               ("global_hash", h)):
+                               ("global_check", h)):
                 other[key].append(value)
         elif r.global_path is not None:
             other["global_paths"].append(_path(r.global_path, f"row {i}: global path"))
@@ -152,3 +153,22 @@ def write_compact_shard(path: str | os.PathLike, rows: list[DemoRow], summary: d
     data = shard_bytes(rows_to_columns(rows), summary)
     write_atomic(path, data)
     return data
+
+
+def upgrade_shard(path: str | os.PathLike) -> bool:
+    """Rewrite the format 2 shard at ``path`` as format 3 — the same rows, a fingerprint in place of each exact
+    hash — atomically; False (nothing written) if it is not format 2. ValueError, nothing written, unless every
+    rebuilt row first matches its format 2 hash (run it where the shard rebuilds bit for bit)."""
+    shard = CompactShard(path)
+    if shard.meta["version"] != 2:
+        return False
+    rebuilt = shard.rebuilt()  # each row checked against its exact hash
+    cols = {k: v.copy() for k, v in shard.columns.items()}
+    cols["scene_check"][:] = 0.0  # the writer's value for a stored scene
+    ends = np.cumsum(rebuilt["counts"])
+    for k, (i, n, end) in enumerate(zip(rebuilt["rows"], rebuilt["counts"], ends)):
+        cols["scene_check"][i] = fingerprint(rebuilt["kinds"][end - n:end], rebuilt["values"][end - n:end],
+                                             rebuilt["q_start"][k], rebuilt["q_goal"][k])
+    cols["global_check"] = np.array([fingerprint(p) for p in rebuilt["sparse_paths"]], np.float64)
+    write_atomic(path, shard_bytes(cols, shard.summary))
+    return True

@@ -1,12 +1,13 @@
 """A ``raft-gym generate`` directory as a versioned demo set (e.g. ``data/demos/v1/``): its manifest, the
-checksums the loaders verify, the export to MπNets' HDF5 layout, and the regeneration of a shard from its
-manifest entry.
+checksums the loaders verify, the export to MπNets' HDF5 layout, the regeneration of a shard from its
+manifest entry, and the upgrade of its shards to the current format.
 
 ``manifest.json`` (written by :mod:`raft_gym.data.generate`): ``settings`` (the row-deciding settings and the
 ``generator`` version), ``command`` (the equivalent ``raft-gym generate`` line), ``commit`` ({sha, dirty} of
 the raft_gym sources that ran, per run and per shard), ``seeds`` (the derivation), ``shards`` (per shard
 ``file``, ``status``, ``demos``, ``sha256`` of the file, ``bytes``), ``counts`` (demos, paths per expert, per
-family and problem type: attempts, demos, global_paths, hybrid_paths, failures), ``bytes_per_demo``.
+family and problem type: attempts, demos, global_paths, hybrid_paths, failures), ``bytes_per_demo``, and
+``upgrades`` (each format upgrade: when, commit, shards rewritten).
 """
 from __future__ import annotations
 
@@ -17,13 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from raft_gym.data.compact import CompactShard
+from raft_gym.data.compact import FORMAT_VERSION, CompactShard
+from raft_gym.data.compact_write import upgrade_shard
 from raft_gym.data.hdf5 import SEQUENCE_LENGTH
 from raft_gym.data.hdf5_write import DatasetWriter, DemoRecord
-from raft_gym.files import sha256_file
+from raft_gym.files import sha256_file, write_json_atomic
 
 __all__ = ["MANIFEST_NAME", "source_commit", "read_manifest", "verified_shards", "merge_run",
-           "regenerate_shard"]
+           "regenerate_shard", "upgrade_demo_set"]
 
 MANIFEST_NAME = "manifest.json"
 
@@ -133,3 +135,30 @@ def regenerate_shard(run_dir: str | os.PathLike, index: int, out_dir: str | os.P
         init_worker(None)
         run_shard(ShardTask(index, entry["slots"], str(path), settings, source_commit()))
     return path
+
+
+def upgrade_demo_set(run_dir: str | os.PathLike) -> int:
+    """Rewrite the finished format 2 shards of a generate directory (checksums verified first) as format 3
+    (:func:`raft_gym.data.compact_write.upgrade_shard`: same rows), updating each one's sha256 / bytes in the
+    manifest as it goes and recording the upgrade there; returns how many were rewritten. Rerun after a kill,
+    it goes on where it stopped (an upgraded shard is skipped)."""
+    import datetime
+
+    run_dir = Path(run_dir)
+    manifest_path = run_dir / MANIFEST_NAME
+    verified_shards(run_dir)
+    manifest = read_manifest(run_dir)
+    record = {"utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+              "commit": source_commit(), "to_format": FORMAT_VERSION, "shards": 0}
+    for entry in manifest["shards"]:
+        if entry.get("status") != "done" or not upgrade_shard(run_dir / entry["file"]):
+            continue
+        entry.update(sha256=sha256_file(run_dir / entry["file"]), bytes=(run_dir / entry["file"]).stat().st_size)
+        manifest["bytes"] = sum(e.get("bytes", 0) for e in manifest["shards"] if e.get("status") == "done")
+        demos = manifest.get("counts", {}).get("demos")
+        manifest["bytes_per_demo"] = manifest["bytes"] / demos if demos else None
+        if not record["shards"]:
+            manifest.setdefault("upgrades", []).append(record)
+        record["shards"] += 1
+        write_json_atomic(manifest_path, manifest)
+    return record["shards"]

@@ -5,12 +5,12 @@ that rebuild its global path; rebuilding costs ≈ 12 ms of CPU a row (retiming 
 20 minutes for 100,000 rows — at every start of every job that reads them. :func:`open_shard` keeps a shard's
 rebuilt rows (:meth:`CompactShard.rebuilt`) in ``<cache dir>/compact-v1/<sha256 of the shard file>.npz`` (plain
 arrays, read with ``allow_pickle=False``) and hands them back with :meth:`CompactShard.restore`, which checks every
-row against the shard's own hashes: a cache file can make a load faster, never different. An unreadable, foreign
+row against the shard's own checks: a cache file can make a load faster, never different. An unreadable, foreign
 or mismatching file is rebuilt and replaced; a cache that cannot be written is skipped with a warning.
 
 Cache directory: ``$RAFT_GYM_CACHE``, else ``$XDG_CACHE_HOME/raft_gym``, else ``~/.cache/raft_gym``;
 ``RAFT_GYM_CACHE=off`` rebuilds every time. About 3 MB per 1,000 rows (the sparse paths in float64, which the
-hashes are of).
+checks are of).
 """
 from __future__ import annotations
 

@@ -82,6 +82,9 @@ def test_corrupt_inputs_are_named(tmp_path, capsys):
     _fails_in_one_line(capsys, ["merge", str(run), "--out", str(tmp_path / "m.h5")], "shard_00000.npz",
                        "not a readable raft_gym.compact_demos shard")
     _fails_in_one_line(capsys, ["merge", str(run), "--out", str(run)], "--out", run, "is a directory")
+    _fails_in_one_line(capsys, ["upgrade-shards", str(run)], "shard_00000.npz",
+                       "not a readable raft_gym.compact_demos shard")
+    _fails_in_one_line(capsys, ["upgrade-shards", str(tmp_path / "nope")], tmp_path / "nope", "no such directory")
     out = tmp_path / "gen"
     out.mkdir()
     (out / "shard_00000.npz").write_bytes(b"PK\x03\x04 truncated")

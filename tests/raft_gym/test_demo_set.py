@@ -1,6 +1,7 @@
-"""Compact shards (exact round trip, fixed bytes, the scene columns, corrupt members, bytes per demo, format 1
-still read), a demo set's manifest (regenerating a shard from its entry), scenes and global paths rebuilt from
-what regenerates them (hash-checked), the rule on loaded paths, and no leakage of the splits."""
+"""Compact shards (exact round trip, fixed bytes, the scene columns, corrupt members, bytes per demo, formats 1
+and 2 still read, format 2 upgraded), a demo set's manifest (regenerating a shard from its entry), scenes and
+global paths rebuilt from what regenerates them (checked by tolerant fingerprints), the rule on loaded paths, and
+no leakage of the splits."""
 import io
 import json
 import zipfile
@@ -10,9 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from raft_gym.data.compact import META, VERSION_2_MEMBERS, CompactShard, rebuild_global_path
-from raft_gym.data.compact_write import DemoRow, rows_to_columns, shard_bytes, write_compact_shard
-from raft_gym.data.demo_set import regenerate_shard, verified_shards
+from raft_gym.data.compact import (META, REBUILD_MEMBERS, CompactShard, digest, fingerprint, matches_fingerprint,
+                                   rebuild_global_path)
+from raft_gym.data.compact_write import DemoRow, rows_to_columns, shard_bytes, upgrade_shard, write_compact_shard
+from raft_gym.data.demo_set import read_manifest, regenerate_shard, upgrade_demo_set, verified_shards
 from raft_gym.data.generate import GenerateConfig, generate
 from raft_gym.data.leakage import check_disjoint, problem_keys, row_keys
 from raft_gym.data.shards import SCENE_MIX, TRAINING_SEED_OFFSET, shard_path
@@ -99,22 +101,41 @@ def test_a_corrupt_member_is_one_line(tmp_path):
         CompactShard(tmp_path / "junk.npz")
 
 
+def _write_members(path: Path, members: dict, meta: dict) -> None:
+    with zipfile.ZipFile(path, "w") as zf:
+        for key, value in members.items():
+            buf = io.BytesIO()
+            np.save(buf, value)
+            zf.writestr(f"{key}.npy", buf.getvalue())
+        zf.writestr(META, json.dumps({"format": "raft_gym.compact_demos", **meta}))
+
+
 def test_format_1_shards_are_read_and_other_versions_refused(tmp_path):
     rows = _rows([("tabletop", 1), ("cubby", 2)], np.random.default_rng(6))
     cols = rows_to_columns(rows)
-    for version, drop in ((1, VERSION_2_MEMBERS), (3, ())):
-        with zipfile.ZipFile(tmp_path / f"v{version}.npz", "w") as zf:
-            for key, value in cols.items():
-                if key not in drop:
-                    buf = io.BytesIO()
-                    np.save(buf, value)
-                    zf.writestr(f"{key}.npy", buf.getvalue())
-            zf.writestr(META, json.dumps({"format": "raft_gym.compact_demos", "version": version, "num_rows": 2}))
+    for version, drop in ((1, REBUILD_MEMBERS), (4, ())):
+        _write_members(tmp_path / f"v{version}.npz", {k: v for k, v in cols.items() if k not in drop},
+                       {"version": version, "num_rows": 2})
     old = CompactShard(tmp_path / "v1.npz")
     assert [old.problem(i) for i in range(2)] == [r.problem for r in rows]
     assert np.array_equal(old.paths("global")[1], np.stack([r.global_path for r in rows]).astype(np.float32))
-    with pytest.raises(ValueError, match=r"v3.npz: format version 3, this reader supports 1 and 2$"):
-        CompactShard(tmp_path / "v3.npz")
+    with pytest.raises(ValueError, match=r"v4.npz: format version 4, this reader supports 1, 2, 3$"):
+        CompactShard(tmp_path / "v4.npz")
+
+
+def test_fingerprints_pass_last_bit_noise_and_catch_real_changes():
+    """Format 3's check: another CPU's BLAS rounding (a few ulp on every value) passes; moving one obstacle by
+    1e-6 m, swapping two values or a NaN turned into a number does not."""
+    rng = np.random.default_rng(3)
+    table, q = rng.uniform(-1.5, 1.5, (20, 10)), np.r_[rng.uniform(-2, 2, 7), np.full(7, np.nan)]
+    check = fingerprint(table, q)
+    noisy = table * (1 + rng.choice([-1, 1], table.shape) * 4 * np.finfo(float).eps)
+    assert matches_fingerprint(check, noisy, q) and not np.array_equal(noisy, table)
+    moved, swapped = table.copy(), table.copy()
+    moved[3, 0] += 1e-6
+    swapped[[2, 5], 1] = swapped[[5, 2], 1]
+    assert not matches_fingerprint(check, moved, q) and not matches_fingerprint(check, swapped, q)
+    assert not matches_fingerprint(check, table, np.nan_to_num(q, nan=1.0))
 
 
 def test_bytes_per_demo_stay_within_budget(tmp_path):
@@ -161,14 +182,62 @@ def test_generated_rows_store_what_regenerates_them(run, tmp_path):
         assert shard.problem(i).to_dict() == {**sampled.to_dict(), "scene": None,
                                               "info": {"scene_seed": sampled.info["scene_seed"]}}
         assert shard.rebuilt_scene_seed(i) == sampled.scene.seed
-    for key, call in (("scene_hash", lambda s: s.problem(1)), ("global_hash", lambda s: s.paths("global"))):
+    for key, call in (("scene_check", lambda s: s.problem(1)), ("global_check", lambda s: s.paths("global"))):
         cols = {k: v.copy() for k, v in c.items()}
-        cols[key][-1] ^= 1
+        cols[key][-1] += 1e-3
         (tmp_path / "bad.npz").write_bytes(shard_bytes(cols, {}))
         with pytest.raises(ValueError, match=r"bad.npz: row 1: the .* rebuilt from .* does not match its stored "
-                                             r"hash") as e:
+                                             r"check: this raft_gym / numpy build") as e:
             call(CompactShard(tmp_path / "bad.npz"))
         assert "\n" not in str(e.value)
+
+
+def _as_format_2(shard: CompactShard, path: Path, flip_row: int | None = None) -> None:
+    """``shard`` written as format 2 (exact 32-bit hashes of the rebuilt rows; ``flip_row``'s scene hash wrong,
+    as another machine's BLAS makes it)."""
+    rebuilt, cols = shard.rebuilt(), dict(shard.columns)
+    ends = np.cumsum(rebuilt["counts"])
+    scene_hash = np.zeros(len(shard), np.uint32)
+    for k, (i, n, end) in enumerate(zip(rebuilt["rows"], rebuilt["counts"], ends)):
+        scene_hash[i] = digest(rebuilt["kinds"][end - n:end], rebuilt["values"][end - n:end],
+                               rebuilt["q_start"][k], rebuilt["q_goal"][k]) ^ (i == flip_row)
+    cols["scene_hash"], cols["global_hash"] = scene_hash, np.array([digest(p) for p in rebuilt["sparse_paths"]],
+                                                                   np.uint32)
+    _write_members(path, {k: v for k, v in cols.items() if k not in ("scene_check", "global_check")},
+                   {"version": 2, "num_rows": len(shard), "summary": shard.summary})
+
+
+def test_format_2_shards_are_read_where_exact_and_upgraded_to_format_3(run, tmp_path):
+    """A format 2 shard (exact hashes) reads where it rebuilds bit for bit; upgrade_demo_set rewrites it as
+    format 3 with the same rows and updates the manifest's sha256 / bytes; where a hash fails (another CPU's
+    BLAS) the error says to upgrade it where it rebuilds, and nothing is written."""
+    import shutil
+
+    original = CompactShard(shard_path(run, 0))
+    shutil.copytree(run, tmp_path / "set")
+    _as_format_2(original, Path(shard_path(tmp_path / "set", 0)))
+    manifest = read_manifest(tmp_path / "set")
+    manifest["shards"][0]["sha256"] = "stale"
+    (tmp_path / "set" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="sha256 .* does not match"):
+        upgrade_demo_set(tmp_path / "set")
+    from raft_gym.files import sha256_file
+    manifest["shards"][0]["sha256"] = sha256_file(shard_path(tmp_path / "set", 0))
+    (tmp_path / "set" / "manifest.json").write_text(json.dumps(manifest))
+    v2 = CompactShard(shard_path(tmp_path / "set", 0))
+    assert v2.meta["version"] == 2 and [v2.problem(i) for i in range(2)] == [original.problem(i) for i in range(2)]
+    assert upgrade_demo_set(tmp_path / "set") == 1 and upgrade_demo_set(tmp_path / "set") == 0
+    upgraded, after = CompactShard(shard_path(tmp_path / "set", 0)), read_manifest(tmp_path / "set")
+    assert upgraded.meta["version"] == 3 and verified_shards(tmp_path / "set")
+    a, b = original.identity(), upgraded.identity()
+    assert a.keys() == b.keys() and all(np.allclose(a[k], b[k], equal_nan=True, rtol=0, atol=1e-12) for k in a)
+    assert after["upgrades"][0]["shards"] == 1 and after["bytes"] == after["shards"][0]["bytes"]
+    _as_format_2(original, tmp_path / "foreign.npz", flip_row=1)
+    before = (tmp_path / "foreign.npz").read_bytes()
+    with pytest.raises(ValueError, match=r"foreign.npz: row 1: .* does not match its stored check: format 2 checks "
+                                         r"exact bytes, .* upgrade the shard \(raft-gym upgrade-shards\)"):
+        upgrade_shard(tmp_path / "foreign.npz")
+    assert (tmp_path / "foreign.npz").read_bytes() == before
 
 
 def test_neutral_configurations_rebuild_from_the_scene_seed(tmp_path):

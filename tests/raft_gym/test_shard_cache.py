@@ -61,11 +61,11 @@ def test_a_wrong_or_unreadable_cache_file_is_rebuilt_and_replaced(shard_file, tm
     (file,) = (tmp_path / CACHE_LAYOUT).glob("*.npz")
     with np.load(file) as z:
         arrays = {k: z[k] for k in z.files}
-    for key, change in (("values", lambda v: v + 1e-12), ("sparse_paths", lambda v: v[::-1]),
+    for key, change in (("values", lambda v: v + 1e-6), ("sparse_paths", lambda v: v[::-1]),
                         ("q_goal", lambda v: v[:1])):
         wrong = {**arrays, key: change(arrays[key])}
         with pytest.raises(ValueError, match=r"shard_00000.npz: the rebuilt arrays (do not match the shard's "
-                                             r"hashes|are not this shard's)"):
+                                             r"checks|are not this shard's)"):
             CompactShard(shard_file).restore(wrong)
         np.savez(file, **wrong)
         assert _same(_loaded(open_shard(shard_file)), rebuilt)

@@ -158,6 +158,18 @@ def test_full_split_when_built(name, mini):
             assert large[:len(small)] == small
 
 
+def _close(a, b, atol: float = 1e-12) -> bool:
+    """Equal problem dicts, floats within ``atol``: a split's file against a resample on this machine, whose BLAS
+    kernels may round the scene's and the goal's floats differently from the builder's (docs/DATA.md § Checked)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_close(a[k], b[k], atol) for k in a)
+    if isinstance(a, (list, tuple)):
+        return isinstance(b, (list, tuple)) and len(a) == len(b) and all(_close(x, y, atol) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float):
+        return abs(a - b) <= atol or a == b
+    return a == b
+
+
 def _built_paper_splits() -> dict:
     """name → problems of every bundled paper split and paper-split mini."""
     return {name: load_split(name) for name in available_splits() if name.removesuffix("_mini") in PAPER_SPLITS}
@@ -184,11 +196,12 @@ def test_bundled_paper_splits_follow_their_definitions_and_are_disjoint():
             assert {t: kinds[family, t] for t in PROBLEM_TYPES} == type_counts(n)
         for p in problems[::max(1, len(problems) // 60)]:  # replaying 60 problems per split is enough
             sampled = sample_problem(p.scene_type, p.problem_type, p.seed)
-            np.testing.assert_array_equal(p.q_start, sampled.q_start)
+            np.testing.assert_allclose(p.q_start, sampled.q_start, rtol=0, atol=1e-12)
             # the scene is generate_scene of the seed it records (raft_gym.data.leakage compares scenes by it)
-            assert p.to_dict()["obstacles"] == sampled.to_dict()["obstacles"] and p.info["scene_seed"] == sampled.scene.seed
+            assert _close(p.to_dict()["obstacles"], sampled.to_dict()["obstacles"])
+            assert p.info["scene_seed"] == sampled.scene.seed
             if definition == "global":
-                assert p == sampled
+                assert _close(p.to_dict(), sampled.to_dict())
             else:
                 assert "hindsight" in p.info and p.info["hindsight"]["position_shift"] < 0.05
                 np.testing.assert_allclose(p.goal_pose, fk(torch.as_tensor(p.q_goal)).numpy(), atol=1e-12)
