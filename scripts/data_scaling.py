@@ -19,7 +19,8 @@ point too (point ``<name>-n<N>_s<samples>``; a base point is ``n<N>_s<samples>``
    from its ``last.pt``. ``timing.json`` lists each finished invocation's wall / CPU s and the steps it ran.
 3. eval: ``eval/n<N>_s<samples>.json`` and its few-KB ``.outcomes.json``: ``raft-gym evaluate`` of the last
    checkpoint on the validation problems at 1x1 and Kx5 (:mod:`agents.studies`).
-4. stats: ``stats.json`` / ``stats.md``: per point success with a 95 % bootstrap interval over the problems, CPU
+4. stats: ``stats.json`` / ``stats.md`` over the points trained and evaluated so far (the rest listed as
+   ``pending``: a study grows across sessions): per point success with a 95 % bootstrap interval over the problems, CPU
    hours (CPU s per step of the recorded invocations × the point's steps), and paired comparisons on the same
    problems (bootstrap Δ, exact McNemar) of each base point against the same size at the next smaller budget and
    against the next smaller size at the same budget, and of each variant point against the base point of its
@@ -45,7 +46,7 @@ import numpy as np
 import yaml
 
 from agents.eval_stats import bootstrap_rate, compare_runs, delta_cell, mcnemar_cell, rate_cell
-from agents.studies import REGIMES, OneLineParser, StudyError, evaluate, outcomes, timed
+from agents.studies import REGIMES, OneLineParser, StudyError, evaluate, outcomes, outcomes_path, timed
 from raft_gym.files import write_atomic, write_json_atomic
 
 PLAN = "configs/pretrain/scaling/scaling.yaml"
@@ -245,9 +246,20 @@ def baselines(plan: Plan, point: Point) -> dict[str, Point]:
             **({"vs_fewer_demos": point._replace(size=plan.sizes[i - 1])} if i else {})}
 
 
+def finished(out: Path, point: Point) -> bool:
+    """Whether a point was trained and evaluated: its timing.json and its evaluation (or outcomes file) exist."""
+    evaluation = out / "eval" / f"{point.tag}.json"
+    return (out / "runs" / point.tag / "timing.json").exists() and \
+        (evaluation.exists() or outcomes_path(evaluation).exists())
+
+
 def step_stats(args, plan: Plan) -> dict:
+    """The statistics of the finished points (a study grows across sessions; the others are listed as pending)."""
+    done = [p for p in plan.points() if finished(args.out, p)]
+    if not done:
+        raise StudyError(f"no point of the plan is trained and evaluated under {args.out}: run train and eval first")
     points, success = {}, {}
-    for point in plan.points():
+    for point in done:
         key, steps = point.tag, plan.steps(point.samples, point.variant)
         result = outcomes(args.out / "eval" / f"{key}.json")
         runs = json.loads((args.out / "runs" / key / "timing.json").read_text())
@@ -256,13 +268,16 @@ def step_stats(args, plan: Plan) -> dict:
         points[key] = {"variant": point.variant, "size": point.size, "demos": demos, "samples": point.samples,
                        "steps": steps, "epochs": steps * plan.batch_sizes[point.variant] / demos, "cpu_h": cpu_hours(runs, steps),
                        **{r: {"success": bootstrap_rate(success[key][r])} for r in REGIMES}}
-    for point in plan.points():
+    for point in done:
         for name, other in baselines(plan, point).items():
+            if other not in done:
+                continue
             for r in REGIMES:
                 points[point.tag][r][name] = compare_runs(success[point.tag][r], success[other.tag][r])
     problems = len(next(iter(success.values()))["1x1"][0])
     stats = {"problems": problems, "batch_size": plan.batch_size,
-             "variants": {k: str(v) for k, v in plan.variants.items()}, "points": points}
+             "variants": {k: str(v) for k, v in plan.variants.items()}, "points": points,
+             "pending": [p.tag for p in plan.points() if p not in done]}
     write_json_atomic(args.out / "stats.json", stats)
     markdown = stats_markdown(stats)
     write_atomic(args.out / "stats.md", markdown)
@@ -279,6 +294,8 @@ def stats_markdown(stats: dict) -> str:
                  f"{r} success % | {r} Δ vs fewer samples | {r} Δ vs fewer demos" for r in REGIMES) + " |",
              "|---|---|---|---|" + "---|---|---|" * len(REGIMES)]
     lines += [_row(e, ("vs_fewer_samples", "vs_fewer_demos")) for e in stats["points"].values() if e["variant"] is None]
+    if stats["pending"]:
+        lines += ["", f"Not yet trained and evaluated ({len(stats['pending'])}): {', '.join(stats['pending'])}."]
     if stats["variants"]:
         lines += ["", "Variants (recipes: " + ", ".join(f"{k} = {v}" for k, v in stats["variants"].items())
                   + "); Δ vs the base recipe at the same demos and samples, same problems:", "",
@@ -313,12 +330,14 @@ def step_plot(args, plan: Plan) -> Path:
     for row, regime in enumerate(REGIMES):
         for variant in (None, *plan.variants):
             for size in plan.sizes:
-                e = [points[Point(variant, size, s).tag] for s in plan.samples]
-                _curve(axes[row, 0], [x["samples"] for x in e], e, regime,
-                       f"{variant + ', ' if variant else ''}{e[0]['demos']} demos", "o--" if variant else "o-")
+                e = [points[t] for t in (Point(variant, size, s).tag for s in plan.samples) if t in points]
+                if e:
+                        _curve(axes[row, 0], [x["samples"] for x in e], e, regime,
+                           f"{variant + ', ' if variant else ''}{e[0]['demos']} demos", "o--" if variant else "o-")
         for samples in plan.samples:
-            e = [points[Point(None, n, samples).tag] for n in plan.sizes]
-            _curve(axes[row, 1], [x["demos"] for x in e], e, regime, f"{samples:,} samples")
+            e = [points[t] for t in (Point(None, n, samples).tag for n in plan.sizes) if t in points]
+            if e:
+                _curve(axes[row, 1], [x["demos"] for x in e], e, regime, f"{samples:,} samples")
         axes[row, 0].set(xlabel="samples seen (log)", title=f"{regime}: success vs training budget, per data size")
         axes[row, 1].set(xlabel="demos (log)", title=f"{regime}: success vs data size, per training budget")
     fig.tight_layout()

@@ -135,6 +135,29 @@ def test_a_study_archived_as_timing_and_outcomes_files_is_reused(script, world, 
     assert not list(fresh.glob("runs/*/last.pt")) and not list(fresh.glob("eval/*[0-9].json"))
 
 
+def test_stats_and_plot_cover_the_finished_points_and_list_the_rest(script, world, study, tmp_path):
+    """A study part-way through (some points archived): stats and plot of those, the others pending; the paired
+    comparisons only between finished points; none finished is one line."""
+    d, out = world[0], world[0] / "out"
+    part = tmp_path / "part"
+    keep = ("n3_s4", "n3_s8", "nall_s8")
+    for tag in keep:
+        for p in (out / "runs" / tag / "timing.json", out / "eval" / f"{tag}.outcomes.json"):
+            (part / p.relative_to(out)).parent.mkdir(parents=True, exist_ok=True)
+            (part / p.relative_to(out)).write_bytes(p.read_bytes())
+    argv = ["--plan", str(d / "plan.yaml"), "--out", str(part), "--figure", str(part / "f.png")]
+    stats = script.main(["stats", *argv])["stats"]
+    assert sorted(stats["points"]) == sorted(keep) and len(stats["pending"]) == 8 - len(keep)
+    for regime in ("1x1", "Kx5"):
+        assert stats["points"]["nall_s8"][regime]["vs_fewer_demos"] == study["stats"]["points"]["nall_s8"][regime][
+            "vs_fewer_demos"] and "vs_fewer_samples" not in stats["points"]["nall_s8"][regime]
+    assert "Not yet trained and evaluated (5): nall_s4," in (part / "stats.md").read_text()
+    assert script.main(["plot", *argv])["plot"].stat().st_size > 10_000
+    empty = tmp_path / "empty"
+    message = one_line_error(script, ["stats", "--plan", str(d / "plan.yaml"), "--out", str(empty)])
+    assert "no point of the plan is trained and evaluated" in message
+
+
 def one_line_error(script, argv) -> str:
     with pytest.raises(SystemExit) as e:
         script.main(argv)
