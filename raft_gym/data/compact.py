@@ -35,7 +35,7 @@ from raft_gym.scene.scenes import SCENE_TYPES, generate_scene
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "META", "SEQUENCE_LENGTH", "TIMING_COLUMNS", "digest", "scene_seed",
            "neutral_draws", "rebuild_global_path", "primitive_table", "volume_candidates", "is_compact_shard",
-           "fingerprint", "CompactShard"]
+           "fingerprint", "matches_fingerprint", "CompactShard"]
 
 FORMAT_NAME = "raft_gym.compact_demos"
 FORMAT_VERSION = 3  # 2: exact hashes of the rebuilt rows (read, upgradable); 1: every row stored (read)
