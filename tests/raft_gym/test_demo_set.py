@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from raft_gym.data.compact import (META, REBUILD_MEMBERS, CompactShard, digest, fingerprint, matches_fingerprint,
+from raft_gym.data.compact import (FORMAT_VERSION, META, REBUILD_MEMBERS, CompactShard, digest, fingerprint, matches_fingerprint,
                                    rebuild_global_path)
 from raft_gym.data.compact_write import DemoRow, rows_to_columns, shard_bytes, upgrade_shard, write_compact_shard
 from raft_gym.data.demo_set import read_manifest, regenerate_shard, upgrade_demo_set, verified_shards
@@ -344,15 +344,17 @@ COMMITTED_SETS = sorted(p.parent for p in (Path(__file__).resolve().parents[2] /
 
 @pytest.mark.parametrize("demo_dir", COMMITTED_SETS, ids=lambda p: p.name)
 def test_a_committed_demo_set_passes_its_checksums(demo_dir):
-    """Every committed set under demos/: its finished shards match their manifest sha256 and hold the demos the
-    manifest counts."""
+    """Every committed set under demos/: its finished shards match their manifest sha256, hold the demos the
+    manifest counts, and are format 3 (format 2's exact hashes fail on other CPUs' BLAS)."""
     manifest = json.loads((demo_dir / "manifest.json").read_text())
     shards = verified_shards(demo_dir)
     done = [s for s in manifest["shards"] if s.get("status") == "done"]
     if not done:
         pytest.skip(f"{demo_dir.name}: no finished shard yet")
     assert [demo_dir / s["file"] for s in done] == shards
-    assert sum(len(CompactShard(p)) for p in shards) == sum(s["demos"] for s in done)
+    opened = [CompactShard(p) for p in shards]
+    assert sum(map(len, opened)) == sum(s["demos"] for s in done)
+    assert {s.meta["version"] for s in opened} == {FORMAT_VERSION}
 
 
 def test_the_committed_demo_sets_leak_no_split_problem():
