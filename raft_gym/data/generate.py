@@ -250,8 +250,9 @@ def _totals(summaries: list[dict]) -> dict:
             "demos_per_s_per_core": per_core, "by_family": by_family}
 
 
-def _manifest(cfg, tasks, summaries: dict, files: dict, runs: list, status: str) -> dict:
-    """The run's manifest (module docstring); ``files``: shard index → (sha256, bytes) of the finished ones."""
+def _manifest(cfg, tasks, summaries: dict, files: dict, history: dict, status: str) -> dict:
+    """The run's manifest (module docstring); ``files``: shard index → (sha256, bytes) of the finished ones;
+    ``history``: its ``runs`` and the format ``upgrades`` of earlier shards (raft_gym.data.demo_set)."""
     shards = []
     for t in tasks:
         entry = {"index": t.index, "file": os.path.basename(t.path), "slots": t.num_slots,
@@ -266,24 +267,25 @@ def _manifest(cfg, tasks, summaries: dict, files: dict, runs: list, status: str)
     settings = cfg.fingerprint()
     return {"format": "raft_gym.generate_manifest", "version": 2, "generator": GENERATOR_VERSION,
             "creator": f"raft_gym {__version__}", "status": status, "command": generate_command(settings, cfg.out),
-            "commit": runs[-1]["commit"], "args": asdict(cfg), "settings": settings,
+            "commit": history["runs"][-1]["commit"], "args": asdict(cfg), "settings": settings,
             "seeds": {"seed": cfg.seed, "derivation": "slot j of shard k draws from numpy default_rng([TRAINING_DOMAIN "
                       "= 0x7261667467656E31, seed, k, j]): scene type, problem type, then one problem seed "
                       "2**62 + integers(2**62) per attempt (raft_gym/data/shards.py)"},
             "shards": shards, "counts": counts, "bytes": size,
-            "bytes_per_demo": size / counts["demos"] if counts["demos"] else None, "runs": runs}
+            "bytes_per_demo": size / counts["demos"] if counts["demos"] else None, **history}
 
 
-def _load_runs(path: str, settings: dict) -> list:
+def _load_history(path: str, settings: dict) -> dict:
+    """``runs`` (and ``upgrades``, where the shards were upgraded) of the manifest at ``path``, if it is one."""
     if not os.path.exists(path):
-        return []
+        return {"runs": []}
     try:
         with open(path, encoding="utf-8") as f:
             old = json.load(f)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        return []
+        return {"runs": []}
     if not isinstance(old, dict):  # not a manifest (or a corrupt one): rewritten by this run
-        return []
+        return {"runs": []}
     stored = old.get("settings")
     if isinstance(stored, dict) and stored.get("generator", 1) != settings["generator"]:
         raise ValueError(f"{path} belongs to a run of generator version {stored.get('generator', 1)}, this raft-gym "
@@ -292,7 +294,7 @@ def _load_runs(path: str, settings: dict) -> list:
     if stored != settings:
         raise ValueError(f"{path} belongs to a run with settings {stored}, this run has {settings}; "
                          f"use another --out directory")
-    return list(old.get("runs", []))
+    return {"runs": list(old.get("runs", [])), **({"upgrades": old["upgrades"]} if "upgrades" in old else {})}
 
 
 def _run_tasks(cfg: GenerateConfig, todo: list[ShardTask], progress: _Progress, on_done) -> None:
@@ -362,7 +364,8 @@ def generate(cfg: GenerateConfig) -> dict:
             raise ImportError(RAY_MISSING) from None
     os.makedirs(cfg.out, exist_ok=True)
     manifest_path = os.path.join(cfg.out, MANIFEST_NAME)
-    runs = _load_runs(manifest_path, cfg.fingerprint())
+    history = _load_history(manifest_path, cfg.fingerprint())
+    runs = history["runs"]
     commit = source_commit()
     tasks = shard_tasks(cfg, commit)
     summaries, files = {}, {}
@@ -388,15 +391,15 @@ def generate(cfg: GenerateConfig) -> dict:
         run["demos"] += summary["demos"]
         run["wall_s"] = time.perf_counter() - t0
         run["demos_per_s"] = run["demos"] / run["wall_s"] if run["wall_s"] > 0 else None
-        write_json_atomic(manifest_path, _manifest(cfg, tasks, summaries, files, runs, "running"))
+        write_json_atomic(manifest_path, _manifest(cfg, tasks, summaries, files, history, "running"))
 
-    write_json_atomic(manifest_path, _manifest(cfg, tasks, summaries, files, runs, "running"))
+    write_json_atomic(manifest_path, _manifest(cfg, tasks, summaries, files, history, "running"))
     progress = _Progress(cfg, list(summaries.values()))
     try:
         _run_tasks(cfg, todo, progress, on_done)
     finally:
         progress.finish(list(summaries.values()))
     run["wall_s"] = time.perf_counter() - t0
-    manifest = _manifest(cfg, tasks, summaries, files, runs, "complete")
+    manifest = _manifest(cfg, tasks, summaries, files, history, "complete")
     write_json_atomic(manifest_path, manifest)
     return manifest

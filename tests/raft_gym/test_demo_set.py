@@ -209,8 +209,8 @@ def _as_format_2(shard: CompactShard, path: Path, flip_row: int | None = None) -
 
 def test_format_2_shards_are_read_where_exact_and_upgraded_to_format_3(run, tmp_path):
     """A format 2 shard (exact hashes) reads where it rebuilds bit for bit; upgrade_demo_set rewrites it as
-    format 3 with the same rows and updates the manifest's sha256 / bytes; where a hash fails (another CPU's
-    BLAS) the error says to upgrade it where it rebuilds, and nothing is written."""
+    format 3 with the same rows and updates the manifest's sha256 / bytes (a resumed generate keeps the record);
+    where a hash fails (another CPU's BLAS) the error says to upgrade it where it rebuilds, nothing written."""
     import shutil
 
     original = CompactShard(shard_path(run, 0))
@@ -232,6 +232,9 @@ def test_format_2_shards_are_read_where_exact_and_upgraded_to_format_3(run, tmp_
     a, b = original.identity(), upgraded.identity()
     assert a.keys() == b.keys() and all(np.allclose(a[k], b[k], equal_nan=True, rtol=0, atol=1e-12) for k in a)
     assert after["upgrades"][0]["shards"] == 1 and after["bytes"] == after["shards"][0]["bytes"]
+    generate(GenerateConfig(out=str(tmp_path / "set"), num_demos=2, shard_size=2, scene="tabletop", time_limit=20.0,
+                            seed=11, progress=False))  # resumed: nothing to do, the upgrade stays on record
+    assert read_manifest(tmp_path / "set")["upgrades"] == after["upgrades"]
     _as_format_2(original, tmp_path / "foreign.npz", flip_row=1)
     before = (tmp_path / "foreign.npz").read_bytes()
     with pytest.raises(ValueError, match=r"foreign.npz: row 1: .* does not match its stored check: format 2 checks "
