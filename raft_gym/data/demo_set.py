@@ -140,8 +140,9 @@ def regenerate_shard(run_dir: str | os.PathLike, index: int, out_dir: str | os.P
 def upgrade_demo_set(run_dir: str | os.PathLike) -> int:
     """Rewrite the finished format 2 shards of a generate directory (checksums verified first) as format 3
     (:func:`raft_gym.data.compact_write.upgrade_shard`: same rows), updating each one's sha256 / bytes in the
-    manifest as it goes and recording the upgrade there; returns how many were rewritten. Rerun after a kill,
-    it goes on where it stopped (an upgraded shard is skipped)."""
+    manifest as it goes and recording the upgrade there; returns how many were rewritten. Rerun, it skips the
+    shards already upgraded; a kill between a shard's rename and the manifest's write leaves that shard's
+    sha256 unmatched, which the rerun's check names (restore the shard from git and rerun)."""
     import datetime
 
     run_dir = Path(run_dir)
