@@ -213,7 +213,8 @@ class AnchorFlowModel(nn.Module):
         Tokens of one sample with equal flow times (all interior anchors, and the two pinned endpoints) share
         their condition, so the adaLN modulations run on ~2 rows per sample instead of N (exact: equal inputs)."""
         B, N = t.shape
-        sample = torch.arange(B, device=t.device, dtype=torch.float64).repeat_interleave(N)
-        keys, index = torch.unique(torch.stack([sample, t.reshape(-1).double()], dim=1), dim=0, return_inverse=True)
-        c = self.feature_proj(feature).index_select(0, keys[:, 0].long()) + self.time_embed(keys[:, 1].to(t.dtype))
+        times, rank = torch.unique(t.reshape(-1), return_inverse=True)  # sorted distinct flow times
+        sample = torch.arange(B, device=t.device).repeat_interleave(N)
+        keys, index = torch.unique(sample * len(times) + rank, return_inverse=True)  # (sample, t) in lexical order
+        c = self.feature_proj(feature).index_select(0, keys // len(times)) + self.time_embed(times[keys % len(times)])
         return c, index.view(B, N)

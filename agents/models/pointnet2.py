@@ -1,5 +1,5 @@
-"""PointNet++ encoder in pure torch (no compiled extension): farthest-point sampling, ball query, grouping,
-set abstraction and the global feature of a labelled point cloud.
+"""PointNet++ encoder in torch (no compiled extension; farthest-point sampling runs as a numba loop on the CPU):
+farthest-point sampling, ball query, grouping, set abstraction and the global feature of a labelled point cloud.
 
 The layout follows the MπNets encoder (Qi et al. 2017 single-scale grouping, as used by `pointnet2_ops`):
 SA(M₁ centroids, r₁, k₁) → SA(M₂, r₂, k₂) → global SA (group all) → MLP head. Choices where the
@@ -26,8 +26,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import njit
 from torch import Tensor, nn
 
 from raft_gym.validate import check_int, check_positive
@@ -55,13 +57,53 @@ def _index_dtype(x: Tensor) -> Tensor:
 def _fps(xyz: Tensor, num_samples: int, generator: torch.Generator | None, radius: float | None = None
          ) -> tuple[Tensor, Tensor | None]:
     """FPS indices (B, M) and, given ``radius``, the ball mask (M, B, P) of every centroid: the loop already
-    computes ‖p − sᵢ‖² for all points, so the ball query costs one comparison per step."""
+    computes ‖p − sᵢ‖² for all points, so the ball query costs one comparison per step. On the CPU a compiled
+    loop (:func:`_fps_cpu`), elsewhere seven torch kernels per step (:func:`_fps_torch`): the same indices and
+    masks bit for bit (the same float operations in the same order; tests/agents/test_pointnet2.py)."""
     B, P, _ = xyz.shape
-    pts = _index_dtype(xyz).permute(2, 0, 1).contiguous()                    # (3, B, P)
     if generator is None:
         far = torch.zeros(B, 1, dtype=torch.long, device=xyz.device)
     else:
         far = torch.randint(P, (B, 1), generator=generator, device=generator.device).to(xyz.device)
+    if xyz.device.type == "cpu":
+        return _fps_cpu(_index_dtype(xyz), far, num_samples, radius)
+    return _fps_torch(_index_dtype(xyz), far, num_samples, radius)
+
+
+@njit(cache=True)
+def _fps_kernel(x, y, z, start, r2, out, mask):
+    """Coordinates x, y, z (B, P) each, start (B,), out (M, B), mask (M, B, P) or (0, 0, 0) for none; r2 in the
+    coordinates' dtype. ‖p − s‖² = (dx² + dy²) + dz², as the torch loop rounds it."""
+    with_mask = mask.shape[0] > 0
+    dist = np.empty(x.shape[1], dtype=x.dtype)
+    for b in range(x.shape[0]):
+        dist[:] = np.inf
+        far = start[b]
+        for i in range(out.shape[0]):
+            out[i, b] = far
+            cx, cy, cz = x[b, far], y[b, far], z[b, far]
+            for j in range(x.shape[1]):
+                dx, dy, dz = x[b, j] - cx, y[b, j] - cy, z[b, j] - cz
+                d = dx * dx + dy * dy + dz * dz
+                if with_mask:
+                    mask[i, b, j] = d < r2
+                dist[j] = min(dist[j], d)
+            far = np.argmax(dist)                                             # the first maximum
+
+
+def _fps_cpu(xyz: Tensor, far: Tensor, num_samples: int, radius: float | None) -> tuple[Tensor, Tensor | None]:
+    x, y, z = xyz.detach().permute(2, 0, 1).contiguous().numpy()              # (3, B, P)
+    B, P = x.shape
+    out = np.empty((num_samples, B), np.int64)
+    mask = np.empty((num_samples, B, P) if radius is not None else (0, 0, 0), np.bool_)
+    r2 = x.dtype.type(0.0 if radius is None else radius * radius)            # r² rounded to the points' dtype
+    _fps_kernel(x, y, z, far[:, 0].numpy(), r2, out, mask)
+    return torch.from_numpy(out).t(), None if radius is None else torch.from_numpy(mask)
+
+
+def _fps_torch(xyz: Tensor, far: Tensor, num_samples: int, radius: float | None) -> tuple[Tensor, Tensor | None]:
+    B, P, _ = xyz.shape
+    pts = xyz.permute(2, 0, 1).contiguous()                                   # (3, B, P)
     out = torch.empty(num_samples, B, 1, dtype=torch.long, device=xyz.device)
     mask = None if radius is None else torch.empty(num_samples, B, P, dtype=torch.bool, device=xyz.device)
     dist = torch.full((B, P), float("inf"), dtype=pts.dtype, device=xyz.device)
@@ -88,8 +130,8 @@ def farthest_point_sample(xyz: Tensor, num_samples: int, generator: torch.Genera
     """Indices (B, M) of ``num_samples`` farthest points of ``xyz`` (B, P, 3).
 
     Greedy: s₀ = 0 (or uniform from ``generator``), sᵢ = argmaxₚ minⱼ<ᵢ ‖p − s_j‖²; ties take the lowest index.
-    One loop over the M centroids, vectorised over batch and points, on (3, B, P) contiguous buffers written in
-    place (seven kernels per step).
+    On the CPU a compiled loop over batch, centroids and points; elsewhere one loop over the M centroids,
+    vectorised over batch and points (seven kernels per step); the same indices (:func:`_fps`).
     """
     _check_xyz(xyz, "xyz")
     return _fps(xyz, check_int("num_samples", num_samples, 1, xyz.shape[1]), generator)[0]

@@ -41,8 +41,12 @@ def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
 
 
 def _per_token(values: Tensor, index: Tensor | None) -> Tensor:
-    """(B, N, k) as given, or rows (U, k) of distinct conditions spread to the tokens by index (B, N)."""
-    return values if index is None else values[index]
+    """(B, N, k) as given, or rows (U, k) of distinct conditions spread to the tokens by index (B, N).
+
+    ``index_select`` rather than ``values[index]``: the same rows, ~10× faster on CPU forward and backward."""
+    if index is None:
+        return values
+    return values.index_select(0, index.reshape(-1)).view(*index.shape, values.shape[-1])
 
 
 def init_linear(layer: nn.Linear, kind: str, generator: torch.Generator | None = None) -> None:

@@ -68,6 +68,25 @@ def test_fps_generator_start_and_determinism():
     assert (farthest_point_sample(xyz, 10)[:, 0] == 0).all()
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("ties", [False, True])
+def test_fps_compiled_cpu_loop_equals_torch_loop(dtype, ties):
+    """The CPU path (numba) and the torch path (CUDA's) give the same indices and ball masks bit for bit,
+    duplicate points and grid-rounded clouds (exact ties) included."""
+    from agents.models.pointnet2 import _fps_cpu, _fps_torch
+    g = torch.Generator().manual_seed(7)
+    for B, P, M, r in ((1, 300, 64, 0.1), (5, 120, 32, 0.3), (3, 200, 200, None)):
+        xyz = torch.rand(B, P, 3, generator=g, dtype=torch.float64).to(dtype)
+        if ties:
+            xyz = torch.round(xyz * 8) / 8
+            xyz[:, P // 2:] = xyz[:, :P - P // 2]
+        far = torch.randint(P, (B, 1), generator=g)
+        (a, mask_a), (b, mask_b) = _fps_cpu(xyz, far.clone(), M, r), _fps_torch(xyz, far.clone(), M, r)
+        assert torch.equal(a, b)
+        assert (mask_a is None and mask_b is None) or torch.equal(mask_a, mask_b)
+        assert a.shape == (B, M) and (a[:, 0] == far[:, 0]).all()
+
+
 def test_fps_takes_every_point_once_when_m_equals_p():
     xyz = cloud(2, 30, seed=3)[..., :3]
     idx = farthest_point_sample(xyz, 30)
