@@ -110,7 +110,11 @@ def test_failures_are_reported(expert):
     q0 = NEUTRAL.numpy().copy()
     q0[0] = 1.5
     result = HybridExpert(time_limit=0.3).solve(([wall], q0, goal), seed=1)
-    assert not result.success and result.trajectory is None and "task-space plan" in result.reason
+    # the task-space threshold follows the goal's own clearance (min(margin, ends) − 1 µm), so within OMPL's
+    # wall-clock limit a plan into the box may or may not be found (found under load in one CI run): then the
+    # controller cannot follow it — either way the failure and its reason are reported
+    assert not result.success and result.trajectory is None
+    assert "task-space plan" in result.reason or result.reason.startswith("miss:")
     out = q0.copy()
     out[3] = 0.5  # beyond joint 4's upper limit
     assert "joint limits" in expert.solve(([], out, goal)).reason
