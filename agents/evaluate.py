@@ -6,7 +6,8 @@
 **Agents.** ``--checkpoint`` gives one :class:`agents.planner.NeurRAFTPlanner` per regime (``--regimes``: 1xS or
 KxS, S samples per goal — by default the paper's 1 IK × 1, K IK × 1, 1 IK × 5, K IK × 5 — and e.g. Kx10 for a
 test-time compute table), named ``neurraft_<regime>``, acting through an env with
-the checkpoint's N anchors. The references (``--references``) plan dense paths:
+the checkpoint's N anchors; ``--euler-steps`` 2,4,8 adds the flow's Euler steps as a second axis
+(``neurraft_<regime>_e<steps>`` for other than the paper's 2). The references (``--references``) plan dense paths:
 
 * ``pointcloud_ompl`` — a classical planner that sees only the observation (points, q_start, goal pose):
   :class:`agents.references.PointCloudOMPLAgent` (OMPL on the geometry reconstructed from the observed
@@ -83,6 +84,8 @@ __all__ = ["REGIMES", "REFERENCES", "DEFAULT_REFERENCES", "select_problems", "sp
 REGIMES = ("1x1", "Kx1", "1x5", "Kx5")
 REFERENCES = ("pointcloud_ompl", "expert", "hybrid_expert")
 DEFAULT_REFERENCES = ("pointcloud_ompl", "expert")
+#: the paper's flow Euler steps (the planner's default); other counts get an ``_e<steps>`` suffix in agent names
+PAPER_EULER_STEPS = 2
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
@@ -261,6 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--regimes", default=",".join(REGIMES),
                         help="planner regimes, goals x samples: 1xS (the nearest feasible IK goal) or KxS (every "
                              "goal found), S samples each, e.g. Kx10 (the paper's: 1x1, Kx1, 1x5, Kx5)")
+    parser.add_argument("--euler-steps", default="2",
+                        help="flow Euler steps of the planner, comma-separated for a test-time compute sweep "
+                             "(e.g. 2,4,8); agents with other than the paper's 2 are named neurraft_<regime>_e<steps>")
     parser.add_argument("--references", default=",".join(DEFAULT_REFERENCES),
                         help=f"reference planners ({', '.join(REFERENCES)}), or 'none'")
     parser.add_argument("--num-problems", type=int,
@@ -306,15 +312,20 @@ def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | Non
     if bad or not regimes:
         parser.error(f"--regimes: {bad or args.regimes!r} not of the form 1xS or KxS (S >= 1 samples a goal), "
                      "comma-separated")
+    steps = [t.strip() for t in args.euler_steps.split(",") if t.strip()]
+    if not steps or not all(t.isdigit() and int(t) >= 1 for t in steps) or len(set(steps)) < len(steps):
+        parser.error(f"--euler-steps: {args.euler_steps!r} is not a comma-separated list of distinct integers >= 1")
     if args.checkpoint:
         from agents.planner import NeurRAFTPlanner
 
-        for regime in regimes:
-            try:
-                agents[f"neurraft_{regime}"] = NeurRAFTPlanner.from_checkpoint(args.checkpoint, device=args.device,
-                                                                               regime=regime)
-            except (ValueError, OSError) as e:  # an unusable file: agents.checkpoint names it and what is wrong
-                fail(parser, e)
+        for n in map(int, steps):
+            for regime in regimes:
+                name = f"neurraft_{regime}" if n == PAPER_EULER_STEPS else f"neurraft_{regime}_e{n}"
+                try:
+                    agents[name] = NeurRAFTPlanner.from_checkpoint(args.checkpoint, device=args.device,
+                                                                   regime=regime, num_steps=n)
+                except (ValueError, OSError) as e:  # an unusable file: agents.checkpoint names it and what is wrong
+                    fail(parser, e)
     for ref in _names(args.references, REFERENCES, "--references", parser):
         if ref == "pointcloud_ompl":
             agents[ref] = PointCloudOMPLAgent(seed=args.seed, time_limit=args.time_limit, device=args.device)

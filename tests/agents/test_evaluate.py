@@ -273,7 +273,9 @@ def test_cli_errors(subset, capsys):
                           (["--regimes", "2x2", "--references", "none"], "not of the form 1xS or KxS"),
                           (["--regimes", "Kx0", "--references", "none"], "not of the form 1xS or KxS"),
                           (["--split", "no_such_split"], "unknown split"),
-                          (["--num-envs", "0"], "must be >= 1")):
+                          (["--num-envs", "0"], "must be >= 1"),
+                          (["--euler-steps", "2,0", "--references", "none"], "--euler-steps"),
+                          (["--euler-steps", "4,4", "--references", "none"], "distinct")):
         with pytest.raises(SystemExit):
             main(argv)
         assert message in capsys.readouterr().err
@@ -328,6 +330,26 @@ def test_planner_regimes_with_a_tiny_random_model(subset, tmp_path):
     agents = json.loads(other.read_text())["agents"]
     assert [r["num_candidates"] for r in agents["neurraft_1x3"]["records"]] == [3, 3, 3]
     assert [r["num_candidates"] for r in agents["neurraft_Kx2"]["records"]] == [2 * k for k in counts["neurraft_Kx1"]]
+
+
+def test_euler_steps_axis(subset, tmp_path):
+    """--euler-steps 2,3: the paper's 2 keep the plain names, 3 steps get _e3; the chains differ."""
+    from agents.models.anchor_flow import AnchorFlowModel
+    from helpers import planner_config, save_model
+
+    model = AnchorFlowModel(planner_config(6), generator=torch.Generator().manual_seed(0))
+    for p in model.parameters():   # a fresh DiT init predicts 0 whatever the steps: give it weights
+        torch.nn.init.normal_(p, std=0.05, generator=torch.Generator().manual_seed(p.numel()))
+    ckpt = save_model(tmp_path / "tiny.pt", model)
+    path, _ = subset
+    out = tmp_path / "e.json"
+    assert main(["--checkpoint", str(ckpt), "--split", str(path), "--num-problems", "2", "--references", "none",
+                 "--verify", "spheres", "--regimes", "1x1", "--euler-steps", "2,3", "--candidates", "skip",
+                 "--json", str(out), "--save", str(tmp_path / "e.h5"), "--quiet"]) == 0
+    assert list(json.loads(out.read_text())["agents"]) == ["neurraft_1x1", "neurraft_1x1_e3"]
+    with h5py.File(tmp_path / "e.h5", "r") as f:
+        anchors = f["anchors"][:]
+    assert anchors.shape == (4, 6, 7) and not np.allclose(anchors[:2], anchors[2:])
 
 
 def test_a_plan_without_ik_goal_counts_as_one_infeasible_candidate():
