@@ -1,4 +1,4 @@
-"""scripts/results_table.py --paired on hand-made evaluate JSONs: counts, gained / lost and the exact McNemar p
+"""scripts/results_table.py --paired / --within on hand-made evaluate JSONs: counts, gained / lost and the exact McNemar p
 worked by hand, violation counts, and runs over different problems refused in one line."""
 import json
 from pathlib import Path
@@ -6,10 +6,13 @@ from pathlib import Path
 import pytest
 
 
+def records(success: list[bool], limits: list[bool]) -> list[dict]:
+    return [{"problem_index": 10 * i, "success": s, "joint_limit_violation": j, "self_collision": False}
+            for i, (s, j) in enumerate(zip(success, limits))]
+
+
 def write_run(path: Path, success: list[bool], limits: list[bool]) -> str:
-    records = [{"problem_index": 10 * i, "success": s, "joint_limit_violation": j, "self_collision": False}
-               for i, (s, j) in enumerate(zip(success, limits))]
-    path.write_text(json.dumps({"agents": {"neurraft_1x1": {"records": records}}}))
+    path.write_text(json.dumps({"agents": {"neurraft_1x1": {"records": records(success, limits)}}}))
     return str(path)
 
 
@@ -31,3 +34,20 @@ def test_paired_runs_must_share_their_problems(script, tmp_path, capsys):
     assert err == "results_table: agent 'neurraft_1x1': the two files do not hold the same problems"
     with pytest.raises(SystemExit):
         script.main(["--paired", a])
+
+
+def test_within_one_file_hand_worked(script, tmp_path, capsys):
+    # the same counts as above, two agents of one sweep file; then an unknown agent and a bad pair: one line each
+    path = tmp_path / "sweep.json"
+    path.write_text(json.dumps({"agents": {
+        "neurraft_Kx5_e8": {"records": records([1, 1, 1, 1, 0, 0], [0, 0, 0, 0, 1, 0])},
+        "neurraft_Kx5": {"records": records([0, 0, 0, 1, 0, 0], [1, 1, 0, 0, 0, 0])}}}))
+    assert script.main([str(path), "--within", "neurraft_Kx5_e8:neurraft_Kx5"]) == 0
+    assert capsys.readouterr().out.strip() == (
+        "neurraft_Kx5_e8 vs neurraft_Kx5: n = 6, solved 4 vs 1 (+50.0 points), +3 / -0, exact McNemar p = 0.250; "
+        "joint-limit violations 1 vs 2, self collisions 0 vs 0")
+    assert script.main([str(path), "--within", "neurraft_Kx5:neurraft_1x1"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"results_table: {path}: no agent 'neurraft_1x1' (agents: neurraft_Kx5_e8, neurraft_Kx5)")
+    assert script.main([str(path), "--within", "neurraft_Kx5"]) == 2
+    assert "TREATED:CONTROL" in capsys.readouterr().err
