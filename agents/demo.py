@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     from agents.cli_files import fail
     from raft_gym.validate import check_output_directory
     from agents.eval_report import to_json, to_markdown
-    from agents.evaluate import build_agents, evaluate, split_problems
+    from agents.evaluate import PAPER_EULER_STEPS, build_agents, evaluate, split_problems
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -107,11 +107,13 @@ def main(argv: list[str] | None = None) -> int:
     agents = {}
     for label, checkpoint in checkpoints.items():
         planners = build_agents(argparse.Namespace(checkpoint=checkpoint, regimes=args.regimes, references="none",
-                                                   device=args.device, seed=args.seed), parser)
+                                                   euler_steps=str(PAPER_EULER_STEPS), device=args.device,
+                                                   seed=args.seed), parser)
         agents.update({name.replace("neurraft", label): planner for name, planner in planners.items()})
     if args.references != "none":
         agents.update(build_agents(argparse.Namespace(checkpoint=None, regimes=args.regimes,
-                                                      references=args.references, device=args.device,
+                                                      references=args.references, euler_steps=str(PAPER_EULER_STEPS),
+                                                      device=args.device,
                                                       seed=args.seed, time_limit=1.0, expert_time_limit=2.0,
                                                       hybrid_time_limit=5.0), parser))
     records = evaluate(agents, args.split, device=args.device, seed=args.seed, progress=not args.quiet,
