@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_planner.py [--preset paper|cpu_small|both] [--regime Kx5] [--threads 1]
                                                  [--num-problems 3] [--repeats 2] [--device cpu] [--json out.json]
+                                                 [--euler-steps 2]
                                                  [--checkpoint agents/checkpoints/cpu_small.pt ...]
 
 What is measured:
@@ -81,13 +82,13 @@ def random_model(preset: str, seed: int, device: str) -> AnchorFlowModel:
     return model.to(device).eval()
 
 
-def time_model(label: str, model: AnchorFlowModel, obs: list[dict], regime: str, repeats: int, device: str,
+def time_model(label: str, model: AnchorFlowModel, obs: list[dict], settings: dict, repeats: int, device: str,
                seed: int) -> list[dict]:
     """Two rows (wall clock, process CPU) of median stage times (ms) over problems × repeats, with and without
     early exit."""
     rows = {clock: {"preset": label, "clock": clock} for clock in ("wall", "cpu")}
     for early in (True, False):
-        planner = NeurRAFTPlanner(model, PlannerConfig(regime=regime, early_exit=early), device, seed)
+        planner = NeurRAFTPlanner(model, PlannerConfig(**settings, early_exit=early), device, seed)
         planner.plan(obs[0])                                                  # warm-up
         got = {clock: {s: [] for s in (*STAGES, "total")} for clock in rows}
         candidates, checked = [], []
@@ -127,17 +128,17 @@ def matmul_gflops(seconds: float = 0.5, n: int = 1024) -> float:
     return best
 
 
-def plan_flops(model: AnchorFlowModel, obs: dict, regime: str, device: str, seed: int) -> float:
+def plan_flops(model: AnchorFlowModel, obs: dict, settings: dict, device: str, seed: int) -> float:
     """Dense-math FLOPs (matmuls, convolutions, attention: torch's FlopCounterMode) of one plan call."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    planner = NeurRAFTPlanner(model, PlannerConfig(regime=regime), device, seed)
+    planner = NeurRAFTPlanner(model, PlannerConfig(**settings), device, seed)
     with FlopCounterMode(display=False) as counter:
         planner.plan(obs)
     return float(counter.get_total_flops())
 
 
-def flop_bound_rows(rows: list[dict], models: dict, obs: list[dict], regime: str, device: str, seed: int
+def flop_bound_rows(rows: list[dict], models: dict, obs: list[dict], settings: dict, device: str, seed: int
                     ) -> list[dict]:
     """Per model (label → model): FLOPs of one plan (first problem), the matmul rate, the bound = FLOPs / rate,
     and the wall clock's network (encoder + flow) and total latency as multiples of it."""
@@ -146,7 +147,7 @@ def flop_bound_rows(rows: list[dict], models: dict, obs: list[dict], regime: str
     for r in rows:
         if r["clock"] != "wall":
             continue
-        gflop = plan_flops(models[r["preset"]], obs[0], regime, device, seed) / 1e9
+        gflop = plan_flops(models[r["preset"]], obs[0], settings, device, seed) / 1e9
         bound = gflop / rate * 1e3
         out.append({"preset": r["preset"], "gflop": gflop, "matmul_gflops": rate, "bound_ms": bound,
                     "network_x": (r["encoder_ms"] + r["flow_ms"]) / bound, "total_x": r["total_ms"] / bound})
@@ -177,7 +178,8 @@ def table(rows: list[dict], header: str) -> str:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--preset", choices=(*PRESETS, "both"), default="both")
-    ap.add_argument("--regime", choices=("1x1", "1x5", "Kx1", "Kx5"), default="Kx5")
+    ap.add_argument("--regime", choices=("1x1", "1x5", "Kx1", "Kx5", "Kx10"), default="Kx5")
+    ap.add_argument("--euler-steps", type=int, default=2, help="flow Euler steps (the paper's 2)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (restored afterwards)")
     ap.add_argument("--num-problems", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=2)
@@ -187,8 +189,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--checkpoint", type=Path, nargs="+", help="time these trained checkpoints instead of the "
                     "random-weight presets")
     args = ap.parse_args(argv)
-    if args.threads < 1 or args.num_problems < 1 or args.repeats < 1:
-        ap.error("--threads, --num-problems and --repeats must be >= 1")
+    if min(args.threads, args.num_problems, args.repeats, args.euler_steps) < 1:
+        ap.error("--threads, --num-problems, --repeats and --euler-steps must be >= 1")
+    settings = {"regime": args.regime, "num_steps": args.euler_steps}
     for path in args.checkpoint or ():
         if not path.is_file():
             ap.error(f"--checkpoint {path}: no such file")
@@ -202,18 +205,18 @@ def main(argv=None) -> dict:
             models = {p: random_model(p, args.seed, args.device)
                       for p in (PRESETS if args.preset == "both" else (args.preset,))}
         rows = [row for label, model in models.items()
-                for row in time_model(label, model, obs, args.regime, args.repeats, args.device, args.seed)]
-        bounds = flop_bound_rows(rows, models, obs, args.regime, args.device, args.seed) if args.device == "cpu" else []
+                for row in time_model(label, model, obs, settings, args.repeats, args.device, args.seed)]
+        bounds = flop_bound_rows(rows, models, obs, settings, args.device, args.seed) if args.device == "cpu" else []
     finally:
         torch.set_num_threads(previous)
-    header = (f"NeurRAFT plan latency per problem, regime {args.regime}, ms (median of {args.num_problems} problems "
+    header = (f"NeurRAFT plan latency per problem, regime {args.regime}, {args.euler_steps} Euler steps, ms (median of {args.num_problems} problems "
               f"× {args.repeats}); {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
               f"torch {torch.__version__}, {args.threads} thread(s), device {args.device}")
     print(table(rows, header))
     if bounds:
         print("\nFLOP bound (CPU): dense-math FLOPs of one plan ÷ this CPU's float32 matmul rate at these threads\n")
         print(flop_table(bounds))
-    result = {"header": header, "regime": args.regime, "threads": args.threads, "device": args.device, "rows": rows,
+    result = {"header": header, "regime": args.regime, "euler_steps": args.euler_steps, "threads": args.threads, "device": args.device, "rows": rows,
               "flop_bound": bounds}
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -65,8 +65,21 @@ def test_problems_cycle_families_and_types(bench):
 
 
 def test_bad_sizes_rejected(bench):
-    with pytest.raises(SystemExit):
-        bench.main(["--num-problems", "0"])
+    for argv in (["--num-problems", "0"], ["--euler-steps", "0"]):
+        with pytest.raises(SystemExit):
+            bench.main(argv)
+
+
+def test_euler_steps_scale_the_flow_flops(bench):
+    """4 Euler steps run the network twice as often as 2: the plan's FLOPs grow by the flow's share."""
+    model = bench.random_model("cpu_small", 0, "cpu")
+    obs = bench.observations(bench.make_problems(1, 0), 0)[0]
+    two, four = (bench.plan_flops(model, obs, {"regime": "1x1", "num_steps": n}, "cpu", 0) for n in (2, 4))
+    result = bench.main(["--preset", "cpu_small", "--regime", "1x1", "--euler-steps", "4", "--num-problems", "1",
+                         "--repeats", "1"])
+    assert result["euler_steps"] == 4 and "4 Euler steps" in result["header"]
+    assert result["flop_bound"][0]["gflop"] * 1e9 == pytest.approx(four)
+    assert 1.2 * two < four < 2 * two
 
 
 def test_a_trained_checkpoint_is_timed_under_its_file_name(bench, capsys):
