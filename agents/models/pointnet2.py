@@ -59,7 +59,7 @@ def _fps(xyz: Tensor, num_samples: int, generator: torch.Generator | None, radiu
     """FPS indices (B, M) and, given ``radius``, the ball mask (M, B, P) of every centroid: the loop already
     computes ‖p − sᵢ‖² for all points, so the ball query costs one comparison per step. On the CPU a compiled
     loop (:func:`_fps_cpu`), elsewhere seven torch kernels per step (:func:`_fps_torch`): the same indices and
-    masks bit for bit (the same float operations in the same order; tests/agents/test_pointnet2.py)."""
+    masks bit for bit (the same float operations in the same order; tests/agents/test_models.py)."""
     B, P, _ = xyz.shape
     if generator is None:
         far = torch.zeros(B, 1, dtype=torch.long, device=xyz.device)
