@@ -35,7 +35,7 @@ from raft_gym.scene.scenes import SCENE_TYPES, generate_scene
 
 __all__ = ["FORMAT_NAME", "FORMAT_VERSION", "META", "SEQUENCE_LENGTH", "TIMING_COLUMNS", "digest", "scene_seed",
            "neutral_draws", "rebuild_global_path", "primitive_table", "volume_candidates", "is_compact_shard",
-           "fingerprint", "matches_fingerprint", "CompactShard"]
+           "fingerprint", "matches_fingerprint", "rebuilt_tables", "CompactShard"]
 
 FORMAT_NAME = "raft_gym.compact_demos"
 FORMAT_VERSION = 3  # 2: exact hashes of the rebuilt rows (read, upgradable); 1: every row stored (read)
@@ -147,6 +147,14 @@ def _member(version, key: str) -> str | None:
         return None
     return VERSION_2_HASHES.get(key, key) if version == 2 else key
 
+
+
+def rebuilt_tables(arrays) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Row → (kinds, values, q_start, q_goal) of :meth:`CompactShard.rebuilt`'s flat arrays (shapes unchecked)."""
+    counts = np.asarray(arrays["counts"], np.int64)
+    ends = np.cumsum(counts)
+    return {int(i): (arrays["kinds"][e - n:e], arrays["values"][e - n:e], arrays["q_start"][k], arrays["q_goal"][k])
+            for k, (i, n, e) in enumerate(zip(np.asarray(arrays["rows"]), counts, ends))}
 
 class CompactShard:
     """A compact shard read into memory and validated (ValueError naming the file and the member).
@@ -332,15 +340,14 @@ class CompactShard:
         """Take :meth:`rebuilt`'s ``arrays`` in place of rebuilding; ValueError (nothing taken) unless every row
         matches the shard's own checks."""
         rows, counts = np.asarray(arrays["rows"]), np.asarray(arrays["counts"], np.int64)
-        ends, paths = np.cumsum(counts), np.asarray(arrays["sparse_paths"], np.float64)
+        paths = np.asarray(arrays["sparse_paths"], np.float64)
         shapes = {"counts": (len(rows),), "kinds": (int(counts.sum()),), "values": (int(counts.sum()), 10),
                   "q_start": (len(rows), 7), "q_goal": (len(rows), 7),
                   "sparse_paths": (int(self.columns["global_sparse"].sum()), SEQUENCE_LENGTH, 7)}
         if not np.array_equal(rows, self.rebuilt_rows) or \
                 any(np.shape(arrays[k]) != shape for k, shape in shapes.items()):
             raise ValueError(f"{self.path}: the rebuilt arrays are not this shard's")
-        tables = {int(i): (arrays["kinds"][e - n:e], arrays["values"][e - n:e], arrays["q_start"][k], arrays["q_goal"][k])
-                  for k, (i, n, e) in enumerate(zip(rows, counts, ends))}
+        tables = rebuilt_tables(arrays)
         if not all(self._table_matches(i, row) for i, row in tables.items()) or \
                 not all(self._matches(h, p) for p, h in zip(paths, self.columns["global_check"])):
             raise ValueError(f"{self.path}: the rebuilt arrays do not match the shard's checks")

@@ -15,7 +15,7 @@ import numpy as np
 
 from raft_gym.data.compact import (FORMAT_NAME, FORMAT_VERSION, META, NEUTRAL_COLUMN, OTHER_COLUMNS, ROW_COLUMNS,
                                    SEQUENCE_LENGTH, ZIP_TIME, CompactShard, fingerprint, neutral_draws,
-                                   primitive_table, rebuild_global_path, scene_seed, volume_candidates)
+                                   primitive_table, rebuild_global_path, rebuilt_tables, scene_seed, volume_candidates)
 from raft_gym.files import write_atomic
 from raft_gym.problems import PROBLEM_TYPES, PlanningProblem
 from raft_gym.scene.scenes import SCENE_TYPES, generate_scene
@@ -165,10 +165,8 @@ def upgrade_shard(path: str | os.PathLike) -> bool:
     rebuilt = shard.rebuilt()  # each row checked against its exact hash
     cols = {k: v.copy() for k, v in shard.columns.items()}
     cols["scene_check"][:] = 0.0  # the writer's value for a stored scene
-    ends = np.cumsum(rebuilt["counts"])
-    for k, (i, n, end) in enumerate(zip(rebuilt["rows"], rebuilt["counts"], ends)):
-        cols["scene_check"][i] = fingerprint(rebuilt["kinds"][end - n:end], rebuilt["values"][end - n:end],
-                                             rebuilt["q_start"][k], rebuilt["q_goal"][k])
+    for i, table in rebuilt_tables(rebuilt).items():
+        cols["scene_check"][i] = fingerprint(*table)
     cols["global_check"] = np.array([fingerprint(p) for p in rebuilt["sparse_paths"]], np.float64)
     write_atomic(path, shard_bytes(cols, shard.summary))
     return True

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from raft_gym.data.compact import (FORMAT_VERSION, META, REBUILD_MEMBERS, CompactShard, digest, fingerprint, matches_fingerprint,
-                                   rebuild_global_path)
+                                   rebuild_global_path, rebuilt_tables)
 from raft_gym.data.compact_write import DemoRow, rows_to_columns, shard_bytes, upgrade_shard, write_compact_shard
 from raft_gym.data.demo_set import read_manifest, regenerate_shard, upgrade_demo_set, verified_shards
 from raft_gym.data.generate import GenerateConfig, generate
@@ -196,11 +196,9 @@ def _as_format_2(shard: CompactShard, path: Path, flip_row: int | None = None) -
     """``shard`` written as format 2 (exact 32-bit hashes of the rebuilt rows; ``flip_row``'s scene hash wrong,
     as another machine's BLAS makes it)."""
     rebuilt, cols = shard.rebuilt(), dict(shard.columns)
-    ends = np.cumsum(rebuilt["counts"])
     scene_hash = np.zeros(len(shard), np.uint32)
-    for k, (i, n, end) in enumerate(zip(rebuilt["rows"], rebuilt["counts"], ends)):
-        scene_hash[i] = digest(rebuilt["kinds"][end - n:end], rebuilt["values"][end - n:end],
-                               rebuilt["q_start"][k], rebuilt["q_goal"][k]) ^ (i == flip_row)
+    for i, table in rebuilt_tables(rebuilt).items():
+        scene_hash[i] = digest(*table) ^ (i == flip_row)
     cols["scene_hash"], cols["global_hash"] = scene_hash, np.array([digest(p) for p in rebuilt["sparse_paths"]],
                                                                    np.uint32)
     _write_members(path, {k: v for k, v in cols.items() if k not in ("scene_check", "global_check")},
