@@ -87,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     from agents.cli_files import fail
     from raft_gym.validate import check_output_directory
     from agents.eval_report import to_json, to_markdown
-    from agents.evaluate import PAPER_EULER_STEPS, build_agents, evaluate, split_problems
+    from agents.evaluate import build_agents, evaluate, split_problems
+    from agents.evaluate import build_parser as build_eval_parser
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -104,18 +105,17 @@ def main(argv: list[str] | None = None) -> int:
         fail(parser, e)
     if args.threads:
         torch.set_num_threads(args.threads)
+    # `raft-gym evaluate`'s own defaults (Euler steps, reference time limits), with the demo's choices on top
+    defaults = {**vars(build_eval_parser().parse_args([])), "regimes": args.regimes, "device": args.device,
+                "seed": args.seed}
     agents = {}
     for label, checkpoint in checkpoints.items():
-        planners = build_agents(argparse.Namespace(checkpoint=checkpoint, regimes=args.regimes, references="none",
-                                                   euler_steps=str(PAPER_EULER_STEPS), device=args.device,
-                                                   seed=args.seed), parser)
+        planners = build_agents(argparse.Namespace(**{**defaults, "checkpoint": checkpoint, "references": "none"}),
+                                parser)
         agents.update({name.replace("neurraft", label): planner for name, planner in planners.items()})
     if args.references != "none":
-        agents.update(build_agents(argparse.Namespace(checkpoint=None, regimes=args.regimes,
-                                                      references=args.references, euler_steps=str(PAPER_EULER_STEPS),
-                                                      device=args.device,
-                                                      seed=args.seed, time_limit=1.0, expert_time_limit=2.0,
-                                                      hybrid_time_limit=5.0), parser))
+        agents.update(build_agents(argparse.Namespace(**{**defaults, "checkpoint": None,
+                                                         "references": args.references}), parser))
     records = evaluate(agents, args.split, device=args.device, seed=args.seed, progress=not args.quiet,
                        num_problems=args.num_problems)
     names = " vs ".join(Path(p).name for p in checkpoints.values())

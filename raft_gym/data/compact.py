@@ -148,13 +148,13 @@ def _member(version, key: str) -> str | None:
     return VERSION_2_HASHES.get(key, key) if version == 2 else key
 
 
-
 def rebuilt_tables(arrays) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Row → (kinds, values, q_start, q_goal) of :meth:`CompactShard.rebuilt`'s flat arrays (shapes unchecked)."""
     counts = np.asarray(arrays["counts"], np.int64)
     ends = np.cumsum(counts)
     return {int(i): (arrays["kinds"][e - n:e], arrays["values"][e - n:e], arrays["q_start"][k], arrays["q_goal"][k])
             for k, (i, n, e) in enumerate(zip(np.asarray(arrays["rows"]), counts, ends))}
+
 
 class CompactShard:
     """A compact shard read into memory and validated (ValueError naming the file and the member).
