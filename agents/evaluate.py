@@ -7,7 +7,8 @@
 KxS, S samples per goal — by default the paper's 1 IK × 1, K IK × 1, 1 IK × 5, K IK × 5 — and e.g. Kx10 for a
 test-time compute table), named ``neurraft_<regime>``, acting through an env with
 the checkpoint's N anchors; ``--euler-steps`` 2,4,8 adds the flow's Euler steps as a second axis
-(``neurraft_<regime>_e<steps>`` for other than the paper's 2). The references (``--references``) plan dense paths:
+(``neurraft_<regime>_e<steps>`` for other than the paper's 2); ``--cloud-margin`` sets the planner's cloud
+margin for the run. The references (``--references``) plan dense paths:
 
 * ``pointcloud_ompl`` — a classical planner that sees only the observation (points, q_start, goal pose):
   :class:`agents.references.PointCloudOMPLAgent` (OMPL on the geometry reconstructed from the observed
@@ -56,6 +57,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import sys
@@ -267,6 +269,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--euler-steps", default="2",
                         help="flow Euler steps of the planner, comma-separated for a test-time compute sweep "
                              "(e.g. 2,4,8); agents with other than the paper's 2 are named neurraft_<regime>_e<steps>")
+    parser.add_argument("--cloud-margin", type=float,
+                        help="planner: the margin (m) its candidate filter keeps from the observed points (None: "
+                             "PlannerConfig's 5 mm); one value a run, recorded in the JSON's settings")
     parser.add_argument("--references", default=",".join(DEFAULT_REFERENCES),
                         help=f"reference planners ({', '.join(REFERENCES)}), or 'none'")
     parser.add_argument("--num-problems", type=int,
@@ -318,12 +323,15 @@ def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | Non
     if args.checkpoint:
         from agents.planner import NeurRAFTPlanner
 
+        if args.cloud_margin is not None and not (math.isfinite(args.cloud_margin) and args.cloud_margin >= 0):
+            parser.error(f"--cloud-margin must be a finite number >= 0 (m), got {args.cloud_margin}")
+        margin = {} if args.cloud_margin is None else {"margin": args.cloud_margin}
         for n in map(int, steps):
             for regime in regimes:
                 name = f"neurraft_{regime}" if n == PAPER_EULER_STEPS else f"neurraft_{regime}_e{n}"
                 try:
                     agents[name] = NeurRAFTPlanner.from_checkpoint(args.checkpoint, device=args.device,
-                                                                   regime=regime, num_steps=n)
+                                                                   regime=regime, num_steps=n, **margin)
                 except (ValueError, OSError) as e:  # an unusable file: agents.checkpoint names it and what is wrong
                     fail(parser, e)
     for ref in _names(args.references, REFERENCES, "--references", parser):

@@ -281,6 +281,25 @@ def test_cli_errors(subset, capsys):
         assert message in capsys.readouterr().err
 
 
+def test_cloud_margin_reaches_every_planner_and_bad_values_are_one_line(subset, tmp_path, capsys):
+    from agents.models.anchor_flow import AnchorFlowModel
+    from helpers import planner_config, save_model
+
+    ckpt = save_model(tmp_path / "tiny.pt", AnchorFlowModel(planner_config(6)))
+    parser = build_parser()
+    agents = build_agents(parser.parse_args(["--checkpoint", str(ckpt), "--regimes", "1x1,Kx5", "--euler-steps",
+                                             "2,4", "--cloud-margin", "0.02", "--references", "none"]))
+    assert len(agents) == 4 and {a.config.margin for a in agents.values()} == {0.02}
+    default, = build_agents(parser.parse_args(["--checkpoint", str(ckpt), "--regimes", "1x1",
+                                               "--references", "none"])).values()
+    assert default.config.margin == 0.005
+    for argv, message in ((["--checkpoint", str(ckpt), "--cloud-margin", "-0.01"], "--cloud-margin"),
+                          (["--checkpoint", str(ckpt), "--cloud-margin", "nan"], "--cloud-margin")):
+        with pytest.raises(SystemExit):
+            main(argv)
+        assert message in capsys.readouterr().err
+
+
 def test_planner_regimes_with_a_tiny_random_model(subset, tmp_path):
     """The four regimes of a randomly initialised tiny model from a checkpoint file, through the CLI; the
     regimes' candidate counts follow their goals × samples, and every candidate is scored against the true
