@@ -62,12 +62,16 @@ def _compare(name: str, treated: dict[int, dict], control: dict[int, dict]) -> s
 
 
 def paired_rows(treated_path: str, control_path: str) -> list[str]:
-    """One line per agent of both files: its paired comparison on the problems they share (all of them)."""
+    """One line per agent of both files (an agent of one file only, e.g. a reference run once, is skipped): its
+    paired comparison on the problems they share (all of them)."""
     treated, control = _by_problem(treated_path), _by_problem(control_path)
-    for agent in treated:
-        if agent not in control or sorted(treated[agent]) != sorted(control[agent]):
+    shared = [agent for agent in treated if agent in control]
+    if not shared:
+        raise ValueError(f"the two files share no agent ({', '.join(treated)} vs {', '.join(control)})")
+    for agent in shared:
+        if sorted(treated[agent]) != sorted(control[agent]):
             raise ValueError(f"agent {agent!r}: the two files do not hold the same problems")
-    return [_compare(agent, treated[agent], control[agent]) for agent in treated]
+    return [_compare(agent, treated[agent], control[agent]) for agent in shared]
 
 
 def within_rows(path: str, pairs: list[str]) -> list[str]:

@@ -34,6 +34,22 @@ def test_paired_runs_must_share_their_problems(script, tmp_path, capsys):
     assert err == "results_table: agent 'neurraft_1x1': the two files do not hold the same problems"
     with pytest.raises(SystemExit):
         script.main(["--paired", a])
+    capsys.readouterr()
+    other = tmp_path / "o.json"
+    other.write_text(json.dumps({"agents": {"pointcloud_ompl": {"records": records([1, 0], [0, 0])}}}))
+    assert script.main(["--paired", a, str(other)]) == 2
+    assert capsys.readouterr().err.strip() == ("results_table: the two files share no agent (neurraft_1x1 vs "
+                                               "pointcloud_ompl)")
+
+
+def test_paired_skips_an_agent_of_one_file_only(script, tmp_path, capsys):
+    """A reference evaluated in one of the runs only (e.g. OMPL beside the new checkpoint) is not compared."""
+    a = tmp_path / "a.json"
+    a.write_text(json.dumps({"agents": {"neurraft_1x1": {"records": records([1, 1], [0, 0])},
+                                        "pointcloud_ompl": {"records": records([1, 0], [0, 0])}}}))
+    b = write_run(tmp_path / "b.json", [0, 1], [0, 0])
+    assert script.main(["--paired", str(a), b]) == 0
+    assert capsys.readouterr().out.strip().startswith("neurraft_1x1: n = 2, solved 2 vs 1 (+50.0 points), +1 / -0")
 
 
 def test_within_one_file_hand_worked(script, tmp_path, capsys):
