@@ -149,6 +149,10 @@ def test_shipped_configs():
     small = load_config(REPO / "configs/pretrain/cpu_small.yaml", ["model.num_anchors=4", "lr=3e-4"])
     assert small.model["preset"] == "cpu_small" and small.model_config().num_anchors == 4 and small.lr == 3e-4
     assert small.max_steps is not None and small.run_dir == "runs/pretrain/cpu_small"
+    v2 = load_config(REPO / "configs/pretrain/cpu_small_v2.yaml")  # the data-scaling point n16000_s640000
+    assert (v2.data, v2.data_limit, v2.max_steps, v2.batch_size) == (["demos/v1"], 16000, 10000, 64)
+    same = ("model", "lr", "schedule", "warmup_steps", "min_lr", "use_kin", "seed")
+    assert all(getattr(v2, k) == getattr(load_config(REPO / "configs/pretrain/cpu_small.yaml"), k) for k in same)
 
 
 def test_config_errors(tmp_path, demo_dir):
