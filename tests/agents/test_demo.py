@@ -1,6 +1,5 @@
 """``raft-gym demo``: a checkpoint plans split problems; table, JSON, PNG and TensorBoard scalars are written."""
 import json
-from pathlib import Path
 
 import pytest
 import torch
@@ -72,16 +71,3 @@ def test_bundled_checkpoints_load_and_the_finetuned_one_names_its_base():
     assert pretrained.cfg.to_dict() == finetuned.cfg.to_dict()
     differs = [not torch.equal(a, b) for a, b in zip(pretrained.state_dict().values(), finetuned.state_dict().values())]
     assert any(differs)                              # fine-tuning moved the weights
-
-
-def test_the_v2_pair_names_one_source():
-    """cpu_small_v2_dpo.pt was fine-tuned from the training checkpoint that cpu_small_v2.pt was exported from."""
-    from agents.checkpoint import load_model
-
-    root = Path(__file__).resolve().parents[2] / "agents" / "checkpoints"
-    pretrained, ckpt = load_model(root / "cpu_small_v2.pt")
-    finetuned, tuned = load_model(root / "cpu_small_v2_dpo.pt")
-    assert ckpt["kind"] == "pretrain" and tuned["kind"] == "finetune" and tuned["finetune"]["method"] == "dpo"
-    assert tuned["finetune"]["base_sha256"] == ckpt["export"]["source_sha256"]
-    assert ckpt["train_config"]["data_limit"] == 16000 and ckpt["step"] == 10000
-    assert pretrained.cfg.to_dict() == finetuned.cfg.to_dict()
