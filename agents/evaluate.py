@@ -57,7 +57,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import sys
@@ -78,7 +77,7 @@ from raft_gym.envs import PlanningVectorEnv, check_problem
 from raft_gym.files import write_atomic
 from raft_gym.formats import read_problem_file
 from raft_gym.problems import PlanningProblem
-from raft_gym.validate import check_output_file
+from raft_gym.validate import check_number, check_output_file
 
 __all__ = ["REGIMES", "REFERENCES", "DEFAULT_REFERENCES", "select_problems", "split_problems", "score_candidates",
            "evaluate", "build_parser", "build_agents", "main"]
@@ -323,9 +322,11 @@ def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | Non
     if args.checkpoint:
         from agents.planner import NeurRAFTPlanner
 
-        if args.cloud_margin is not None and not (math.isfinite(args.cloud_margin) and args.cloud_margin >= 0):
-            parser.error(f"--cloud-margin must be a finite number >= 0 (m), got {args.cloud_margin}")
-        margin = {} if args.cloud_margin is None else {"margin": args.cloud_margin}
+        try:
+            margin = {} if args.cloud_margin is None else {
+                "margin": check_number("--cloud-margin", args.cloud_margin, 0)}
+        except ValueError as e:
+            fail(parser, e)
         for n in map(int, steps):
             for regime in regimes:
                 name = f"neurraft_{regime}" if n == PAPER_EULER_STEPS else f"neurraft_{regime}_e{n}"
