@@ -276,13 +276,21 @@ def step_stats(args, plan: Plan) -> dict:
                 points[point.tag][r][name] = compare_runs(success[point.tag][r], success[other.tag][r])
     problems = len(next(iter(success.values()))["1x1"][0])
     stats = {"problems": problems, "batch_size": plan.batch_size,
-             "variants": {k: str(v) for k, v in plan.variants.items()}, "points": points,
+             "variants": {k: _shown(v) for k, v in plan.variants.items()}, "points": points,
              "pending": [p.tag for p in plan.points() if p not in done]}
     write_json_atomic(args.out / "stats.json", stats)
     markdown = stats_markdown(stats)
     write_atomic(args.out / "stats.md", markdown)
     print(markdown)
     return stats
+
+
+def _shown(path: Path) -> str:
+    """A recipe path as the records print it: relative to the working directory when inside it (no machine paths)."""
+    try:
+        return str(path.relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
 
 
 def stats_markdown(stats: dict) -> str:
