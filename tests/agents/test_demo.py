@@ -71,3 +71,20 @@ def test_bundled_checkpoints_load_and_the_finetuned_one_names_its_base():
     assert pretrained.cfg.to_dict() == finetuned.cfg.to_dict()
     differs = [not torch.equal(a, b) for a, b in zip(pretrained.state_dict().values(), finetuned.state_dict().values())]
     assert any(differs)                              # fine-tuning moved the weights
+
+
+def test_bundled_iterated_dpo_checkpoint_records_its_round():
+    """cpu_small_dpo_r3.pt: the same network after two more DPO rounds; it records round three's pairs."""
+    from agents.checkpoint import load_model
+    from agents.demo import BUNDLED_CHECKPOINT, BUNDLED_FINETUNED
+
+    path = BUNDLED_CHECKPOINT.parent / "cpu_small_dpo_r3.pt"
+    model, ckpt = load_model(path)
+    first, _ = load_model(BUNDLED_FINETUNED)
+    assert ckpt["kind"] == "finetune" and ckpt["finetune"]["method"] == "dpo" and path.stat().st_size < 5e6
+    settings = ckpt["finetune"]["prefs"]["settings"]
+    assert (settings["data"], settings["offset"], settings["limit"], settings["num_steps"]) == (["demos/v1"], 18000,
+                                                                                                 2000, 8)
+    assert settings["checkpoint_sha256"] == ckpt["finetune"]["base_sha256"]
+    assert model.cfg.to_dict() == first.cfg.to_dict()
+    assert any(not torch.equal(a, b) for a, b in zip(model.state_dict().values(), first.state_dict().values()))
