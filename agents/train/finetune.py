@@ -56,7 +56,8 @@ METHODS = BUILTIN_METHODS
 LOSS_TERMS = {name: FINETUNE_METHODS[name].LOSS_TERMS for name in METHODS}
 
 PROBLEMS = {"stride": 1, "offset": 0, "limit": None}
-PREFS = {"dir": "runs/prefs/default", "source": "planner", "samples": 5, "num_ik": 8, "margin": 0.01, "chunk": 64}
+PREFS = {"dir": "runs/prefs/default", "source": "planner", "samples": 5, "num_ik": 8, "margin": 0.01, "pairs": 1,
+         "chunk": 64}
 ENV = {"verify": "spheres", "num_waypoints": 50, "reward": "clearance"}
 MONITOR = {"every": 50, "problems": 8, "samples": 4}
 BUDGET = {"reward_evals": None, "grad_steps": None}
@@ -145,7 +146,7 @@ class FinetuneConfig(DictConfig):
         if not isinstance(self.prefs["dir"], str) or not self.prefs["dir"]:
             fail("prefs.dir", f"must be a non-empty path, got {self.prefs['dir']!r}")
         check_choice("prefs.source", self.prefs["source"], SOURCES)
-        for key in ("samples", "num_ik", "chunk"):
+        for key in ("samples", "num_ik", "pairs", "chunk"):
             check_int(f"prefs.{key}", self.prefs[key], 1)
         self.prefs["margin"] = check_float("prefs.margin", self.prefs["margin"], 0.0)
         for key, lo in (("batch_size", 1), ("group_size", 2), ("updates_per_iteration", 1), ("num_steps", 1),

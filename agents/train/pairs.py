@@ -19,8 +19,10 @@ For each context c of a strided subset of the training demonstrations (``problem
    (tested), without drawing observations. Each scored candidate is one env reward evaluation. Problems come from
    the shards' stored ``problem_json`` (exact replay); rows without it (original MπNets files) get a problem
    rebuilt from the row (:class:`agents.train.rewards.DatasetProblems`).
-3. **Pair** (:func:`select_pair`): winner = argmax d_min, loser = argmin d_min (first index on ties); the pair is
-   kept when Δ = d_min(w) − d_min(l) ≥ ``margin`` (paper: 0.01 m).
+3. **Pair** (:func:`select_pairs`): winner = argmax d_min, loser = argmin d_min (first index on ties); the pair is
+   kept when Δ = d_min(w) − d_min(l) ≥ ``margin`` (paper: 0.01 m). With ``prefs.pairs`` = P > 1 (ours; default 1,
+   the paper's one pair) the i-th best is paired with the i-th worst, i < min(P, ⌊M/2⌋), each kept on the same
+   margin: the M candidates a context already paid to sample and score give up to P disjoint pairs instead of one.
 
 Storage: ``prefs.dir`` holds ``chunk_XXXXX.h5`` files, one per ``chunk`` consecutive contexts, each written
 atomically (:func:`raft_gym.files.atomic_path`) with the settings it was built with, and at the end ``prefs.json``
@@ -54,7 +56,7 @@ from agents.train.rewards import DatasetProblems, RewardScorer, context_indices,
 from raft_gym import engine
 from raft_gym.files import atomic_path, sha256_file, write_atomic
 
-__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "SOURCES", "MANIFEST", "PrefsConfig", "select_pair", "build_preferences",
+__all__ = ["FORMAT_NAME", "FORMAT_VERSION", "SOURCES", "MANIFEST", "PrefsConfig", "select_pairs", "build_preferences",
            "PreferencePairs"]
 
 FORMAT_NAME = "raft_gym.prefs"
@@ -63,15 +65,16 @@ SOURCES = ("planner", "demo_goal")
 MANIFEST = "prefs.json"
 
 
-def select_pair(rewards, margin: float = 0.01) -> tuple[int, int, float, bool]:
-    """(winner, loser, gap, keep) of one context's candidate rewards (M,): winner = argmax, loser = argmin (first
-    index on ties), gap = r_w − r_l, keep = M ≥ 2 and gap ≥ margin."""
+def select_pairs(rewards, margin: float = 0.01, num_pairs: int = 1) -> list[tuple[int, int, float]]:
+    """The kept (winner, loser, gap) of one context's candidate rewards (M,): the i-th highest reward against the
+    i-th lowest (stable order: first index on ties), i < min(num_pairs, ⌊M/2⌋), gap = r_w − r_l, kept when
+    gap ≥ margin. num_pairs = 1 is the paper's argmax / argmin pair; one candidate gives none."""
     r = np.asarray(rewards, dtype=np.float64).reshape(-1)
     if r.size == 0 or not np.isfinite(r).all():
         raise ValueError(f"rewards must be a non-empty finite array, got {r}")
-    w, lo = int(np.argmax(r)), int(np.argmin(r))
-    gap = float(r[w] - r[lo])
-    return w, lo, gap, bool(r.size >= 2 and gap >= margin)
+    best, worst = np.argsort(-r, kind="stable"), np.argsort(r, kind="stable")
+    pairs = [(int(w), int(lo), float(r[w] - r[lo])) for w, lo in zip(best[:min(num_pairs, r.size // 2)], worst)]
+    return [p for p in pairs if p[2] >= margin]
 
 
 # ---------------------------------------------------------------------------------------------- config
@@ -91,6 +94,7 @@ class PrefsConfig:
     num_ik: int = 8
     num_steps: int = 2
     margin: float = 0.01
+    pairs: int = 1
     chunk: int = 64
     seed: int = 0
     verify: str = "spheres"
@@ -101,8 +105,8 @@ class PrefsConfig:
     def __post_init__(self):
         self.data = [self.data] if isinstance(self.data, str) else list(self.data)
         check_choice("prefs.source", self.source, SOURCES)
-        for key, lo in (("stride", 1), ("offset", 0), ("samples", 1), ("num_ik", 1), ("num_steps", 1), ("chunk", 1),
-                        ("seed", 0), ("num_waypoints", 2)):
+        for key, lo in (("stride", 1), ("offset", 0), ("samples", 1), ("num_ik", 1), ("num_steps", 1), ("pairs", 1),
+                        ("chunk", 1), ("seed", 0), ("num_waypoints", 2)):
             check_int(key, getattr(self, key), lo)
         check_int("limit", self.limit, 1, none=True)
         self.margin = check_float("prefs.margin", self.margin, 0.0)
@@ -115,12 +119,14 @@ class PrefsConfig:
         return cls(checkpoint=cfg.base, data=cfg.data, out=p["dir"], expert=cfg.expert, stride=cfg.problems["stride"],
                    offset=cfg.problems["offset"], limit=cfg.problems["limit"], source=p["source"],
                    samples=p["samples"], num_ik=p["num_ik"], num_steps=cfg.num_steps, margin=p["margin"],
-                   chunk=p["chunk"], seed=cfg.seed, verify=cfg.env["verify"], num_waypoints=cfg.env["num_waypoints"],
-                   reward=cfg.env["reward"], device=cfg.device)
+                   pairs=p["pairs"], chunk=p["chunk"], seed=cfg.seed, verify=cfg.env["verify"],
+                   num_waypoints=cfg.env["num_waypoints"], reward=cfg.env["reward"], device=cfg.device)
 
     def settings(self) -> dict:
-        """What determines the pairs (everything but where they go and the device)."""
-        return {k: v for k, v in asdict(self).items() if k not in ("out", "device")}
+        """What determines the pairs (everything but where they go and the device; ``pairs`` only when > 1, so
+        passes built before the option keep their settings)."""
+        return {k: v for k, v in asdict(self).items()
+                if k not in ("out", "device") and not (k == "pairs" and v == 1)}
 
 
 # ---------------------------------------------------------------------------------------------- the pass
@@ -171,13 +177,12 @@ def _process_chunk(cfg, c, idx, dataset, problems, model, planner, scorer) -> tu
                 ctx[k].append(v)
             continue
         r = reward[lo:lo + m]
-        w, l, _, keep = select_pair(r, cfg.margin)
-        ctx["best"].append(r[w])
-        ctx["worst"].append(r[l])
+        ctx["best"].append(r.max())
+        ctx["worst"].append(r.min())
         ctx["num_free"].append(int((r >= 0).sum()))
         ctx["num_feasible"].append(int(ok[lo:lo + m].sum()))
         ctx["num_success"].append(int(success[lo:lo + m].sum()))
-        if keep:
+        for w, l, _ in select_pairs(r, cfg.margin, cfg.pairs):
             pairs["index"].append(idx[b])
             pairs["winner"].append(cands[b][w].numpy())
             pairs["loser"].append(cands[b][l].numpy())
@@ -261,7 +266,7 @@ def build_preferences(cfg: PrefsConfig, progress: bool = False) -> dict:
             totals["no_ik"] += int((~scored).sum())
             totals["pairs"] += len(arrays["index"])
             totals["reward_evals"] += evals
-            totals["dropped_small_gap"] += int(scored.sum()) - len(arrays["index"])
+            totals["dropped_small_gap"] += int(scored.sum()) - len(np.unique(arrays["index"]))
             num_free, m = arrays["num_free"][scored], m[scored]
             totals["regimes"]["all_free"] += int((num_free == m).sum())
             totals["regimes"]["none_free"] += int((num_free == 0).sum())

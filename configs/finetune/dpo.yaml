@@ -20,6 +20,7 @@ prefs:
   samples: 5
   num_ik: 8
   margin: 0.01                      # m
+  pairs: 1                          # the paper's one (best, worst) pair a context; P > 1: i-th best vs i-th worst
   chunk: 64                         # contexts per resumable chunk file
 batch_size: 16                      # pairs per step
 epochs: 1

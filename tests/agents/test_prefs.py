@@ -12,7 +12,7 @@ import torch
 import yaml
 
 from agents.objectives import DPOLoss
-from agents.train.pairs import PreferencePairs, PrefsConfig, build_preferences, select_pair
+from agents.train.pairs import PreferencePairs, PrefsConfig, build_preferences, select_pairs
 from agents.train.prefs import main
 from agents.train.rewards import DatasetProblems, RewardScorer, context_indices, demo_goal_samples
 from agents.data import DemoDataset
@@ -50,15 +50,20 @@ def prefs_cfg(world, out, **kw):
     return PrefsConfig(**{**base, **kw})
 
 
-def test_select_pair_rule():
-    assert select_pair([0.02, -0.01, 0.05, 0.05, -0.01], 0.01) == (2, 1, pytest.approx(0.06), True)
-    w, lo, gap, keep = select_pair([0.0, 0.004, 0.009], 0.01)
-    assert (w, lo, keep) == (2, 0, False) and gap == pytest.approx(0.009)
-    assert select_pair([-0.03, -0.015], 0.01)[:2] == (1, 0)     # all colliding: the shallowest penetration wins
-    assert select_pair([0.0, 0.01], 0.01)[3]                    # a gap equal to the margin is kept
-    assert select_pair([0.3, 0.3], 0.0)[3] and not select_pair([0.3], 0.0)[3]   # one candidate: no pair
+def test_select_pairs_rule():
+    assert select_pairs([0.02, -0.01, 0.05, 0.05, -0.01], 0.01) == [(2, 1, pytest.approx(0.06))]
+    assert select_pairs([0.0, 0.004, 0.009], 0.01) == []                 # the only gap, 0.009, is below the margin
+    assert select_pairs([-0.03, -0.015], 0.01)[0][:2] == (1, 0)          # all colliding: the shallowest penetration wins
+    assert select_pairs([0.0, 0.01], 0.01)                               # a gap equal to the margin is kept
+    assert select_pairs([0.3, 0.3], 0.0) and not select_pairs([0.3], 0.0)   # one candidate: no pair
+    # several pairs: i-th best against i-th worst, disjoint, at most ⌊M/2⌋, each on the margin
+    r = [0.05, -0.02, 0.03, 0.0, 0.031, -0.01]
+    assert [p[:2] for p in select_pairs(r, 0.0, 3)] == [(0, 1), (4, 5), (2, 3)]
+    assert [p[:2] for p in select_pairs(r, 0.035, 3)] == [(0, 1), (4, 5)]   # 0.03 vs 0.0 is below 0.035
+    assert select_pairs(r, 0.0, 10) == select_pairs(r, 0.0, 3)           # 6 candidates give at most 3 pairs
+    assert select_pairs(r, 0.0, 3)[:1] == select_pairs(r, 0.0, 1)        # the first pair is the paper's
     with pytest.raises(ValueError, match="finite"):
-        select_pair([0.1, float("nan")])
+        select_pairs([0.1, float("nan")])
     assert context_indices(10, 3, 1).tolist() == [1, 4, 7] and context_indices(10, 3, 1, limit=2).tolist() == [1, 4]
 
 
@@ -130,6 +135,18 @@ def test_pass_follows_the_rule_and_resumes(world):
     assert torch.equal(again.winner, pairs.winner) and torch.equal(again.loser, pairs.loser)
     with pytest.raises(ValueError, match="other settings"):
         build_preferences(prefs_cfg(world, "p0", samples=4))
+    # two pairs a context from the same candidates: the first of each is the one-pair pass's pair; the default
+    # (one pair) leaves `pairs` out of the settings, so passes built before the option stay valid
+    assert "pairs" not in first["settings"]
+    with pytest.raises(ValueError, match="other settings"):
+        build_preferences(prefs_cfg(world, "p0", pairs=2))
+    double = build_preferences(prefs_cfg(world, "pp", pairs=2))
+    two = PreferencePairs(world["dir"] / "pp")
+    assert double["settings"]["pairs"] == 2 and double["totals"]["reward_evals"] == 20
+    assert two.index.tolist() == [0, 0, 1, 1, 2, 2, 3, 3] and double["totals"]["dropped_small_gap"] == 0
+    assert torch.equal(two.winner[::2], pairs.winner) and torch.equal(two.loser[::2], pairs.loser)
+    assert (two.winner_reward[::2] >= two.winner_reward[1::2]).all()
+    assert (two.loser_reward[::2] <= two.loser_reward[1::2]).all()
     strided = build_preferences(prefs_cfg(world, "p2", stride=2, offset=1, samples=2))
     assert PreferencePairs(world["dir"] / "p2").index.tolist() == [1, 3] and strided["totals"]["reward_evals"] == 4
 
