@@ -8,7 +8,7 @@ KxS, S samples per goal — by default the paper's 1 IK × 1, K IK × 1, 1 IK ×
 test-time compute table), named ``neurraft_<regime>``, acting through an env with
 the checkpoint's N anchors; ``--euler-steps`` 2,4,8 adds the flow's Euler steps as a second axis
 (``neurraft_<regime>_e<steps>`` for other than the paper's 2); ``--cloud-margin`` sets the planner's cloud
-margin for the run. The references (``--references``) plan dense paths:
+margin for the run, ``--endpoint-radius`` its endpoint relaxation (``none``: one floor for the whole path). The references (``--references``) plan dense paths:
 
 * ``pointcloud_ompl`` — a classical planner that sees only the observation (points, q_start, goal pose):
   :class:`agents.references.PointCloudOMPLAgent` (OMPL on the geometry reconstructed from the observed
@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import sys
@@ -271,6 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--cloud-margin", type=float,
                         help="planner: the margin (m) its candidate filter keeps from the observed points (None: "
                              "PlannerConfig's 5 mm); one value a run, recorded in the JSON's settings")
+    parser.add_argument("--endpoint-radius",
+                        help="planner: the joint-space radius (rad) within which an endpoint's negative cloud "
+                             "reading excuses a configuration (default: PlannerConfig's 0.3), or 'none' for one "
+                             "floor along the whole path (the rule before 0.3); recorded in the JSON's settings")
     parser.add_argument("--references", default=",".join(DEFAULT_REFERENCES),
                         help=f"reference planners ({', '.join(REFERENCES)}), or 'none'")
     parser.add_argument("--num-problems", type=int,
@@ -307,6 +312,19 @@ def _names(text: str, allowed: Sequence[str], option: str, parser) -> list[str]:
     return names
 
 
+def _radius(text: str) -> float | None:
+    """``--endpoint-radius``: a number > 0 (rad) or 'none'."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"--endpoint-radius must be a number > 0 (rad) or 'none', got {text!r}")
+    return value
+
+
 def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> dict[str, object]:
     """name → agent for parsed arguments: the checkpoint's regimes, then the references."""
     parser = parser or build_parser()
@@ -325,6 +343,8 @@ def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | Non
         try:
             margin = {} if args.cloud_margin is None else {
                 "margin": check_number("--cloud-margin", args.cloud_margin, 0)}
+            if args.endpoint_radius is not None:
+                margin["endpoint_radius"] = _radius(args.endpoint_radius)
         except ValueError as e:
             fail(parser, e)
         for n in map(int, steps):

@@ -22,10 +22,14 @@ Per problem of a batched env observation (paper §"Anchor-Level Flow Matching", 
 5. **Filter** (no privileged geometry: :class:`raft_gym.geometry.reconstruct.PointCloudGeometry` of the observed
    obstacle points only): a candidate is *feasible* when its dense trajectory stays within the published joint
    limits, is free of the cloud (collision spheres vs points, ``margin``, ``densify``) and of self collision.
-   "Free of the cloud" is relative to its own endpoints: its clearance may not drop below min(0, clearance at
-   q_start, clearance at its goal) — the given start (and an IK goal) can read up to ~2 cm negative against the
-   sampled cloud (9 of the 60 ``mini`` starts at the 5 mm margin), which would otherwise flag every candidate;
-   depth is measured below that floor.
+   "Free of the cloud" is relative to its own endpoints: the given start (and an IK goal) can read up to ~2 cm
+   negative against the sampled cloud (9 of the 60 ``mini`` starts at the 5 mm margin), which would otherwise
+   flag every candidate, so a configuration q_t may read down to min_e f_e · max(0, 1 − ‖q_t − e‖ / r), f_e =
+   min(0, clearance at endpoint e) — an endpoint's reading excuses only what is within ``endpoint_radius`` r
+   (0.3 rad) of it, the point-cloud OMPL reference's relaxation (``endpoint_radius`` None: min(f_start, f_goal)
+   along the whole path, the rule before; it let the shortest-path selection pick candidates that cut as deep
+   into an obstacle anywhere as the start sits, −4 points of K×5 on the study's validation problems). Depth is
+   measured below that floor.
    **Selection** (:func:`select_candidate`): the feasible candidate with the shortest end-effector path (sum of
    right_gripper translations between consecutive waypoints); if none is feasible, the least cloud penetration
    depth among candidates without a known joint-limit / self-collision violation (all candidates if every one
@@ -51,8 +55,8 @@ import torch
 
 from agents.baselines import goal_matrices
 from agents.flow import sample_anchors
-from raft_gym.geometry.reconstruct import (BACKENDS, PointCloudGeometry, configuration_clearance, endpoint_floor,
-                                          trajectory_collision)
+from raft_gym.geometry.reconstruct import (BACKENDS, PointCloudGeometry, configuration_clearance, densify_trajectories,
+                                          endpoint_floor, trajectory_collision)
 from raft_gym.geometry.spline import interpolate
 from raft_gym.robot import JOINT_LIMITS, NEUTRAL, fk, link_poses, within_limits
 from raft_gym.robot.ik import solve_ik
@@ -78,11 +82,12 @@ class PlannerConfig:
     steps; ``eps`` the velocity clip of :func:`agents.flow.velocity`. ``num_waypoints`` dense waypoints checked
     (the env's default reconstruction). IK: ``ik_min_distance`` (rad) between returned solutions,
     ``ik_q7_samples``, ``ik_oversample`` (solutions solved per goal kept, before the self-collision test),
-    ``ik_scene_filter``. Cloud geometry: ``margin`` (m), ``densify`` (joint-space sub-steps per
-    waypoint interval), ``backend`` (:data:`raft_gym.geometry.reconstruct.BACKENDS`), ``max_clearance`` (m;
-    clearances above it are reported as it, which bounds the nearest-point search: flags and depths stay exact;
-    None resolves every clearance, ~3-5× slower on CPU). ``early_exit`` / ``filter_chunk``: check candidates in
-    path-length order in chunks of ``filter_chunk``, doubling after each, and stop at the first feasible one.
+    ``ik_scene_filter``. Cloud geometry: ``margin`` (m), ``endpoint_radius`` (rad; step 5), ``densify``
+    (joint-space sub-steps per waypoint interval), ``backend`` (:data:`raft_gym.geometry.reconstruct.BACKENDS`),
+    ``max_clearance`` (m; clearances above it are reported as it, which bounds the nearest-point search: flags
+    and depths stay exact; None resolves every clearance, ~3-5× slower on CPU). ``early_exit`` / ``filter_chunk``:
+    check candidates in path-length order in chunks of ``filter_chunk``, doubling after each, and stop at the
+    first feasible one.
 
     Default ``margin`` = 5 mm, measured on 1,200 perturbed IK-segment trajectories of 30 ``mini`` problems
     (4096 observed obstacle points) against the true sphere-model verdict: margin 0 missed 2.3 % of the colliding
@@ -101,6 +106,7 @@ class PlannerConfig:
     ik_oversample: int = 4
     ik_scene_filter: bool = True
     margin: float = 0.005
+    endpoint_radius: float | None = 0.3
     densify: int = 1
     backend: str = "auto"
     max_clearance: float | None = 0.0
@@ -119,8 +125,11 @@ class PlannerConfig:
         for name in ("ik_min_distance", "margin"):
             object.__setattr__(self, name, check_number(name, getattr(self, name), 0.0))
         check_positive("eps", self.eps)
-        if self.max_clearance is not None:
-            object.__setattr__(self, "max_clearance", check_number("max_clearance", self.max_clearance, 0.0))
+        for name in ("max_clearance", "endpoint_radius"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, check_number(name, getattr(self, name), 0.0))
+        if self.endpoint_radius == 0:
+            raise ValueError("endpoint_radius must be > 0 rad or None (one floor for the whole path), got 0")
         for name in ("ik_scene_filter", "early_exit"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
@@ -401,8 +410,10 @@ class NeurRAFTPlanner:
         while start < m:
             idx = order[start:start + chunk]
             start, chunk = start + len(idx), 2 * chunk
+            checked_configs = traj32[idx] if cfg.endpoint_radius is None else \
+                densify_trajectories(traj32[idx], cfg.densify)
             res = trajectory_collision(geo, traj32[idx], densify=cfg.densify, max_clearance=cfg.max_clearance,
-                                       floor=endpoint_floor(geo, traj32[idx]))
+                                       floor=endpoint_floor(geo, checked_configs, cfg.endpoint_radius))
             checked[idx] = True
             collision[idx] = res.collides.cpu().numpy()
             depth[idx], clearance[idx] = res.depth.cpu().numpy(), res.min_clearance.cpu().numpy()

@@ -220,13 +220,27 @@ def configuration_clearance(geometry: PointCloudGeometry, q: torch.Tensor, spher
     return geometry._clearance(centers, radii, _check_distance("max_clearance", max_clearance)).amin(-1)
 
 
-def endpoint_floor(geometry: PointCloudGeometry, trajectories: torch.Tensor) -> torch.Tensor:
-    """(M,) min(0, cloud clearance of each trajectory's first and last configuration) for trajectories (M, H, 7):
-    the ``floor`` of :func:`trajectory_collision` for paths whose given start and goal are declared free. Only
-    clearances below 0 are resolved (a bounded search), once per distinct endpoint (a planner's candidates share
-    their start and, per goal, their goal)."""
+def endpoint_floor(geometry: PointCloudGeometry, trajectories: torch.Tensor, radius: float | None = None
+                   ) -> torch.Tensor:
+    """The ``floor`` of :func:`trajectory_collision` for trajectories (M, H, 7) whose given start and goal are
+    declared free, from f_e = min(0, cloud clearance at endpoint e), e ∈ {q_0, q_H}:
+
+    * ``radius`` None — (M,) min(f_0, f_H): one floor for the whole path;
+    * ``radius`` r (rad) — (M, H) per configuration, min_e f_e · max(0, 1 − ‖q_t − e‖ / r): an endpoint's
+      reading excuses only configurations within r of it, recovering linearly (the endpoint relaxation of
+      :class:`raft_gym.experts.pointcloud_expert.PointCloudChecker`, with no tolerance cap: the start is given).
+
+    Only clearances below 0 are resolved (a bounded search), once per distinct endpoint (a planner's candidates
+    share their start and, per goal, their goal)."""
     ends, inverse = torch.unique(trajectories[:, [0, -1]].reshape(-1, 7), dim=0, return_inverse=True)
-    return configuration_clearance(geometry, ends, max_clearance=0.0)[inverse].reshape(-1, 2).amin(-1)
+    f = configuration_clearance(geometry, ends, max_clearance=0.0)[inverse].reshape(-1, 2)        # (M, 2)
+    if radius is None:
+        return f.amin(-1)
+    radius = _check_distance("radius", radius, allow_none=False)
+    if radius <= 0:
+        raise ValueError(f"radius must be > 0 rad, got {radius}")
+    near = (1 - (trajectories[:, :, None] - trajectories[:, None, [0, -1]]).norm(dim=-1) / radius).clamp(min=0)
+    return (f[:, None] * near).amin(-1)                                                            # (M, H)
 
 
 def trajectory_collision(geometry: PointCloudGeometry, trajectories: torch.Tensor,
@@ -237,19 +251,21 @@ def trajectory_collision(geometry: PointCloudGeometry, trajectories: torch.Tenso
     (plus ``densify`` − 1 linear sub-steps per interval) with the robot's non-base collision spheres. With
     ``max_clearance`` the clearance is only resolved up to that value (flags and depth stay exact).
 
-    ``floor`` (M,) ≤ 0, optional: the clearance each trajectory may go down to without counting as a collision —
-    e.g. min(0, clearance at its two given endpoints), since a start or goal configuration that the problem
-    declares free can read slightly negative against a sampled cloud (the spheres over-cover the robot); without
-    it every path from such a start would be flagged."""
+    ``floor`` ≤ 0, optional: the clearance each trajectory (M,) — or each of its checked configurations
+    (M, (H − 1)·densify + 1) — may go down to without counting as a collision (:func:`endpoint_floor`), since a
+    start or goal configuration that the problem declares free can read slightly negative against a sampled
+    cloud (the spheres over-cover the robot); without it every path from such a start would be flagged. Depth is
+    measured below the floor: max_t (floor_t − c_t)⁺."""
     check_q(trajectories, "trajectories")
     if trajectories.ndim != 3 or trajectories.shape[1] < 1:
         raise ValueError(f"trajectories must have shape (M, H, 7) with H >= 1, got {tuple(trajectories.shape)}")
     dense = densify_trajectories(trajectories, densify)
-    clearance = configuration_clearance(geometry, dense, spheres, max_clearance).amin(-1)   # (M,)
+    per_config = configuration_clearance(geometry, dense, spheres, max_clearance)             # (M, H')
     if floor is None:
-        floor = torch.zeros_like(clearance)
-    elif tuple(floor.shape) != tuple(clearance.shape) or not bool((floor <= 0).all()):
-        raise ValueError(f"floor must be a ({len(clearance)},) tensor of values <= 0, got "
-                         f"{tuple(getattr(floor, 'shape', ()))}")
-    floor = floor.to(clearance)
-    return TrajectoryCollision(clearance < floor, (floor - clearance).clamp(min=0), clearance)
+        floor = torch.zeros_like(per_config[:, 0])
+    elif tuple(floor.shape) not in (per_config.shape[:1], tuple(per_config.shape)) or not bool((floor <= 0).all()):
+        raise ValueError(f"floor must be a ({len(per_config)},) or {tuple(per_config.shape)} tensor of values <= 0, "
+                         f"got {tuple(getattr(floor, 'shape', ()))}")
+    floor = floor.to(per_config)
+    gap = (per_config - (floor[:, None] if floor.ndim == 1 else floor)).amin(-1)             # (M,)
+    return TrajectoryCollision(gap < 0, (-gap).clamp(min=0), per_config.amin(-1))

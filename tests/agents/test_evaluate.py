@@ -281,7 +281,7 @@ def test_cli_errors(subset, capsys):
         assert message in capsys.readouterr().err
 
 
-def test_cloud_margin_reaches_every_planner_and_bad_values_are_one_line(subset, tmp_path, capsys):
+def test_cloud_options_reach_every_planner_and_bad_values_are_one_line(subset, tmp_path, capsys):
     from agents.models.anchor_flow import AnchorFlowModel
     from helpers import planner_config, save_model
 
@@ -292,9 +292,15 @@ def test_cloud_margin_reaches_every_planner_and_bad_values_are_one_line(subset, 
     assert len(agents) == 4 and {a.config.margin for a in agents.values()} == {0.02}
     default, = build_agents(parser.parse_args(["--checkpoint", str(ckpt), "--regimes", "1x1",
                                                "--references", "none"])).values()
-    assert default.config.margin == 0.005
+    assert default.config.margin == 0.005 and default.config.endpoint_radius == 0.3
+    for text, radius in (("0.5", 0.5), ("none", None), ("None", None)):
+        agent, = build_agents(parser.parse_args(["--checkpoint", str(ckpt), "--regimes", "1x1", "--references",
+                                                 "none", "--endpoint-radius", text])).values()
+        assert agent.config.endpoint_radius == radius
     for argv, message in ((["--checkpoint", str(ckpt), "--cloud-margin", "-0.01"], "--cloud-margin"),
-                          (["--checkpoint", str(ckpt), "--cloud-margin", "nan"], "--cloud-margin")):
+                          (["--checkpoint", str(ckpt), "--cloud-margin", "nan"], "--cloud-margin"),
+                          (["--checkpoint", str(ckpt), "--endpoint-radius", "0"], "--endpoint-radius"),
+                          (["--checkpoint", str(ckpt), "--endpoint-radius", "wide"], "--endpoint-radius")):
         with pytest.raises(SystemExit):
             main(argv)
         assert message in capsys.readouterr().err

@@ -11,7 +11,7 @@ from agents.models.anchor_flow import AnchorFlowModel
 from agents.planner import PlannerConfig, NeurRAFTPlanner, ee_path_length, select_candidate
 from helpers import planner_config, save_model
 from raft_gym.geometry.clearance import config_clearance
-from raft_gym.geometry.reconstruct import PointCloudGeometry, trajectory_collision
+from raft_gym.geometry.reconstruct import PointCloudGeometry, endpoint_floor, trajectory_collision
 from raft_gym.geometry.spline import interpolate
 from raft_gym.problems import PlanningProblem
 from raft_gym.robot import JOINT_LIMITS, NEUTRAL, fk
@@ -170,6 +170,22 @@ def test_early_exit_gives_the_same_choice(obs):
         np.testing.assert_array_equal(fast.collision[ok], full.collision[ok])
 
 
+@pytest.mark.parametrize("radius", [0.3, None])
+def test_filter_floor_is_the_endpoint_relaxation(obs, radius):
+    """Every candidate's cloud verdict and depth are trajectory_collision's with endpoint_floor at the planner's
+    endpoint_radius (0.3 rad: per configuration; None: one floor for the whole path), on the planner's own margin."""
+    model = random_model(1)
+    for b in range(2):
+        cfg = PlannerConfig(early_exit=False, endpoint_radius=radius)
+        plan = NeurRAFTPlanner(model, cfg, seed=5).plan(one(obs, b))[0]
+        dense = interpolate(torch.as_tensor(plan.candidates), 50).float()
+        geo = PointCloudGeometry.from_observation(obs["points"][b], cfg.margin)
+        ref = trajectory_collision(geo, dense, max_clearance=0.0, floor=endpoint_floor(geo, dense, radius))
+        np.testing.assert_array_equal(plan.collision, ref.collides.numpy())
+        np.testing.assert_array_equal(plan.depth, ref.depth.double().numpy())
+    assert PlannerConfig().endpoint_radius == 0.3
+
+
 def test_determinism_and_seeds(obs):
     model = random_model(2)
     planner = NeurRAFTPlanner(model, PlannerConfig(regime="Kx5"), seed=7)
@@ -208,7 +224,8 @@ def test_ee_path_length_matches_fk():
 
 def test_bad_config_and_obs(obs):
     for bad in ({"regime": "2x2"}, {"regime": "Kx0"}, {"regime": "Kx05"}, {"num_ik": 0}, {"margin": -0.1}, {"eps": 0.0},
-                {"backend": "grid"}, {"early_exit": 1}, {"max_clearance": float("nan")}, {"densify": 0}):
+                {"backend": "grid"}, {"early_exit": 1}, {"max_clearance": float("nan")}, {"densify": 0},
+                {"endpoint_radius": 0.0}, {"endpoint_radius": -0.3}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             PlannerConfig(**bad)
     with pytest.raises(ValueError, match="unknown PlannerConfig keys"):

@@ -206,3 +206,54 @@ def test_endpoint_floor_is_min_of_zero_and_the_endpoints_exact_clearance(backend
     exact = configuration_clearance(geo, traj[:, [0, -1]]).amin(-1)
     assert (exact < 0).any() and (exact > 0).any()
     assert torch.equal(endpoint_floor(geo, traj), exact.clamp(max=0))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_local_endpoint_floor_excuses_only_what_is_near_an_endpoint(backend):
+    """endpoint_floor with a radius r: (M, H) floors min_e f_e · max(0, 1 − ‖q_t − e‖ / r), f_e = min(0, exact
+    clearance at e) — the endpoint's own reading at e, nothing beyond r of both ends; radius None keeps the
+    whole-path floor; the bad radii are refused."""
+    geo = PointCloudGeometry(dense_cloud(SCENE, 400), backend=backend)
+    rng = np.random.default_rng(4)
+    lo, hi = JOINT_LIMITS[:, 0].double(), JOINT_LIMITS[:, 1].double()
+    traj = (lo + (hi - lo) * torch.as_tensor(rng.uniform(0.2, 0.8, (12, 9, 7)))).float()
+    traj[:, 0] = traj[0, 0]
+    f = configuration_clearance(geo, traj[:, [0, -1]]).clamp(max=0).double()                     # (M, 2)
+    assert (f < 0).any()
+    q = traj.double().numpy()
+    for r in (0.3, 1.5):
+        d = np.linalg.norm(q[:, :, None] - q[:, None, [0, -1]], axis=-1)                         # (M, H, 2)
+        hand = (f.numpy()[:, None] * np.clip(1 - d / r, 0, None)).min(-1)
+        local = endpoint_floor(geo, traj, r)
+        assert local.shape == (12, 9)
+        np.testing.assert_allclose(local.double().numpy(), hand, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(local[:, 0].double().numpy(), np.minimum(f[:, 0].numpy(), hand[:, 0]))
+    far = np.linalg.norm(q - q[:, :1], axis=-1) > 0.3
+    far &= np.linalg.norm(q - q[:, -1:], axis=-1) > 0.3
+    assert far.any() and (endpoint_floor(geo, traj, 0.3).numpy()[far] == 0).all()
+    assert torch.equal(endpoint_floor(geo, traj, None), f.float().amin(-1))
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="radius"):
+            endpoint_floor(geo, traj, bad)
+
+
+def test_per_configuration_floor_flags_a_dip_the_start_reading_would_excuse():
+    """A (M, H) floor is compared configuration by configuration: a path free of it except where one
+    configuration's floor is 0 is flagged there, with depth = the dip below that floor; the (M,) floor at the
+    path's deepest reading excuses the same dip."""
+    board = [Cuboid([0.3, 0.0, 0.45], [0.01, 1.2, 1.2])]
+    geo = PointCloudGeometry(dense_cloud(board, 20000))
+    q0 = NEUTRAL.double().clone()
+    q0[0] = -1.2
+    sweep = _sweep(q0, 0, -1.2, 1.2, 41)[None]
+    c = configuration_clearance(geo, sweep[0])                                                   # (41,)
+    floor = c.clamp(max=0)[None].clone()
+    free = trajectory_collision(geo, sweep, floor=floor)
+    assert not free.collides[0] and float(free.depth[0]) == 0
+    deepest = int(c.argmin())
+    floor[0, deepest] = 0.0
+    dip = trajectory_collision(geo, sweep, floor=floor)
+    assert dip.collides[0] and float(dip.depth[0]) == pytest.approx(-float(c[deepest]))
+    assert not trajectory_collision(geo, sweep, floor=c.min().reshape(1) - 1e-9).collides[0]
+    with pytest.raises(ValueError, match="floor"):
+        trajectory_collision(geo, sweep, floor=torch.zeros(1, 40))
