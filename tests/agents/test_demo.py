@@ -88,3 +88,20 @@ def test_bundled_iterated_dpo_checkpoint_records_its_round():
     assert settings["checkpoint_sha256"] == ckpt["finetune"]["base_sha256"]
     assert model.cfg.to_dict() == first.cfg.to_dict()
     assert any(not torch.equal(a, b) for a, b in zip(model.state_dict().values(), first.state_dict().values()))
+
+
+def test_bundled_fifth_round_records_its_four_pairs_a_context():
+    """cpu_small_dpo_r5.pt: round five of the same DPO (four pairs a context, rows 22,000-23,999, 8-step pairs)."""
+    from agents.checkpoint import load_model
+    from agents.demo import BUNDLED_CHECKPOINT
+
+    path = BUNDLED_CHECKPOINT.parent / "cpu_small_dpo_r5.pt"
+    model, ckpt = load_model(path)
+    third, _ = load_model(BUNDLED_CHECKPOINT.parent / "cpu_small_dpo_r3.pt")
+    assert ckpt["kind"] == "finetune" and ckpt["finetune"]["method"] == "dpo" and path.stat().st_size < 5e6
+    settings = ckpt["finetune"]["prefs"]["settings"]
+    assert (settings["data"], settings["offset"], settings["limit"], settings["num_steps"], settings["pairs"]) == (
+        ["demos/v1"], 22000, 2000, 8, 4)
+    assert settings["checkpoint_sha256"] == ckpt["finetune"]["base_sha256"]
+    assert model.cfg.to_dict() == third.cfg.to_dict()
+    assert any(not torch.equal(a, b) for a, b in zip(model.state_dict().values(), third.state_dict().values()))
