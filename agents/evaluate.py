@@ -8,7 +8,8 @@ KxS, S samples per goal — by default the paper's 1 IK × 1, K IK × 1, 1 IK ×
 test-time compute table), named ``neurraft_<regime>``, acting through an env with
 the checkpoint's N anchors; ``--euler-steps`` 2,4,8 adds the flow's Euler steps as a second axis
 (``neurraft_<regime>_e<steps>`` for other than the paper's 2); ``--cloud-margin`` sets the planner's cloud
-margin for the run, ``--endpoint-radius`` its endpoint relaxation (``none``: one floor for the whole path). The references (``--references``) plan dense paths:
+margin for the run, ``--endpoint-radius`` its endpoint relaxation (``none``: one floor for the whole path). The
+references (``--references``) plan dense paths:
 
 * ``pointcloud_ompl`` — a classical planner that sees only the observation (points, q_start, goal pose):
   :class:`agents.references.PointCloudOMPLAgent` (OMPL on the geometry reconstructed from the observed
@@ -57,7 +58,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import sys
@@ -78,7 +78,7 @@ from raft_gym.envs import PlanningVectorEnv, check_problem
 from raft_gym.files import write_atomic
 from raft_gym.formats import read_problem_file
 from raft_gym.problems import PlanningProblem
-from raft_gym.validate import check_number, check_output_file
+from raft_gym.validate import check_number, check_output_file, check_positive
 
 __all__ = ["REGIMES", "REFERENCES", "DEFAULT_REFERENCES", "select_problems", "split_problems", "score_candidates",
            "evaluate", "build_parser", "build_agents", "main"]
@@ -317,12 +317,9 @@ def _radius(text: str) -> float | None:
     if text.strip().lower() == "none":
         return None
     try:
-        value = float(text)
+        return check_positive("--endpoint-radius", float(text))
     except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value <= 0:
-        raise ValueError(f"--endpoint-radius must be a number > 0 (rad) or 'none', got {text!r}")
-    return value
+        raise ValueError(f"--endpoint-radius must be a number > 0 (rad) or 'none', got {text!r}") from None
 
 
 def build_agents(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> dict[str, object]:

@@ -125,11 +125,10 @@ class PlannerConfig:
         for name in ("ik_min_distance", "margin"):
             object.__setattr__(self, name, check_number(name, getattr(self, name), 0.0))
         check_positive("eps", self.eps)
-        for name in ("max_clearance", "endpoint_radius"):
-            if getattr(self, name) is not None:
-                object.__setattr__(self, name, check_number(name, getattr(self, name), 0.0))
-        if self.endpoint_radius == 0:
-            raise ValueError("endpoint_radius must be > 0 rad or None (one floor for the whole path), got 0")
+        if self.max_clearance is not None:
+            object.__setattr__(self, "max_clearance", check_number("max_clearance", self.max_clearance, 0.0))
+        if self.endpoint_radius is not None:
+            object.__setattr__(self, "endpoint_radius", check_positive("endpoint_radius", self.endpoint_radius))
         for name in ("ik_scene_filter", "early_exit"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
@@ -410,10 +409,9 @@ class NeurRAFTPlanner:
         while start < m:
             idx = order[start:start + chunk]
             start, chunk = start + len(idx), 2 * chunk
-            checked_configs = traj32[idx] if cfg.endpoint_radius is None else \
-                densify_trajectories(traj32[idx], cfg.densify)
-            res = trajectory_collision(geo, traj32[idx], densify=cfg.densify, max_clearance=cfg.max_clearance,
-                                       floor=endpoint_floor(geo, checked_configs, cfg.endpoint_radius))
+            dense = densify_trajectories(traj32[idx], cfg.densify)    # the checked configurations, floors per each
+            res = trajectory_collision(geo, dense, max_clearance=cfg.max_clearance,
+                                       floor=endpoint_floor(geo, dense, cfg.endpoint_radius))
             checked[idx] = True
             collision[idx] = res.collides.cpu().numpy()
             depth[idx], clearance[idx] = res.depth.cpu().numpy(), res.min_clearance.cpu().numpy()

@@ -32,7 +32,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"raft-gym prefs: error: {e}", file=sys.stderr)
         return 2
     t = manifest["totals"]
-    print(f"{t['pairs']} pairs from {t['contexts']} contexts ({t['dropped_small_gap']} contexts without a pair above the margin), "
+    print(f"{t['pairs']} pairs from {t['contexts']} contexts ({t['dropped_small_gap']} without a pair above the "
+          f"margin), "
           f"{t['reward_evals']} reward evaluations; regimes {t['regimes']}; in {cfg.prefs['dir']}")
     return 0
 

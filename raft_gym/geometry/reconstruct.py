@@ -55,7 +55,7 @@ import torch
 from raft_gym.robot.franka import check_q
 from raft_gym.robot.spheres import SphereModel, load_collision_spheres
 from raft_gym.scene.pointcloud import LABEL_OBSTACLE, LABEL_ROBOT, LABEL_TARGET
-from raft_gym.validate import check_choice, check_int, check_number
+from raft_gym.validate import check_choice, check_int, check_number, check_positive
 
 __all__ = ["BACKENDS", "PointCloudGeometry", "TrajectoryCollision", "configuration_clearance", "endpoint_floor",
            "trajectory_collision", "densify_trajectories"]
@@ -236,9 +236,7 @@ def endpoint_floor(geometry: PointCloudGeometry, trajectories: torch.Tensor, rad
     f = configuration_clearance(geometry, ends, max_clearance=0.0)[inverse].reshape(-1, 2)        # (M, 2)
     if radius is None:
         return f.amin(-1)
-    radius = _check_distance("radius", radius, allow_none=False)
-    if radius <= 0:
-        raise ValueError(f"radius must be > 0 rad, got {radius}")
+    radius = check_positive("radius", radius)
     near = (1 - (trajectories[:, :, None] - trajectories[:, None, [0, -1]]).norm(dim=-1) / radius).clamp(min=0)
     return (f[:, None] * near).amin(-1)                                                            # (M, H)
 
