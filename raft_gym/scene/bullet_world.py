@@ -27,7 +27,7 @@ import numpy as np
 from raft_gym.robot import FINGER_OPENING
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
 
-__all__ = ["BulletWorld", "BASE_LINK", "filter_self_pairs"]
+__all__ = ["BulletWorld", "BASE_LINK", "filter_self_pairs", "scene_obstacles"]
 
 BASE_LINK = -1
 _LINK7, _HAND = 6, 8
@@ -40,6 +40,19 @@ _MAX_CREATED_BODIES = 20_000  # bullet keeps ~5 KB per removed body + shape (mea
 def filter_self_pairs(pairs: set[tuple[int, int]]) -> set[tuple[int, int]]:
     """The self-contact link-index pairs (a < b) that count (spec §6.2 filter)."""
     return {(a, b) for a, b in pairs if b - a > 1 and (a, b) != (_LINK7, _HAND) and b <= _MAX_ARM_LINK}
+
+
+def scene_obstacles(obstacles: Sequence[Cuboid | Cylinder] | Primitives) -> list[Cuboid | Cylinder]:
+    """The non-zero-volume primitives of one scene, in order; ValueError for anything else."""
+    if isinstance(obstacles, Primitives):
+        if obstacles.batch_ndim != 0:
+            raise ValueError(f"set_scene needs one scene, got Primitives of batch shape "
+                             f"{tuple(obstacles.batch_shape)}; index the batch first")
+        obstacles = obstacles.to_obstacles()
+    bad = [type(o).__name__ for o in obstacles if not isinstance(o, (Cuboid, Cylinder))]
+    if bad:
+        raise ValueError(f"obstacles must be Cuboid or Cylinder, got {sorted(set(bad))}")
+    return [o for o in obstacles if not o.is_zero_volume]
 
 
 class BulletWorld:
@@ -118,15 +131,7 @@ class BulletWorld:
         instead of rebuilt; the rest are removed. Bullet keeps removed bodies' memory, so after
         ``_MAX_CREATED_BODIES`` creations the world is rebuilt (robot reloaded) to bound it.
         """
-        if isinstance(obstacles, Primitives):
-            if obstacles.batch_ndim != 0:
-                raise ValueError(f"set_scene needs one scene, got Primitives of batch shape "
-                                 f"{tuple(obstacles.batch_shape)}; index the batch first")
-            obstacles = obstacles.to_obstacles()
-        bad = [type(o).__name__ for o in obstacles if not isinstance(o, (Cuboid, Cylinder))]
-        if bad:
-            raise ValueError(f"obstacles must be Cuboid or Cylinder, got {sorted(set(bad))}")
-        new = [o for o in obstacles if not o.is_zero_volume]
+        new = scene_obstacles(obstacles)
         p, c = self._p, self._client
         free: dict[tuple, list[int]] = {}
         for key, body in self._bodies:

@@ -57,7 +57,7 @@ from raft_gym.robot import URDF_PATH, fk, within_limits
 from raft_gym.robot.hd_model import require_hd_model
 from raft_gym.robot.spheres import SELF_SPHERES_PATH
 from raft_gym.scene.primitives import Cuboid, Cylinder, Primitives
-from raft_gym.scene.bullet_world import BulletWorld
+from raft_gym.scene.bullet_world import BulletWorld, scene_obstacles
 from raft_gym.sim.verdicts import ConfigFlags, TrajectoryCheck, as_configs, target_matrix
 from raft_gym.validate import check_positive
 
@@ -128,8 +128,7 @@ class BulletVerifier:
 
     def __init__(self, obstacles: Sequence[Cuboid | Cylinder] | Primitives = ()):
         hd_urdf = require_hd_model()
-        self._low = BulletWorld(URDF_PATH)
-        self._high = BulletWorld(hd_urdf)
+        self._worlds = {"low": BulletWorld(URDF_PATH), "high": BulletWorld(hd_urdf)}
         self._high_self = BulletWorld(hd_urdf)   # never given a scene: self contacts only (module docstring)
         self._open = True
         self.set_scene(obstacles)
@@ -137,7 +136,7 @@ class BulletVerifier:
     # ------------------------------------------------------------------ lifetime
     def close(self) -> None:
         """Disconnect the pybullet clients (idempotent)."""
-        for world in (getattr(self, "_low", None), getattr(self, "_high", None), getattr(self, "_high_self", None)):
+        for world in [*getattr(self, "_worlds", {}).values(), getattr(self, "_high_self", None)]:
             if world is not None:
                 world.close()
         self._open = False
@@ -170,7 +169,7 @@ class BulletVerifier:
     @property
     def obstacles(self) -> list[Cuboid | Cylinder]:
         """The current scene's non-zero-volume primitives, in the order given."""
-        return self._low.obstacles
+        return list(self._scene)
 
     @property
     def body_ids(self) -> list[int]:
@@ -178,10 +177,27 @@ class BulletVerifier:
         return self._low.body_ids
 
     def set_scene(self, obstacles: Sequence[Cuboid | Cylinder] | Primitives) -> None:
-        """Replace the scene of both worlds. Zero-volume primitives are skipped."""
+        """Replace the scene of both worlds. Zero-volume primitives are skipped. The obstacles are checked now
+        and built into a world when a query first needs that world (the generator's rule never asks the
+        high-detail scene, and a trajectory without a low-detail contact does not either)."""
         self._require_open()
-        self._low.set_scene(obstacles)
-        self._high.set_scene(obstacles)
+        self._scene, self._stale = scene_obstacles(obstacles), set(self._worlds)
+
+    def _world(self, name: str) -> BulletWorld:
+        """The "low" / "high" detail world, holding the current scene."""
+        world = self._worlds[name]
+        if name in self._stale:
+            world.set_scene(self._scene)
+            self._stale.discard(name)
+        return world
+
+    @property
+    def _low(self) -> BulletWorld:
+        return self._world("low")
+
+    @property
+    def _high(self) -> BulletWorld:
+        return self._world("high")
 
     # ------------------------------------------------------------------ per-configuration rule
     def config_flags(self, q, early_exit: bool = False, generator: bool = False) -> ConfigFlags:
@@ -202,8 +218,9 @@ class BulletVerifier:
             first = int(np.flatnonzero(limits | spheres)[0])
             keep = np.arange(n) <= first
             return ConfigFlags(scene, selfc & keep, limits & keep, depth, low)
+        low_world = self._low
         for i, x in enumerate(qs):
-            _, low_hit, low_self = self._low.contacts(x)
+            _, low_hit, low_self = low_world.contacts(x)
             low[i] = low_hit or bool(low_self)
             if early_exit and generator and low[i]:
                 break
@@ -232,8 +249,9 @@ class BulletVerifier:
         self._require_open()
         qs = as_configs(q)
         bad = ~within_limits(torch.as_tensor(qs)).numpy() | screened_self_collision(qs)
+        low_world = self._low if (~bad).any() else None
         for i in np.flatnonzero(~bad):
-            _, low_hit, low_self = self._low.contacts(qs[i])
+            _, low_hit, low_self = low_world.contacts(qs[i])
             bad[i] = low_hit or bool(low_self) or bool(self._high_self.contacts(qs[i])[2])
         return bad
 

@@ -255,6 +255,27 @@ def test_generator_rule_adds_low_detail_contacts(verifier):
     assert verifier.all_valid(traj) and not verifier.all_valid(traj, generator=True)
 
 
+def test_scenes_are_built_when_a_query_needs_them():
+    """set_scene checks the obstacles at once but builds a world's scene only when a query asks that world:
+    the generator's rule never builds the high-detail scene, a low-detail contact does; the verdicts are those
+    of a verifier built with the scene up front."""
+    box = link_box("panda_link5", 0.15)
+    with BulletVerifier() as lazy, BulletVerifier([box]) as eager:
+        lazy.set_scene([box])
+        assert lazy.obstacles == [box] and lazy._worlds["low"].obstacles == lazy._worlds["high"].obstacles == []
+        with pytest.raises(ValueError, match="Cuboid or Cylinder"):
+            lazy.set_scene(["box"])
+        assert lazy.obstacles == [box]  # a rejected scene leaves the current one
+        away = Q0.copy()
+        away[1] = 0.5  # leans the arm forward, away from the box
+        assert lazy.generator_valid(np.stack([away, Q0])).tolist() == [True, False]
+        assert lazy._worlds["low"].obstacles == [box] and lazy._worlds["high"].obstacles == []
+        assert lazy.collision_depth(Q0) == eager.collision_depth(Q0) > 0.01
+        assert lazy._worlds["high"].obstacles == [box]
+        lazy.set_scene([])
+        assert not lazy.scene_collision(Q0) and lazy._worlds["low"].obstacles == []
+
+
 def test_instances_are_independent():
     with BulletVerifier() as a, BulletVerifier([Cuboid([0.3, 0.0, 0.7], [0.3, 0.3, 0.3])]) as b:
         assert a.client_id != b.client_id
