@@ -170,39 +170,43 @@ class ConfigChecker:
         self._counts = dict(calls=0, configs=0, torch_configs=0, bullet_configs=0)
         self._times = dict(spheres=0.0, bullet=0.0)
 
-    def _spheres(self, q: np.ndarray, margin: float, early_exit: bool) -> tuple[np.ndarray, np.ndarray]:
-        """(collision (N,), unsure (N,)) by the spheres; unsure = scene clearance < ``margin`` or self distance
-        < self_margin, and not a collision. The compiled screen decides every comparison that is farther than
+    def _spheres(self, q: np.ndarray, margin: float, early_exit: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(collision, unsure, self_near), each (N,), by the spheres; self_near = the self distance without the
+        RIGID_SELF_PAIR pairs < self_margin (or any self-sphere overlap), unsure = scene clearance < ``margin``
+        or self_near, and not a collision. The compiled screen decides every comparison that is farther than
         :data:`raft_gym.geometry.sphere_kernel.SCREEN_EPS` from its threshold, the torch pass the others (so
         the verdicts are the torch pass's)."""
         t = time.perf_counter()
         self._counts["configs"] += len(q)
-        hit, unsure, close = self.spheres.fast.checker_verdicts(q, self.planes, margin, self.scene_band,
-                                                                self.self_margin, self.self_band, early_exit)
+        hit, unsure, near, close = self.spheres.fast.checker_verdicts(q, self.planes, margin, self.scene_band,
+                                                                      self.self_margin, self.self_band, early_exit)
         if close.any():
             self._counts["torch_configs"] += int(close.sum())
             with torch.inference_mode():  # ≈ 25 % less per-call overhead (the model's constants exist already)
                 qt = torch.from_numpy(q[close]).to(self.device, self.dtype)
                 exact = self._verdicts(*self.spheres.clearance_self_and_band(qt), margin)
-            hit[close], unsure[close] = (x.cpu().numpy() for x in exact)
+            hit[close], unsure[close], near[close] = (x.cpu().numpy() for x in exact)
         if early_exit and hit.any():
             hit, unsure = np.ones(len(q), bool), np.zeros(len(q), bool)
         self._times["spheres"] += time.perf_counter() - t
-        return hit, unsure
+        return hit, unsure, near
 
     def _verdicts(self, clear, gap, band, margin: float):
-        """(collision, unsure) from the sphere values (torch or numpy, elementwise)."""
+        """(collision, unsure, self_near) from the sphere values (torch or numpy, elementwise)."""
         hit = (clear < -self.scene_band) | (gap < -self.self_band)
-        return hit, ~hit & ((clear < margin) | (band < self.self_margin) | (gap < 0))
+        near = (band < self.self_margin) | (gap < 0)
+        return hit, ~hit & ((clear < margin) | near), near
 
-    def _bullet(self, q: np.ndarray, early_exit: bool) -> np.ndarray:
-        """(N,) bool: configurations q (N, 7) that violate MπNets' generator rule (the verifier's)."""
+    def _bullet(self, q: np.ndarray, early_exit: bool, self_near: np.ndarray) -> np.ndarray:
+        """(N,) bool: configurations q (N, 7) that violate MπNets' generator rule (the verifier's); where
+        ``self_near`` (N,) is False the self spheres vouch for the high-detail model's self contacts (class
+        docstring), so the verifier skips that query there."""
         out = np.ones(len(q), bool)
         if self.verifier is None:
             return out
         t = time.perf_counter()
         for s in range(0, len(q), 16):
-            out[s:s + 16] = ~self.verifier.generator_valid(q[s:s + 16])
+            out[s:s + 16] = ~self.verifier.generator_valid(q[s:s + 16], self_clear=~self_near[s:s + 16])
             self._counts["bullet_configs"] += len(q[s:s + 16])
             if early_exit and out[s:s + 16].any():
                 break
@@ -211,9 +215,9 @@ class ConfigChecker:
 
     def _decide(self, q: np.ndarray, early_exit: bool) -> np.ndarray:
         """(N,) bool validity of single configurations: spheres, then pybullet for the bands."""
-        hit, unsure = self._spheres(q, 0.0, early_exit)
+        hit, unsure, near = self._spheres(q, 0.0, early_exit)
         if unsure.any() and not (early_exit and hit.any()):
-            hit[unsure] = self._bullet(q[unsure], early_exit)
+            hit[unsure] = self._bullet(q[unsure], early_exit, near[unsure])
         return ~hit
 
     def valid(self, q) -> np.ndarray:
@@ -234,7 +238,7 @@ class ConfigChecker:
         first = 0 if include_start else 1
         if len(full) <= 1:
             return len(full) == first or bool(self._decide(full, early_exit=True).all())
-        hit, unsure = self._spheres(full[first:], self.margin, early_exit=True)
+        hit, unsure, _ = self._spheres(full[first:], self.margin, early_exit=True)
         if hit.any():
             return False
         if not unsure.any():

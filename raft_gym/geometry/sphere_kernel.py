@@ -178,23 +178,25 @@ def _near(v, t, eps):
 
 @njit(cache=True)
 def _checker_verdicts(c, scene, pairs, planes, thresholds, eps, early_exit):
-    """(hit, unsure, close) (N,) of ConfigChecker's rule (:meth:`SphereScreen.checker_verdicts`)."""
+    """(hit, unsure, self_near, close) (N,) of ConfigChecker's rule (:meth:`SphereScreen.checker_verdicts`)."""
     margin, scene_band, self_margin, self_band = thresholds
     n = c.shape[0]
     hit, unsure, close = np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n, np.bool_)
+    self_near = np.zeros(n, np.bool_)
     for s in range(n):
         clear = _clear_one(c[s], scene[0], scene[1], scene[2], scene[3], scene[4], planes[0], planes[1], planes[2],
                            planes[3], max(margin, 0.0) + 0.01)
         gap, band = _gaps_one(c[s], pairs[0], pairs[1], pairs[2], pairs[3], pairs[4], pairs[5], pairs[6], pairs[7],
                               pairs[8], max(self_margin, 0.0) + 0.01)
         hit[s] = clear < -scene_band or gap < -self_band
-        unsure[s] = not hit[s] and (clear < margin or band < self_margin or gap < 0.0)
+        self_near[s] = band < self_margin or gap < 0.0
+        unsure[s] = not hit[s] and (clear < margin or self_near[s])
         close[s] = (_near(clear, -scene_band, eps) or _near(clear, margin, eps) or _near(gap, -self_band, eps)
                     or _near(gap, 0.0, eps) or _near(band, self_margin, eps))
         if early_exit and hit[s] and not close[s]:
             close[:] = False
             break
-    return hit, unsure, close
+    return hit, unsure, self_near, close
 
 
 @njit(cache=True)
@@ -287,10 +289,10 @@ class SphereScreen:
 
     def checker_verdicts(self, q: np.ndarray, planes: ScenePlanes, margin: float, scene_band: float,
                          self_margin: float, self_band: float, early_exit: bool):
-        """(hit, unsure, close), each (N,) bool, at configurations q (N, 7), from c = scene clearance, g = gap,
-        b = band gap: hit = c < −scene_band or g < −self_band, unsure = not hit and (c < margin or b <
-        self_margin or g < 0), close = one of those values within SCREEN_EPS of its threshold (its verdicts are
-        not decided here). With ``early_exit`` the pass stops at the first hit that is not close (the later
+        """(hit, unsure, self_near, close), each (N,) bool, at configurations q (N, 7), from c = scene
+        clearance, g = gap, b = band gap: hit = c < −scene_band or g < −self_band, self_near = b < self_margin
+        or g < 0, unsure = not hit and (c < margin or self_near), close = one of those values within SCREEN_EPS
+        of its threshold (its verdicts are not decided here). With ``early_exit`` the pass stops at the first hit that is not close (the later
         configurations are then left False) and no configuration is reported close."""
         return _checker_verdicts(self.centers(q), self.scene, self.pairs, (planes.w, planes.half, planes.radius,
                                                                               planes.is_cyl),

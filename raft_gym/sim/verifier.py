@@ -241,18 +241,22 @@ class BulletVerifier:
             return ~self._generator_violation(q)
         return ~self.config_flags(q).violation
 
-    def _generator_violation(self, q) -> np.ndarray:
+    def _generator_violation(self, q, self_clear=None) -> np.ndarray:
         """(N,) bool: the generator's rule rejects configuration n — ``violation | low_contact`` of
         :meth:`config_flags`, without the checks that cannot change it: no bullet after a limit or sphere
         violation, and no high-detail model after a low-detail contact (then only its self contacts could
-        matter, and the configuration is rejected already)."""
+        matter, and the configuration is rejected already). Where ``self_clear`` (N,) is True the caller
+        vouches that the high-detail model has no self contact, and it is not asked."""
         self._require_open()
         qs = as_configs(q)
         bad = ~within_limits(torch.as_tensor(qs)).numpy() | screened_self_collision(qs)
+        ask_self = np.ones(len(qs), bool) if self_clear is None else ~np.asarray(self_clear, bool)
+        if ask_self.shape != bad.shape:
+            raise ValueError(f"self_clear must have one entry per configuration ({len(qs)}), got {ask_self.shape}")
         low_world = self._low if (~bad).any() else None
         for i in np.flatnonzero(~bad):
             _, low_hit, low_self = low_world.contacts(qs[i])
-            bad[i] = low_hit or bool(low_self) or bool(self._high_self.contacts(qs[i])[2])
+            bad[i] = low_hit or bool(low_self) or (ask_self[i] and bool(self._high_self.contacts(qs[i])[2]))
         return bad
 
     def all_valid(self, q, generator: bool = False) -> bool:
@@ -261,9 +265,14 @@ class BulletVerifier:
         bad = flags.violation | flags.low_contact if generator else flags.violation
         return not bad.any()
 
-    def generator_valid(self, q) -> np.ndarray:
-        """(N,) bool: valid under the evaluator's rule AND free of any low-detail bullet contact (spec §2.2)."""
-        return self.valid(q, generator=True)
+    def generator_valid(self, q, self_clear=None) -> np.ndarray:
+        """(N,) bool: valid under the evaluator's rule AND free of any low-detail bullet contact (spec §2.2).
+
+        ``self_clear`` (N,) bool, optional: True where the caller vouches that the high-detail model has no
+        self contact, so that query is skipped there — the global expert's checker passes it where MπNets'
+        self spheres are ≥ 2 cm apart (no high-detail self contact among 48,192 such configurations of its
+        pybullet bands; tests/raft_gym/test_expert_cost.py)."""
+        return ~self._generator_violation(q, self_clear)
 
     def scene_collision(self, q) -> bool:
         """True if any configuration of q (7,) / (H, 7) is in scene collision under the rule."""

@@ -136,3 +136,42 @@ def test_merged_state_checks_give_the_same_plans(monkeypatch):
         assert results[merged].success, results[merged].reason
     np.testing.assert_array_equal(results[False].raw_path, results[True].raw_path)
     np.testing.assert_array_equal(results[False].trajectory, results[True].trajectory)
+
+
+@pytest.mark.parametrize("key", [("dresser", "task_oriented", 0), ("cubby", "neutral_start", 1),
+                                 ("merged_cubby", "task_oriented", 2)])
+def test_far_self_spheres_mean_no_high_detail_self_contact(key):
+    """Where MπNets' self spheres (the rigid pair left out) are ≥ the checker's self_margin apart, the high-detail
+    model reports no self contact, so the checker lets the generator's rule skip that query there: on
+    configurations around the problem's start and goal (most in the checker's scene band), the verdicts with
+    and without the skip are equal."""
+    from raft_gym.experts.config_checker import ConfigChecker
+
+    problem = sample_problem(*key)
+    rng = np.random.default_rng(0)
+    q = np.concatenate([x + rng.normal(0, 0.25, (150, 7)) for x in (problem.q_start, problem.q_goal)])
+    q = np.clip(q, LIM[:, 0], LIM[:, 1])
+    with BulletVerifier(problem.obstacles) as verifier:
+        checker = ConfigChecker(problem.obstacles, verifier=verifier)
+        _, gap, band = checker.spheres.clearance_self_and_band(torch.as_tensor(q, dtype=torch.float32))
+        far = ((band >= checker.self_margin) & (gap >= 0)).numpy()
+        assert far.sum() >= 100
+        assert not any(verifier._high_self.contacts(x)[2] for x in q[far])
+        np.testing.assert_array_equal(verifier.generator_valid(q, self_clear=far), verifier.generator_valid(q))
+        with pytest.raises(ValueError, match="self_clear"):
+            verifier.generator_valid(q, self_clear=far[:3])
+
+
+def test_skipping_vouched_self_queries_gives_the_same_plans(monkeypatch):
+    """The global expert with the checker's self_clear honoured and ignored: the same raw path and trajectory."""
+    problem = sample_problem("dresser", "neutral_goal", 1)
+    results = {}
+    for honoured in (True, False):
+        if not honoured:
+            plain = BulletVerifier.generator_valid
+            monkeypatch.setattr(BulletVerifier, "generator_valid", lambda self, q, self_clear=None: plain(self, q))
+        with GlobalExpert(time_limit=20.0) as expert:
+            results[honoured] = expert.solve(problem, seed=3)
+        assert results[honoured].success, results[honoured].reason
+    np.testing.assert_array_equal(results[False].raw_path, results[True].raw_path)
+    np.testing.assert_array_equal(results[False].trajectory, results[True].trajectory)

@@ -52,15 +52,16 @@ def test_checker_verdicts_are_the_torch_pass_verdicts(problem):
     with torch.inference_mode():
         ref = checker.spheres.clearance_self_and_band(torch.from_numpy(q).float())
     for margin in (0.0, 0.01):
-        hit, unsure = checker._spheres(q, margin, early_exit=False)
+        hit, unsure, near = checker._spheres(q, margin, early_exit=False)
         want = checker._verdicts(*ref, margin)
         assert (hit == want[0].numpy()).all() and (unsure == want[1].numpy()).all()
+        assert (near == want[2].numpy()).all() and (unsure & near).any() and (unsure & ~near).any()
         assert unsure.any() and hit.any() and (~hit & ~unsure).any()
     assert checker.stats()["torch_configs"] < len(q) // 20  # the torch pass only near the thresholds
     for part in (q[:40], q[-40:], q[300:305]):  # early exit: all collide as soon as one does
         with torch.inference_mode():
             want = checker._verdicts(*checker.spheres.clearance_self_and_band(torch.from_numpy(part).float()), 0.01)
-        hit, unsure = checker._spheres(part, 0.01, early_exit=True)
+        hit, unsure, _ = checker._spheres(part, 0.01, early_exit=True)
         if want[0].any():
             assert hit.all() and not unsure.any()
         else:
