@@ -230,6 +230,11 @@ class ConfigChecker:
         self._counts["calls"] += 1
         return bool(self._decide(check_configs(q), early_exit=True).all())
 
+    def self_clear(self, q) -> np.ndarray:
+        """(N,) bool: MπNets' self spheres at q (N, 7) are ≥ ``self_margin`` apart (the RIGID_SELF_PAIR pairs
+        left out) and do not overlap — where the checker takes the bullet models' self contacts for absent."""
+        return ~self._spheres(check_configs(q), 0.0, early_exit=False)[2]
+
     def path_valid(self, path, include_start: bool = False) -> bool:
         """The piecewise-linear joint path (K, 7) is collision-free (see the class docstring). The first
         waypoint is checked only if ``include_start`` (OMPL's convention: a motion's start is valid)."""

@@ -60,7 +60,7 @@ from raft_gym.experts.ompl_tools import CLOCKS, PLANNERS, ompl_modules, seeded_o
 from raft_gym.experts.timing import time_parametrize
 from raft_gym.problems import PlanningProblem
 from raft_gym.robot import JOINT_LIMITS, solve_ik
-from raft_gym.sim.verifier import BulletVerifier
+from raft_gym.sim.verifier import BulletVerifier, interpolate_segments
 from raft_gym.validate import check_choice, check_int, check_number, check_positive_numbers, check_seed
 
 __all__ = ["ExpertResult", "GlobalExpert", "PybulletExpert", "BatchedMotionValidator", "BOUNDS_MARGIN", "ik_goal"]
@@ -352,7 +352,13 @@ class GlobalExpert(PybulletExpert):
         result.reason = reason
 
     def _verify(self, checker: ConfigChecker, traj: np.ndarray) -> str | None:
-        """None when MπNets' generator rule (at ``verify_resolution``) accepts ``traj``, else why not."""
+        """None when MπNets' generator rule (at ``verify_resolution``) accepts ``traj``, else why not. The rule is
+        asked of the waypoints and the interpolated configurations at once, the high-detail self query skipped
+        where the checker's self spheres vouch for it (:meth:`ConfigChecker.self_clear`); the per-term check
+        runs only to say why a trajectory fails."""
+        dense = np.concatenate([traj, interpolate_segments(traj, self.verify_resolution)[0]])
+        if self.verifier.generator_valid(dense, self_clear=checker.self_clear(dense)).all():
+            return None
         check = self.verifier.check_trajectory(traj, resolution=self.verify_resolution)
         if not check.generator_violation:
             return None

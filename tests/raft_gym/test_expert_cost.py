@@ -175,3 +175,28 @@ def test_skipping_vouched_self_queries_gives_the_same_plans(monkeypatch):
         assert results[honoured].success, results[honoured].reason
     np.testing.assert_array_equal(results[False].raw_path, results[True].raw_path)
     np.testing.assert_array_equal(results[False].trajectory, results[True].trajectory)
+
+
+def test_final_verification_agrees_with_the_per_term_check():
+    """The expert's final check (one generator-rule pass over waypoints and interpolated configurations, vouched
+    self queries skipped) accepts the expert's trajectory and rejects, with the per-term reason, the same
+    trajectory moved into an obstacle and one with a joint outside its limits."""
+    from raft_gym.experts.config_checker import ConfigChecker
+
+    problem = sample_problem("cubby", "task_oriented", 0)
+    with GlobalExpert(time_limit=20.0) as expert:
+        result = expert.solve(problem, seed=3)
+        assert result.success, result.reason
+        checker = ConfigChecker(problem.obstacles, verifier=expert.verifier)
+        traj = result.trajectory
+        assert expert._verify(checker, traj) is None
+        assert not expert.verifier.check_trajectory(traj, resolution=expert.verify_resolution).generator_violation
+        mid = len(traj) // 2
+        bumped = traj.copy()
+        bumped[mid] = problem.q_goal + np.array([0.0, 0.6, 0.0, 0.0, 0.0, 0.0, 0.0])  # the arm into the cubby
+        reason = expert._verify(checker, bumped)
+        check = expert.verifier.check_trajectory(bumped, resolution=expert.verify_resolution)
+        assert check.generator_violation and reason is not None and reason.startswith("verification failed")
+        beyond = traj.copy()
+        beyond[mid, 0] = LIM[0, 1] + 0.1
+        assert "joint limit violation" in expert._verify(checker, beyond)
