@@ -19,7 +19,7 @@ from raft_gym.scene.primitives import Primitives
 from raft_gym.sim.verifier import BulletVerifier
 from raft_gym.validate import check_number, check_positive
 
-__all__ = ["ConfigChecker", "RIGID_SELF_PAIR", "SceneAndSelfSpheres", "check_configs", "densify_path",
+__all__ = ["ConfigChecker", "RIGID_SELF_PAIR", "SceneAndSelfSpheres", "VOUCHED_SELF_GAP", "check_configs", "densify_path",
            "interpolate_motion", "segments_around"]
 
 
@@ -30,6 +30,13 @@ __all__ = ["ConfigChecker", "RIGID_SELF_PAIR", "SceneAndSelfSpheres", "check_con
 #: pair is decided by the spheres' sign alone, and it is left out of the self band that sends a configuration to
 #: pybullet: before, it put every configuration in the band (bullet ran on ≈ 90 % of the sampled states).
 RIGID_SELF_PAIR = ("panda_link6", "panda_hand")
+
+#: m: where MπNets' self spheres (RIGID_SELF_PAIR left out) are at least this far apart, the high-detail bullet
+#: model was found to have no self contact (none on the 47,191 such configurations among the 50,902 that the
+#: bands sent to pybullet over 40 planned problems, ``benchmarks/bench_expert_tail.py self-band``), so the
+#: checker vouches for it there — only while its own
+#: ``self_margin`` is at least this (a smaller margin vouches for nothing)
+VOUCHED_SELF_GAP = 0.02
 
 
 def interpolate_motion(a: np.ndarray, b: np.ndarray, resolution: float, include_start: bool = False) -> np.ndarray:
@@ -133,7 +140,9 @@ class ConfigChecker:
     * self: MπNets' self-collision spheres (spec §7.2, part of the rule) — distance < −``self_band`` (0: the
       rule itself) is a collision; the distance without the :data:`RIGID_SELF_PAIR` pairs (which bullet never
       finds in contact) ≥ ``self_margin`` is free, below it pybullet decides (the rule's bullet self contacts
-      and the generator's low-detail contacts).
+      and the generator's low-detail contacts). Where the spheres are that far apart the checker also vouches
+      that the high-detail model has no self contact (:data:`VOUCHED_SELF_GAP`), so a configuration in the
+      scene band skips that pybullet query (the low-detail one, which also sees self contacts, still runs).
 
     Without a ``verifier`` the pybullet band counts as collision — and since some pair of MπNets' spheres is
     always within a few mm (the largest gap over 2,000 uniform configurations is 6 mm), that rejects nearly
@@ -172,8 +181,9 @@ class ConfigChecker:
 
     def _spheres(self, q: np.ndarray, margin: float, early_exit: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(collision, unsure, self_near), each (N,), by the spheres; self_near = the self distance without the
-        RIGID_SELF_PAIR pairs < self_margin (or any self-sphere overlap), unsure = scene clearance < ``margin``
-        or self_near, and not a collision. The compiled screen decides every comparison that is farther than
+        RIGID_SELF_PAIR pairs < self_margin (or any self-sphere overlap; everywhere if self_margin <
+        VOUCHED_SELF_GAP), unsure = scene clearance < ``margin`` or that distance < self_margin or an overlap,
+        and not a collision. The compiled screen decides every comparison that is farther than
         :data:`raft_gym.geometry.sphere_kernel.SCREEN_EPS` from its threshold, the torch pass the others (so
         the verdicts are the torch pass's)."""
         t = time.perf_counter()
@@ -187,7 +197,9 @@ class ConfigChecker:
                 exact = self._verdicts(*self.spheres.clearance_self_and_band(qt), margin)
             hit[close], unsure[close], near[close] = (x.cpu().numpy() for x in exact)
         if early_exit and hit.any():
-            hit, unsure = np.ones(len(q), bool), np.zeros(len(q), bool)
+            hit, unsure, near = np.ones(len(q), bool), np.zeros(len(q), bool), np.ones(len(q), bool)
+        if self.self_margin < VOUCHED_SELF_GAP:
+            near = np.ones(len(q), bool)
         self._times["spheres"] += time.perf_counter() - t
         return hit, unsure, near
 
@@ -231,8 +243,9 @@ class ConfigChecker:
         return bool(self._decide(check_configs(q), early_exit=True).all())
 
     def self_clear(self, q) -> np.ndarray:
-        """(N,) bool: MπNets' self spheres at q (N, 7) are ≥ ``self_margin`` apart (the RIGID_SELF_PAIR pairs
-        left out) and do not overlap — where the checker takes the bullet models' self contacts for absent."""
+        """(N,) bool: MπNets' self spheres at q (N, 7) are ≥ ``self_margin`` ≥ VOUCHED_SELF_GAP apart (the
+        RIGID_SELF_PAIR pairs left out) and do not overlap — where the checker vouches that the high-detail
+        model has no self contact. Counted in :meth:`stats` like any sphere pass."""
         return ~self._spheres(check_configs(q), 0.0, early_exit=False)[2]
 
     def path_valid(self, path, include_start: bool = False) -> bool:

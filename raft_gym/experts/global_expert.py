@@ -17,10 +17,11 @@ Pipeline of :meth:`GlobalExpert.solve`:
    :func:`raft_gym.experts.timing.time_parametrize` (corner blends of ``max_deviation`` rad) resampled to
    ``num_waypoints`` configurations equally spaced in time.
 5. Every output is verified by :class:`raft_gym.sim.BulletVerifier` (robot meshes, scene + self collision,
-   limits) at ``verify_resolution`` (finer than the planner's resolutions). A failure retries the time
-   parametrisation with the blend deviation quartered, then with sharp corners (stops aligned to samples:
-   the 50 waypoints' polyline is then the simplified path itself); if that fails too the query is dropped,
-   with the reason in :attr:`ExpertResult.reason`, never returned as a success.
+   limits) at ``verify_resolution`` (finer than the planner's resolutions; the high-detail self query skipped
+   where the checker's self spheres vouch for it, :data:`raft_gym.experts.config_checker.VOUCHED_SELF_GAP`).
+   A failure retries the time parametrisation with the blend deviation quartered, then with sharp corners
+   (stops aligned to samples: the 50 waypoints' polyline is then the simplified path itself); if that fails
+   too the query is dropped, with the reason in :attr:`ExpertResult.reason`, never returned as a success.
 
 Measured (RRTConnect, defaults, 40 sampled problems: 10 per family, 6 task-oriented + 2 + 2 neutral, shared
 2-core CPU): 36 verified within the 2 s limit (tabletop 10, cubby 9, merged cubby 10, dresser 7; 36 with 5 s,
@@ -359,9 +360,7 @@ class GlobalExpert(PybulletExpert):
         dense = np.concatenate([traj, interpolate_segments(traj, self.verify_resolution)[0]])
         if self.verifier.generator_valid(dense, self_clear=checker.self_clear(dense)).all():
             return None
-        check = self.verifier.check_trajectory(traj, resolution=self.verify_resolution)
-        if not check.generator_violation:
-            return None
+        check = self.verifier.check_trajectory(traj, resolution=self.verify_resolution)  # only to name the terms
         what = [name for name, bad in (("scene collision", check.in_collision),
                                        ("self collision", check.in_self_collision),
                                        ("joint limit violation", check.violates_joint_limits)) if bad]

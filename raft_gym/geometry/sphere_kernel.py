@@ -195,6 +195,7 @@ def _checker_verdicts(c, scene, pairs, planes, thresholds, eps, early_exit):
                     or _near(gap, 0.0, eps) or _near(band, self_margin, eps))
         if early_exit and hit[s] and not close[s]:
             close[:] = False
+            self_near[s + 1:] = True  # not evaluated: nothing vouched for
             break
     return hit, unsure, self_near, close
 
@@ -292,8 +293,9 @@ class SphereScreen:
         """(hit, unsure, self_near, close), each (N,) bool, at configurations q (N, 7), from c = scene
         clearance, g = gap, b = band gap: hit = c < −scene_band or g < −self_band, self_near = b < self_margin
         or g < 0, unsure = not hit and (c < margin or self_near), close = one of those values within SCREEN_EPS
-        of its threshold (its verdicts are not decided here). With ``early_exit`` the pass stops at the first hit that is not close (the later
-        configurations are then left False) and no configuration is reported close."""
+        of its threshold (its verdicts are not decided here). With ``early_exit`` the pass stops at the first
+        hit that is not close (the later configurations are then left False, self_near True) and no
+        configuration is reported close."""
         return _checker_verdicts(self.centers(q), self.scene, self.pairs, (planes.w, planes.half, planes.radius,
                                                                               planes.is_cyl),
                                  (float(margin), float(scene_band), float(self_margin), float(self_band)),

@@ -117,7 +117,8 @@ def interpolate_segments(q: np.ndarray, resolution: float) -> tuple[np.ndarray, 
 class BulletVerifier:
     """MπNets' validity rule (module docstring) for Franka configurations and trajectories in one scene.
 
-    Holds two pybullet worlds (low- and high-detail Franka, the same scene in both). A missing or corrupt
+    Holds two pybullet worlds (low- and high-detail Franka; each gets the scene when a query first needs it)
+    and an obstacle-free high-detail world for self contacts. A missing or corrupt
     high-detail model raises :class:`raft_gym.robot.hd_model.HighDetailModelError` (one line saying how to
     rebuild it).
 
@@ -156,7 +157,8 @@ class BulletVerifier:
 
     @property
     def client_id(self) -> int:
-        """The low-detail world's pybullet client (for read-only use, e.g. rendering)."""
+        """The low-detail world's pybullet client (for read-only use, e.g. rendering), holding the current
+        scene — read it again after :meth:`set_scene` (the scene is built into the world on that read)."""
         self._require_open()
         return self._low.client
 
@@ -185,6 +187,7 @@ class BulletVerifier:
 
     def _world(self, name: str) -> BulletWorld:
         """The "low" / "high" detail world, holding the current scene."""
+        self._require_open()
         world = self._worlds[name]
         if name in self._stale:
             world.set_scene(self._scene)
@@ -268,10 +271,10 @@ class BulletVerifier:
     def generator_valid(self, q, self_clear=None) -> np.ndarray:
         """(N,) bool: valid under the evaluator's rule AND free of any low-detail bullet contact (spec §2.2).
 
-        ``self_clear`` (N,) bool, optional: True where the caller vouches that the high-detail model has no
-        self contact, so that query is skipped there — the global expert's checker passes it where MπNets'
-        self spheres are ≥ 2 cm apart (no high-detail self contact among 48,192 such configurations of its
-        pybullet bands; tests/raft_gym/test_expert_cost.py)."""
+        ``self_clear`` (N,) bool array (also for one configuration), optional: True where the caller vouches
+        that the high-detail model has no self contact, so that query is skipped there — the global expert's
+        checker passes it where MπNets' self spheres are far apart
+        (:data:`raft_gym.experts.config_checker.VOUCHED_SELF_GAP`)."""
         return ~self._generator_violation(q, self_clear)
 
     def scene_collision(self, q) -> bool:

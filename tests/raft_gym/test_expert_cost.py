@@ -10,9 +10,9 @@ from raft_gym.geometry.sdf import prepare_scene
 from raft_gym.problems import sample_problem
 from raft_gym.problems.poses import drawer_poses, tabletop_poses
 from raft_gym.problems.sampling import IK_Q7_SAMPLES, IK_RETRY_Q7_SAMPLES, SceneChecker, first_candidate
-from raft_gym.robot import JOINT_LIMITS, NEUTRAL, solve_ik
+from raft_gym.robot import JOINT_LIMITS, NEUTRAL, link_poses, solve_ik
 from raft_gym.robot.spheres import load_self_collision_spheres
-from raft_gym.scene.primitives import Primitives
+from raft_gym.scene.primitives import Cuboid, Primitives
 from raft_gym.scene.scenes import generate_scene
 from raft_gym.sim.verifier import BulletVerifier
 
@@ -155,26 +155,34 @@ def test_far_self_spheres_mean_no_high_detail_self_contact(key):
         checker = ConfigChecker(problem.obstacles, verifier=verifier)
         _, gap, band = checker.spheres.clearance_self_and_band(torch.as_tensor(q, dtype=torch.float32))
         far = ((band >= checker.self_margin) & (gap >= 0)).numpy()
-        assert far.sum() >= 100
+        assert far.sum() >= 100 and (~far).any()
+        np.testing.assert_array_equal(checker.self_clear(q), far)
         assert not any(verifier._high_self.contacts(x)[2] for x in q[far])
         np.testing.assert_array_equal(verifier.generator_valid(q, self_clear=far), verifier.generator_valid(q))
         with pytest.raises(ValueError, match="self_clear"):
             verifier.generator_valid(q, self_clear=far[:3])
+        # a margin below the measured one vouches for nothing
+        assert not ConfigChecker(problem.obstacles, verifier=verifier, self_margin=0.01).self_clear(q).any()
 
 
 def test_skipping_vouched_self_queries_gives_the_same_plans(monkeypatch):
-    """The global expert with the checker's self_clear honoured and ignored: the same raw path and trajectory."""
+    """The global expert with the checker's self_clear honoured and ignored: the same raw path and trajectory,
+    with fewer high-detail self queries when honoured."""
     problem = sample_problem("dresser", "neutral_goal", 1)
-    results = {}
+    results, queries = {}, {}
     for honoured in (True, False):
         if not honoured:
             plain = BulletVerifier.generator_valid
             monkeypatch.setattr(BulletVerifier, "generator_valid", lambda self, q, self_clear=None: plain(self, q))
         with GlobalExpert(time_limit=20.0) as expert:
-            results[honoured] = expert.solve(problem, seed=3)
+            world, count = expert.verifier._high_self, [0]
+            contacts = world.contacts
+            world.contacts = lambda q: (count.__setitem__(0, count[0] + 1), contacts(q))[1]
+            results[honoured], queries[honoured] = expert.solve(problem, seed=3), count
         assert results[honoured].success, results[honoured].reason
     np.testing.assert_array_equal(results[False].raw_path, results[True].raw_path)
     np.testing.assert_array_equal(results[False].trajectory, results[True].trajectory)
+    assert queries[True][0] < queries[False][0] / 2
 
 
 def test_final_verification_agrees_with_the_per_term_check():
@@ -200,3 +208,13 @@ def test_final_verification_agrees_with_the_per_term_check():
         beyond = traj.copy()
         beyond[mid, 0] = LIM[0, 1] + 0.1
         assert "joint limit violation" in expert._verify(checker, beyond)
+        # free waypoints, a segment through a box that the arm's forearm fills at NEUTRAL
+        q0 = NEUTRAL.numpy()
+        pose = link_poses(torch.as_tensor(q0))["panda_link5"].numpy()
+        box = Cuboid(pose[:3, 3] + pose[:3, :3] @ np.array([0.0, 0.05, -0.12]), [0.15] * 3)
+        lean, fold = q0.copy(), q0.copy()
+        lean[1], fold[3] = 0.5, -0.5
+        expert.verifier.set_scene([box])
+        checker = ConfigChecker([box], verifier=expert.verifier)
+        assert expert.verifier.generator_valid(np.stack([lean, fold])).all()
+        assert expert._verify(checker, np.stack([lean, fold])) == "verification failed: scene collision"

@@ -61,9 +61,9 @@ def test_checker_verdicts_are_the_torch_pass_verdicts(problem):
     for part in (q[:40], q[-40:], q[300:305]):  # early exit: all collide as soon as one does
         with torch.inference_mode():
             want = checker._verdicts(*checker.spheres.clearance_self_and_band(torch.from_numpy(part).float()), 0.01)
-        hit, unsure, _ = checker._spheres(part, 0.01, early_exit=True)
+        hit, unsure, near = checker._spheres(part, 0.01, early_exit=True)
         if want[0].any():
-            assert hit.all() and not unsure.any()
+            assert hit.all() and not unsure.any() and near.all()  # nothing vouched for after an early exit
         else:
             assert (hit == want[0].numpy()).all() and (unsure == want[1].numpy()).all()
 
