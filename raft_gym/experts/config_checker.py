@@ -19,8 +19,8 @@ from raft_gym.scene.primitives import Primitives
 from raft_gym.sim.verifier import BulletVerifier
 from raft_gym.validate import check_number, check_positive
 
-__all__ = ["ConfigChecker", "RIGID_SELF_PAIR", "SceneAndSelfSpheres", "VOUCHED_SELF_GAP", "check_configs", "densify_path",
-           "interpolate_motion", "segments_around"]
+__all__ = ["ConfigChecker", "RIGID_SELF_PAIR", "SceneAndSelfSpheres", "VOUCHED_SELF_GAP", "check_configs",
+           "densify_path", "interpolate_motion", "segments_around"]
 
 
 #: The self-sphere pair of links whose relative pose depends on q7 alone and that bullet never finds in contact:
@@ -32,9 +32,9 @@ __all__ = ["ConfigChecker", "RIGID_SELF_PAIR", "SceneAndSelfSpheres", "VOUCHED_S
 RIGID_SELF_PAIR = ("panda_link6", "panda_hand")
 
 #: m: where MπNets' self spheres (RIGID_SELF_PAIR left out) are at least this far apart, the high-detail bullet
-#: model was found to have no self contact (none on the 47,191 such configurations among the 50,902 that the
-#: bands sent to pybullet over 40 planned problems, ``benchmarks/bench_expert_tail.py self-band``), so the
-#: checker vouches for it there — only while its own
+#: model was found to have no self contact (none on the 57,555 such configurations among the 61,076 that the
+#: expert asked pybullet about while planning 40 problems, ``benchmarks/bench_expert_tail.py self-band``), so
+#: the checker vouches for it there — only while its own
 #: ``self_margin`` is at least this (a smaller margin vouches for nothing)
 VOUCHED_SELF_GAP = 0.02
 
