@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from raft_gym.experts import GlobalExpert
+from raft_gym.files import write_json_atomic
 from raft_gym.problems import sample_problem
 from raft_gym.scene.scenes import SCENE_TYPES
 from raft_gym.sim import BulletVerifier
@@ -111,8 +112,7 @@ def main(argv=None) -> dict:
     result = tail(args) if is_tail else self_band(args)
     print(json.dumps({k: v for k, v in result.items() if k != "rows"}, indent=1))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+        write_json_atomic(args.json, result)
     return result
 
 
