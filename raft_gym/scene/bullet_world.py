@@ -35,6 +35,12 @@ _MAX_ARM_LINK = 8  # hand; larger indices are fingers and frames
 _ARM_JOINTS = list(range(7))
 _FINGER_JOINTS = (9, 10)
 _MAX_CREATED_BODIES = 20_000  # bullet keeps ~5 KB per removed body + shape (measured); rebuild past this
+#: m: bullet keeps a pair's contact points from one collision pass to the next while they stay within its contact
+#: breaking threshold (default 2 cm), so the points reported at a configuration depended on the configurations
+#: queried before it (5 of 800 near-obstacle dresser configurations changed their depth with the query order).
+#: Near zero, every point the current pass does not recompute is dropped; only penetrations (distance < 0) count,
+#: and they are recomputed, so no verdict changed (3,200 configurations, tests/raft_gym/test_bullet_world.py).
+_CONTACT_BREAKING_THRESHOLD = 1e-7
 
 
 def filter_self_pairs(pairs: set[tuple[int, int]]) -> set[tuple[int, int]]:
@@ -72,6 +78,7 @@ class BulletWorld:
     def _load_world(self) -> None:
         p, c = self._p, self._client
         p.resetSimulation(physicsClientId=c)
+        p.setPhysicsEngineParameter(contactBreakingThreshold=_CONTACT_BREAKING_THRESHOLD, physicsClientId=c)
         self.robot = p.loadURDF(self._urdf, useFixedBase=True, flags=p.URDF_USE_SELF_COLLISION, physicsClientId=c)
         for j in _FINGER_JOINTS:
             p.resetJointState(self.robot, j, FINGER_OPENING, physicsClientId=c)

@@ -217,3 +217,30 @@ def test_world_rebuild_bounds_bullet_memory(monkeypatch):
     v.set_scene([])
     assert not v.scene_collision(Q0) and v.robot == 0  # the rebuilt world's robot is its first body
     v.close()
+
+
+def test_a_query_does_not_depend_on_the_queries_before_it():
+    """Near a dresser's obstacles, the contacts reported at each configuration (depth, hit, self pairs) are the same
+    whether the configurations are asked in one order or the reverse — bullet's default 2 cm contact breaking
+    threshold kept earlier configurations' points (5 of these 800 changed depth with the order) — and a fresh
+    world asked one configuration alone agrees."""
+    from raft_gym.problems import sample_problem
+
+    problem = sample_problem("dresser", "task_oriented", 3)
+    lim = JOINT_LIMITS.numpy()
+    rng = np.random.default_rng(0)
+    q = np.clip(np.concatenate([problem.q_start + rng.normal(0, 0.1, (400, 7)),
+                                problem.q_goal + rng.normal(0, 0.1, (400, 7))]), lim[:, 0], lim[:, 1])
+    w = BulletWorld(URDF_PATH)
+    try:
+        w.set_scene(problem.obstacles)
+        forward = [w.contacts(x) for x in q]
+        backward = [w.contacts(x) for x in q[::-1]][::-1]
+        assert forward == backward and sum(hit for _, hit, _ in forward) >= 100
+        hits = [i for i, (_, hit, _) in enumerate(forward) if hit][:5]
+        for i in hits:
+            w.set_scene(problem.obstacles[:0])
+            w.set_scene(problem.obstacles)
+            assert w.contacts(q[i]) == forward[i]
+    finally:
+        w.close()
