@@ -10,7 +10,8 @@ local z) as static bodies. It answers per-configuration contact queries with the
   bullet reports points up to its contact breaking threshold, set near zero so that a query reports only the
   points it computes itself, never ones kept from earlier queries; positive ones are gaps). Convex hulls carry
   bullet's 1 mm margin, so a true gap under 1 mm already reads as contact (measured on the low-detail model:
-  +2 mm → free, −4 mm → 5 mm deep). The fixed base ``panda_link0`` never counts (a static–static pair in bullet).
+  +2 mm → free, −4 mm → 5 mm deep). The fixed base ``panda_link0`` never counts (a static–static pair in
+  bullet).
 * self contact: robot–robot contacts with distance < 0 after the filter: ignore pairs whose pybullet link
   indices differ by ≤ 1, the pair (link7, hand) = (6, 8), and any index > 8 (fingers, grasp frame). Indices
   are pybullet's joint indices (base −1, link1 0 … link7 6, link8 7, hand 8, fingers 9, 10, grasptarget 11),
