@@ -33,8 +33,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     t = manifest["totals"]
     print(f"{t['pairs']} pairs from {t['contexts']} contexts ({t['dropped_small_gap']} without a pair above the "
-          f"margin), "
-          f"{t['reward_evals']} reward evaluations; regimes {t['regimes']}; in {cfg.prefs['dir']}")
+          f"margin), {t['reward_evals']} reward evaluations; regimes {t['regimes']}; in {cfg.prefs['dir']}")
     return 0
 
 

@@ -34,8 +34,8 @@ RIGID_SELF_PAIR = ("panda_link6", "panda_hand")
 #: m: where MπNets' self spheres (RIGID_SELF_PAIR left out) are at least this far apart, the high-detail bullet
 #: model was found to have no self contact (none on the 57,555 such configurations among the 61,076 that the
 #: expert asked pybullet about while planning 40 problems, ``benchmarks/bench_expert_tail.py self-band``), so
-#: the checker vouches for it there — only while its own
-#: ``self_margin`` is at least this (a smaller margin vouches for nothing)
+#: the checker vouches for it there — only while its own ``self_margin`` is at least this (a smaller margin
+#: vouches for nothing)
 VOUCHED_SELF_GAP = 0.02
 
 
